@@ -1,0 +1,5 @@
+import sys
+
+from ads.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sensor interfaces and transports: CAN (python-can), serial (pyserial), codecs, simulated heads."""

@@ -1,0 +1,1 @@
+"""Ground station: MAVLink reception, lossless .tlog recording, the Rerun view, link statistics, alarms."""
