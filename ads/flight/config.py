@@ -1,0 +1,419 @@
+"""Flight configuration: TOML -> frozen dataclasses, validated with errors that say where.
+
+One precedence, documented once: **built-in defaults < the TOML file < command-line overrides**
+(``ads fly --set link.url=udpout:...``). The example :file:`ads/flight/flight.toml` ships with the
+package and is what ``ads fly`` loads with no ``--config``; every key in it is documented there.
+The resolved configuration is written at the head of every raw log (STYLE habit 8).
+
+Errors (:class:`ConfigError`, a ``ValueError``) name the file and the table path::
+
+    flight.toml: [link.rates_hz] unknown key 'estimat' (known: estimate, heartbeat, status)
+    flight.toml: [filter] q_dy = -1.0 out of range (> 0)
+    flight.toml: [sensors] no sensor of kind 'gyro': the filter needs a gyro
+
+Each field carries its unit in its name (``_s``, ``_hz``, ``_T``, ``_rad``) or in
+``metadata["unit"]``; ranges are in ``metadata`` (``gt``/``ge``/``le``/``choices``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - 3.10 installs tomli (pyproject)
+    import tomli as tomllib
+
+from ads import config as ads_config
+
+EXAMPLE_CONFIG = "flight.toml"
+
+
+class ConfigError(ValueError):
+    """A configuration problem: the message names the file, the table and the key."""
+
+
+def _f(default, unit: str = "", **limits):
+    """A dataclass field with a default, a unit and range limits (gt, ge, le, lt, choices)."""
+    return field(default=default, metadata={"unit": unit, **limits})
+
+
+def _lst(default_factory, unit: str = "", **limits):
+    return field(default_factory=default_factory, metadata={"unit": unit, **limits})
+
+
+# ------------------------------------------------------------------------------ the schema
+@dataclass(frozen=True)
+class GyroConfig:
+    """Rate gyro. ``q_bs``: sensor -> body mounting (scalar first, ``v_B = q_bs (x) v_S (x) q_bs*``)."""
+
+    transport: str = _f("can", choices=("can", "serial"))
+    rate_hz: float = _f(20.0, "Hz", gt=0, le=1000)
+    can_id: int = _f(0x100, "", ge=0, le=0x7FF)     # first of the head's frames (DBC)
+    q_bs: tuple = _f((1.0, 0.0, 0.0, 0.0), "", length=4)
+    arw_rad_sqrt_s: float = _f(ads_config.GYRO_DEFAULT.arw_rad_sqrt_s, "rad/sqrt(s)", gt=0)
+    rrw_rad_s_sqrt_s: float = _f(ads_config.GYRO_DEFAULT.rrw_rad_s_sqrt_s, "rad/s^1.5", ge=0)
+    bias_init_sigma_rad_s: float = _f(ads_config.GYRO_DEFAULT.bias_init_sigma_rad_s, "rad/s", gt=0)
+    watchdog_s: float = _f(0.5, "s", gt=0)
+
+
+@dataclass(frozen=True)
+class MagConfig:
+    transport: str = _f("can", choices=("can", "serial"))
+    rate_hz: float = _f(10.0, "Hz", gt=0, le=1000)
+    can_id: int = _f(0x110, "", ge=0, le=0x7FF)
+    q_bs: tuple = _f((1.0, 0.0, 0.0, 0.0), "", length=4)
+    noise_T: float = _f(ads_config.MAG_DEFAULT.noise_T, "T", gt=0)
+    watchdog_s: float = _f(1.0, "s", gt=0)
+
+
+@dataclass(frozen=True)
+class SunHeadConfig:
+    """One sun-sensor head: its boresight (the face's outward normal) and frame id."""
+
+    id: int = _f(0, "", ge=0, le=15)
+    face_B: tuple = _f((1.0, 0.0, 0.0), "", length=3)
+    can_id: int = _f(0x120, "", ge=0, le=0x7FF)
+
+
+def _default_heads() -> tuple:
+    faces = ads_config.SUN_DEFAULT.faces_B
+    return tuple(SunHeadConfig(id=i, face_B=tuple(float(c) for c in f), can_id=0x120 + 2 * i)
+                 for i, f in enumerate(faces))
+
+
+@dataclass(frozen=True)
+class SunConfig:
+    transport: str = _f("serial", choices=("can", "serial"))
+    rate_hz: float = _f(10.0, "Hz", gt=0, le=1000)
+    noise_rad: float = _f(ads_config.SUN_DEFAULT.noise_rad, "rad", gt=0)
+    fov_half_angle_rad: float = _f(ads_config.SUN_DEFAULT.fov_half_angle_rad, "rad", gt=0, le=math.pi)
+    heads: tuple = _lst(_default_heads, item=SunHeadConfig)
+    watchdog_s: float = _f(1.0, "s", gt=0)
+    # The sun is "valid" (sun mode) while some head gave a valid sample within this window.
+    valid_window_s: float = _f(0.5, "s", gt=0)
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    gyro: GyroConfig | None = _f(None)
+    mag: MagConfig | None = _f(None)
+    sun: SunConfig | None = _f(None)
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """A python-can bus: any interface string (socketcan on the board, slcan for a USB adapter)."""
+
+    interface: str = _f("socketcan")
+    channel: str = _f("can0")
+    bitrate: int = _f(1_000_000, "bit/s", gt=0)
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    port: str = _f("/dev/ttyS1")
+    baudrate: int = _f(115_200, "Bd", gt=0)
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    """Telemetry rates. ``estimate`` and ``status`` count sensor time (so a 10x simulation sends
+    10x the wall-clock rate and every simulated second is equally covered); ``heartbeat`` counts
+    wall time, because it says that the link and the process are alive (QGroundControl)."""
+
+    estimate: float = _f(10.0, "Hz", gt=0, le=1000)
+    status: float = _f(1.0, "Hz", gt=0, le=100)
+    heartbeat: float = _f(1.0, "Hz", gt=0, le=10)
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """MAVLink 2 link. ``url`` is a pymavlink connection string: ``udpout:HOST:PORT``,
+    ``udpin:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, or a serial device path with
+    ``baud``. An empty ``signing_key_file`` turns signing off."""
+
+    url: str = _f("udpout:127.0.0.1:14550")
+    baud: int = _f(57_600, "Bd", gt=0)
+    sysid: int = _f(1, "", ge=1, le=255)
+    signing_key_file: str = _f("")
+    signing_link_id: int = _f(1, "", ge=0, le=255)
+    rates_hz: RatesConfig = _lst(RatesConfig)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Filter choice and tuning. ``q_dy``: the dynamics process noise, in the unit the filters
+    document (``ads.filters``), the paper's ``||Q_dy||`` (Fig. 6/7 best 1e-3 .. 1e-2)."""
+
+    name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided"))
+    q_dy: float = _f(1e-3, "", gt=0)
+    gate_chi2: float = _f(0.0, "", ge=0)  # 0: the filter's own default gate
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """Epoch and orbit of the onboard reference models (sun and magnetic field in ECI)."""
+
+    epoch_utc: str = _f("2026-03-20T00:00:00Z")
+    a_m: float = _f(ads_config.ORBIT_TABLE1.a_m, "m", gt=6.4e6)
+    e: float = _f(ads_config.ORBIT_TABLE1.e, "", ge=0, lt=1)
+    inc_rad: float = _f(ads_config.ORBIT_TABLE1.inc_rad, "rad", ge=0, le=math.pi)
+    raan_rad: float = _f(ads_config.ORBIT_TABLE1.raan_rad, "rad")
+    argp_rad: float = _f(ads_config.ORBIT_TABLE1.argp_rad, "rad")
+    nu0_rad: float = _f(ads_config.ORBIT_TABLE1.nu0_rad, "rad")
+    # Control torque known onboard (N m, body); zero for the passive CubeSat of the paper.
+    tau_B: tuple = _f((0.0, 0.0, 0.0), "N m", length=3)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Sample handling. Samples are held up to ``reorder_window_s`` of sensor time so that ones
+    arriving out of order can be put back in order; one older than the newest processed time is
+    late and dropped (counted). ``wall_watchdog_s``: with no sample at all for this long (wall
+    time), every sensor is declared silent, since sensor time itself has stopped."""
+
+    reorder_window_s: float = _f(0.1, "s", ge=0, le=5)
+    max_buffered: int = _f(256, "", ge=8)
+    wall_watchdog_s: float = _f(2.0, "s", gt=0)
+    read_timeout_s: float = _f(0.05, "s", gt=0)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Raw logging of every sensor frame for replay: CAN frames in BLF, serial bytes raw, and
+    the decoded samples in the sensor-log CSV contract; files rotate at ``rotate_bytes`` and are
+    flushed every ``flush_interval_s`` (so a kill -9 loses at most that much)."""
+
+    enabled: bool = _f(True)
+    dir: str = _f("rawlog")
+    rotate_bytes: int = _f(16 * 1024 * 1024, "B", ge=4096)
+    flush_interval_s: float = _f(0.5, "s", gt=0, le=1.0)
+    can_format: str = _f("blf", choices=("blf", "asc"))
+    csv: bool = _f(True)
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """The whole flight configuration (``ads fly --config FILE``)."""
+
+    mission: MissionConfig = _lst(MissionConfig)
+    sensors: SensorsConfig = _lst(SensorsConfig)
+    can: CanConfig = _lst(CanConfig)
+    serial: SerialConfig = _lst(SerialConfig)
+    link: LinkConfig = _lst(LinkConfig)
+    filter: FilterConfig = _lst(FilterConfig)
+    loop: LoopConfig = _lst(LoopConfig)
+    log: LogConfig = _lst(LogConfig)
+    source: str = field(default="<defaults>", compare=False)
+
+    def uses(self, transport: str) -> bool:
+        """True if some configured sensor uses ``transport`` (``"can"`` or ``"serial"``)."""
+        return any(s is not None and s.transport == transport
+                   for s in (self.sensors.gyro, self.sensors.mag, self.sensors.sun))
+
+
+# ------------------------------------------------------------------------------ the loader
+def _loc(path: str) -> str:
+    return f"[{path}]" if path else "[top level]"
+
+
+def _check_range(path: str, name: str, v, meta: dict) -> None:
+    for key, ok, text in (("gt", lambda a, b: a > b, ">"), ("ge", lambda a, b: a >= b, ">="),
+                          ("lt", lambda a, b: a < b, "<"), ("le", lambda a, b: a <= b, "<=")):
+        if key in meta and not ok(v, meta[key]):
+            raise ConfigError(f"{_loc(path)} {name} = {v!r} out of range ({text} {meta[key]})")
+    if "choices" in meta and v not in meta["choices"]:
+        raise ConfigError(f"{_loc(path)} {name} = {v!r} not one of "
+                          f"{', '.join(map(repr, meta['choices']))}")
+
+
+def _number(path: str, name: str, v, kind: type):
+    if isinstance(v, bool) or not isinstance(v, (int, float) if kind is float else int):
+        raise ConfigError(f"{_loc(path)} {name} must be {'a number' if kind is float else 'an integer'}"
+                          f", got {v!r}")
+    if kind is float:
+        v = float(v)
+        if not math.isfinite(v):
+            raise ConfigError(f"{_loc(path)} {name} must be finite, got {v!r}")
+    return v
+
+
+def _convert(path: str, name: str, tp, meta: dict, v):
+    """Check one TOML value against the field's type and limits; returns the converted value."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+    sub = f"{path}.{name}" if path else name
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(v, dict):
+            raise ConfigError(f"{_loc(path)} {name} must be a table, got {v!r}")
+        return _build(tp, v, sub)
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(f"{_loc(path)} {name} must be true or false, got {v!r}")
+    elif tp in (int, float):
+        v = _number(path, name, v, tp)
+    elif tp is str:
+        if not isinstance(v, str):
+            raise ConfigError(f"{_loc(path)} {name} must be a string, got {v!r}")
+    elif tp is tuple:
+        if not isinstance(v, list):
+            raise ConfigError(f"{_loc(path)} {name} must be an array, got {v!r}")
+        item = meta.get("item")
+        if item is not None:  # an array of tables ([[sensors.sun.heads]])
+            out = []
+            for i, x in enumerate(v):
+                if not isinstance(x, dict):
+                    raise ConfigError(f"{_loc(path)} {name}[{i}] must be a table, got {x!r}")
+                out.append(_build(item, x, f"{sub}[{i}]"))
+            return tuple(out)
+        if "length" in meta and len(v) != meta["length"]:
+            raise ConfigError(f"{_loc(path)} {name} must have {meta['length']} numbers, got {len(v)}")
+        return tuple(_number(path, name, x, float) for x in v)
+    _check_range(path, name, v, meta)
+    return v
+
+
+def _build(cls, table: dict, path: str):
+    hints = typing.get_type_hints(cls)
+    flds = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "source"}
+    for k in table:
+        if k not in flds:
+            raise ConfigError(f"{_loc(path)} unknown key {k!r} (known: {', '.join(sorted(flds))})")
+    return cls(**{k: _convert(path, k, hints[k], dict(flds[k].metadata), v) for k, v in table.items()})
+
+
+def _validate(cfg: FlightConfig) -> None:
+    s = cfg.sensors
+    if s.gyro is None:
+        raise ConfigError("[sensors] no sensor of kind 'gyro': the filter propagates with it")
+    if s.mag is None:
+        raise ConfigError("[sensors] no sensor of kind 'mag': the filter needs the magnetometer "
+                          "in every mode (eq. 12, 13)")
+    if s.sun is not None:
+        ids = [h.id for h in s.sun.heads]
+        if not ids:
+            raise ConfigError("[sensors.sun] heads is empty: give at least one head or drop [sensors.sun]")
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"[sensors.sun] head ids repeat: {ids}")
+        for h in s.sun.heads:
+            if math.hypot(*h.face_B) < 1e-9:
+                raise ConfigError(f"[sensors.sun.heads] head {h.id}: face_B is zero")
+    for name, sc in (("gyro", s.gyro), ("mag", s.mag)):
+        n = math.sqrt(sum(c * c for c in sc.q_bs))
+        if abs(n - 1.0) > 1e-6:
+            raise ConfigError(f"[sensors.{name}] q_bs is not a unit quaternion (norm {n:.6g})")
+    can_ids = {}
+    for name, sc in (("gyro", s.gyro), ("mag", s.mag)):
+        if sc.transport == "can":
+            can_ids.setdefault(sc.can_id, []).append(name)
+    if s.sun is not None and s.sun.transport == "can":
+        for h in s.sun.heads:
+            can_ids.setdefault(h.can_id, []).append(f"sun head {h.id}")
+    clash = {k: v for k, v in can_ids.items() if len(v) > 1}
+    if clash:
+        k, v = next(iter(clash.items()))
+        raise ConfigError(f"[sensors] CAN id 0x{k:X} used by {' and '.join(v)}")
+    if cfg.link.rates_hz.status > cfg.link.rates_hz.estimate:
+        raise ConfigError(f"[link.rates_hz] status = {cfg.link.rates_hz.status} faster than "
+                          f"estimate = {cfg.link.rates_hz.estimate}")
+
+
+def from_dict(table: dict, source: str = "<dict>") -> FlightConfig:
+    """Build and validate a :class:`FlightConfig` from a parsed TOML table."""
+    try:
+        cfg = _build(FlightConfig, table, "")
+        _validate(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return dataclasses.replace(cfg, source=source)
+
+
+def example_path() -> Path:
+    """Path of the example configuration shipped in the package."""
+    return Path(str(resources.files("ads.flight").joinpath(EXAMPLE_CONFIG)))
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None) -> FlightConfig:
+    """Load ``path`` (the shipped example when None), apply ``KEY.PATH=VALUE`` overrides, validate.
+
+    An override's value is read as TOML (``link.sysid=3``, ``filter.name="hybrid"``; a bare word
+    that is not valid TOML is taken as a string: ``link.url=udpout:127.0.0.1:14551``).
+    """
+    p = Path(path) if path is not None else example_path()
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    for ov in overrides or ():
+        apply_override(table, ov)
+    return from_dict(table, source=str(p))
+
+
+def apply_override(table: dict, text: str) -> None:
+    """Set ``a.b.c=value`` in a nested dict (value parsed as TOML, else taken as a string)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {text!r}: expected KEY.PATH=VALUE")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    parts = key.strip().split(".")
+    node = table
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {text!r}: {part!r} is not a table")
+    node[parts[-1]] = value
+
+
+def to_toml(cfg) -> str:
+    """The resolved configuration as TOML text (written at the head of each raw log)."""
+    lines: list[str] = []
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    def emit(obj, path: str):
+        scalars, tables, arrays = [], [], []
+        for f in dataclasses.fields(obj):
+            if f.name == "source":
+                continue
+            v = getattr(obj, f.name)
+            if v is None:
+                continue
+            if dataclasses.is_dataclass(v):
+                tables.append((f.name, v))
+            elif isinstance(v, tuple) and v and dataclasses.is_dataclass(v[0]):
+                arrays.append((f.name, v))
+            else:
+                scalars.append(f"{f.name} = {val(v)}")
+        if path and (scalars or not tables):
+            lines.append(f"[{path}]")
+        lines.extend(scalars)
+        for name, v in tables:
+            emit(v, f"{path}.{name}" if path else name)
+        for name, items in arrays:
+            for it in items:
+                lines.append(f"[[{path}.{name}]]")
+                lines.extend(f"{f.name} = {val(getattr(it, f.name))}" for f in dataclasses.fields(it))
+
+    emit(cfg, "")
+    return "\n".join(lines) + "\n"
