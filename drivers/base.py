@@ -1,0 +1,553 @@
+"""The sensor interface: configuration, health counters, and the reader's template method.
+
+How the pieces fit (python-can's pattern, ``can/bus.py``)::
+
+    SensorBus.poll(timeout_s)            public, final: the shared work
+      ├─ self._recv_raw(timeout_s)       private hook, one per transport backend
+      │    CanSensorBus    (drivers.can)     python-can frames -> CanFrameDecoder -> RawReading
+      │    SerialSensorBus (drivers.serial)  pyserial bytes    -> Deframer        -> RawReading
+      └─ for each RawReading: SensorChannel.accept()
+           time unwrapping against the bus time base, time/sequence consistency (dropouts,
+           stale, time jumps), the kind's range check (GyroChannel, MagChannel, SunChannel),
+           the mounting rotation into the body frame, the validity flag, the counters
+           -> ads.samples.Sample (SI, body frame) in arrival order
+
+A backend only turns bytes into :class:`RawReading` (sensor frame, SI, wrapped counters) and
+counts what it could not decode; it never sees mounting, ranges or time. Bad hardware data is
+counted and skipped, never raised (F Prime's rule); bad configuration raises
+:class:`DriverConfigError` naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import time
+from dataclasses import dataclass, fields
+from typing import Callable, Iterable, Mapping
+
+import numpy as np
+
+from ads.samples import Sample, SensorKind
+
+
+class DriverConfigError(ValueError):
+    """A configuration string or sensor layout is wrong (raised at open time, never in poll)."""
+
+
+# --- Configuration ---------------------------------------------------------------------------
+
+_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def head_mounting(boresight_B) -> tuple:
+    """Rotation ``R_BS`` (sensor -> body) of a sun head whose boresight (head +z) is ``boresight_B``.
+
+    The head's x axis is ``normalize(a x n)`` with ``a`` the body z axis (body x when the
+    boresight is within 25 deg of body z), y completes the right-handed triad. A real head's
+    in-plane clocking comes from its mechanical drawing; put it in the layout's ``R_BS``.
+    """
+    n = np.asarray(boresight_B, dtype=float)
+    if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
+        raise DriverConfigError(f"sun head boresight {boresight_B!r} is not a non-zero 3-vector")
+    n = n / np.linalg.norm(n)
+    a = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(a, n)
+    x /= np.linalg.norm(x)
+    y = np.cross(n, x)
+    R = np.column_stack([x, y, n])
+    return tuple(tuple(float(v) for v in row) for row in R)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """One sensor as the reader sees it.
+
+    ``R_BS`` rotates a vector from the sensor's own frame into the body frame
+    (``v_B = R_BS @ v_S``). ``rate_hz`` is the nominal sample rate (sequence/time consistency).
+    ``range_si`` bounds each axis (gyro rad/s, magnetometer T); for a sun head it is the largest
+    accepted angle from the boresight (rad).
+    """
+
+    kind: SensorKind
+    sensor_id: int = 0
+    rate_hz: float = 10.0
+    range_si: float = math.inf
+    R_BS: tuple = _IDENTITY
+
+    def __post_init__(self):
+        R = np.asarray(self.R_BS, dtype=float)
+        where = f"{self.kind.value}{self.sensor_id}"
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+                or np.linalg.det(R) < 0:
+            raise DriverConfigError(f"{where}: R_BS is not a proper rotation matrix: {self.R_BS!r}")
+        if not (self.rate_hz > 0):
+            raise DriverConfigError(f"{where}: rate_hz must be > 0, got {self.rate_hz!r}")
+        if not (self.range_si > 0):
+            raise DriverConfigError(f"{where}: range_si must be > 0, got {self.range_si!r}")
+
+    @property
+    def key(self) -> tuple[SensorKind, int]:
+        return (self.kind, self.sensor_id)
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind.value}{self.sensor_id}"
+
+
+@dataclass(frozen=True)
+class SensorLayout:
+    """All sensors of the spacecraft: what the reader expects and the simulated heads emit."""
+
+    sensors: tuple[SensorConfig, ...]
+
+    def __post_init__(self):
+        keys = [s.key for s in self.sensors]
+        if len(set(keys)) != len(keys):
+            raise DriverConfigError(f"sensor layout lists a sensor twice: {keys}")
+
+    @classmethod
+    def from_suite(cls, suite=None, sun_margin_rad: float = 10 * math.pi / 180) -> "SensorLayout":
+        """The layout of an :class:`ads.config.SensorSuite`: gyro 0, magnetometer 0, one sun
+        head per face of ``suite.sun.faces_B`` (head ``i`` looks along face ``i``), all mounted as
+        the suite says (gyro and magnetometer aligned with the body)."""
+        from ads.config import SUITE_DEFAULT
+
+        suite = suite or SUITE_DEFAULT
+        sensors = [
+            SensorConfig(SensorKind.GYRO, 0, suite.gyro.rate_hz, suite.gyro.range_rad_s),
+            SensorConfig(SensorKind.MAG, 0, suite.mag.rate_hz, suite.mag.range_T),
+        ]
+        sun_range = min(suite.sun.fov_half_angle_rad + sun_margin_rad, math.pi / 2)
+        for i, face in enumerate(suite.sun.faces_B):
+            sensors.append(SensorConfig(SensorKind.SUN, i, suite.sun.rate_hz, sun_range,
+                                        head_mounting(face)))
+        return cls(tuple(sensors))
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "SensorLayout":
+        """From a parsed TOML/JSON table ``{"sensor": [{kind, id, rate_hz, range, R_BS |
+        boresight_B}, ...]}``; ``grade`` (an ads.config grade) supplies what a sensor omits."""
+        from ads.config import suite
+
+        base = cls.from_suite(suite(d.get("grade", "default")))
+        defaults = {s.key: s for s in base.sensors}
+        out = []
+        for i, entry in enumerate(d.get("sensor", [])):
+            where = f"sensor[{i}]"
+            try:
+                kind = SensorKind(entry["kind"])
+            except (KeyError, ValueError):
+                raise DriverConfigError(f"{where}: kind must be one of "
+                                        f"{[k.value for k in SensorKind]}") from None
+            sid = int(entry.get("id", 0))
+            dflt = defaults.get((kind, sid)) or SensorConfig(kind, sid)
+            if "boresight_B" in entry:
+                R = head_mounting(entry["boresight_B"])
+            else:
+                R = tuple(tuple(map(float, r)) for r in entry.get("R_BS", dflt.R_BS))
+            unknown = set(entry) - {"kind", "id", "rate_hz", "range", "R_BS", "boresight_B"}
+            if unknown:
+                raise DriverConfigError(f"{where}: unknown keys {sorted(unknown)}")
+            out.append(SensorConfig(kind, sid, float(entry.get("rate_hz", dflt.rate_hz)),
+                                    float(entry.get("range", dflt.range_si)), R))
+        return cls(tuple(out)) if out else base
+
+    def get(self, kind: SensorKind, sensor_id: int = 0) -> SensorConfig:
+        for s in self.sensors:
+            if s.kind is kind and s.sensor_id == sensor_id:
+                return s
+        raise KeyError(f"no {kind.value}{sensor_id} in the sensor layout")
+
+
+# --- The raw reading a codec produces ------------------------------------------------------
+
+@dataclass(slots=True)
+class RawReading:
+    """What a frame says, before the reader interprets it.
+
+    ``value_S``: 3 floats, SI, in the sensor's own frame. ``seq`` and ``t_ticks`` are the
+    sensor's wrapped counters (modulo ``seq_mod`` and ``t_mod``); one tick is ``tick_s`` seconds.
+    """
+
+    kind: SensorKind
+    sensor_id: int
+    seq: int
+    seq_mod: int
+    t_ticks: int
+    t_mod: int
+    tick_s: float
+    value_S: tuple
+    valid: bool = True
+    saturated: bool = False
+
+
+# --- Health counters -----------------------------------------------------------------------
+
+@dataclass
+class SensorHealth:
+    """Counters of one sensor since the reader opened (monotonic, never reset by the driver)."""
+
+    frames: int = 0          # frames attributed to this sensor (CAN: each half; serial: packets)
+    samples: int = 0         # samples returned to the caller
+    invalid: int = 0         # ... of which flagged invalid by the sensor itself (no sun, saturated)
+    decode_errors: int = 0   # wrong DLC / length for this sensor's frame, undecodable content
+    crc_errors: int = 0      # end-to-end CRC failed (CAN: per frame; serial: see BusHealth)
+    unpaired: int = 0        # CAN half-sample whose partner never came
+    dropouts: int = 0        # samples missing by sequence number / sensor time
+    stale: int = 0           # duplicate or not newer than the last accepted sample
+    time_jumps: int = 0      # sensor time inconsistent with its sequence or with the bus time
+    time_resyncs: int = 0    # the sensor's clock stepped and was re-acquired
+    out_of_range: int = 0    # value outside the sensor's range or not finite
+    last_t_s: float = math.nan
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class BusHealth:
+    """Counters of one transport: what could not be attributed to a sensor."""
+
+    bytes_in: int = 0          # serial: every byte read
+    bytes_framed: int = 0      # serial: bytes of packets that decoded (CRC good)
+    bytes_discarded: int = 0   # serial: bytes thrown away (bad COBS, length, CRC, overlong junk)
+    frames_in: int = 0         # CAN frames or serial packets seen
+    unknown_id: int = 0        # CAN ID / serial message id that names no sensor
+    bad_frames: int = 0        # CAN error/remote/FD-where-classic frames; serial bad COBS/length
+    crc_errors: int = 0        # serial packets whose CRC failed (the sensor cannot be trusted)
+    resyncs: int = 0           # serial: packets recovered from inside a damaged chunk
+    unknown_sensor: int = 0    # decoded fine but the layout has no such sensor
+    io_errors: int = 0         # transport raised (device gone, read error); retried next poll
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+# --- Per-sensor interpretation (the kind-specific checks) ----------------------------------
+
+class SensorChannel:
+    """One sensor's state in the reader: time/sequence tracking, range check, mounting.
+
+    Subclasses implement only :meth:`_in_range` (and may override :meth:`_to_body`).
+    """
+
+    kind: SensorKind
+
+    def __init__(self, config: SensorConfig, health: SensorHealth | None = None,
+                 time_tol_frac: float = 0.3):
+        if config.kind is not self.kind:
+            raise DriverConfigError(f"{type(self).__name__} given a {config.kind.value} config")
+        self.config = config
+        self.health = health if health is not None else SensorHealth()
+        self._R = np.asarray(config.R_BS, dtype=float)
+        self._period_s = 1.0 / config.rate_hz
+        self._tol_s = max(time_tol_frac * self._period_s, 1e-3)
+        self._last: tuple[float, int, int] | None = None   # (t_s, seq wrapped, seq unwrapped)
+        self._candidate: tuple[float, int] | None = None   # a rejected (t_s, seq): clock step?
+
+    # the kind's hooks ------------------------------------------------------------------------
+    def _in_range(self, v_S: np.ndarray) -> bool:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _to_body(self, v_S: np.ndarray) -> np.ndarray:
+        return self._R @ v_S
+
+    # the shared work -------------------------------------------------------------------------
+    def _steps(self, t_s: float, seq: int, t0_s: float, seq0: int, seq_mod: int) -> int:
+        """Sample periods from (t0, seq0) to (t, seq): k >= 1, or 0 when time and sequence
+        disagree. The time must sit on the sensor's sample grid (tolerance 0.3 period plus 1 %
+        of the gap, for a sensor clock off its nominal rate); a gap shorter than half the
+        sequence wrap must also match the sequence counter."""
+        dt = t_s - t0_s
+        k = round(dt / self._period_s)
+        if k < 1 or abs(dt - k * self._period_s) > self._tol_s + 0.01 * dt:
+            return 0
+        if k < seq_mod // 2 and (seq - seq0) % seq_mod != k:
+            return 0
+        return k
+
+    def accept(self, raw: RawReading, t_s: float, bus_ok: bool) -> Sample | None:
+        """Judge one reading already placed on the bus time axis (``t_s``); ``bus_ok`` says the
+        time agrees with the rest of the bus. Returns the body-frame Sample or None (counted)."""
+        h = self.health
+        if self._last is None:
+            k, seq_u = (1, raw.seq) if bus_ok else (0, 0)
+        else:
+            t0, seq0, seq_u0 = self._last
+            if raw.seq == seq0 and abs(t_s - t0) <= self._tol_s:
+                h.stale += 1                       # the same sample again
+                return None
+            k = self._steps(t_s, raw.seq, t0, seq0, raw.seq_mod) if bus_ok else 0
+            seq_u = seq_u0 + k
+        if k == 0:
+            cand = self._candidate
+            if cand is not None and self._steps(t_s, raw.seq, cand[0], cand[1], raw.seq_mod):
+                # two readings agree with each other but not with the past: the sensor clock
+                # stepped (reset, resync). Re-acquire rather than reject it forever.
+                h.time_resyncs += 1
+                k = 1
+                seq_u = raw.seq if self._last is None else self._last[2] + 1
+            else:
+                self._candidate = (t_s, raw.seq)
+                if self._last is not None and bus_ok and t_s <= self._last[0]:
+                    h.stale += 1                   # older than what we already have
+                else:
+                    h.time_jumps += 1
+                return None
+        else:
+            h.dropouts += k - 1
+        self._candidate = None
+        self._last = (t_s, raw.seq, seq_u)
+        v_S = np.array(raw.value_S, dtype=float)
+        valid = raw.valid and not raw.saturated
+        if valid and not (np.all(np.isfinite(v_S)) and self._in_range(v_S)):
+            h.out_of_range += 1                    # a genuine frame: its counters still count
+            return None
+        h.samples += 1
+        h.last_t_s = t_s
+        if valid:
+            value = self._to_body(v_S)
+        else:
+            h.invalid += 1
+            value = np.full(3, np.nan)
+        return Sample(self.kind, t_s, value, valid, self.config.sensor_id, seq_u)
+
+
+class GyroChannel(SensorChannel):
+    """Rate gyro: ``omega_BN_B`` in rad/s; each axis within ``range_si``."""
+
+    kind = SensorKind.GYRO
+
+    def _in_range(self, v_S):
+        return bool(np.max(np.abs(v_S)) <= self.config.range_si)
+
+
+class MagChannel(SensorChannel):
+    """Magnetometer: ``mag_B`` in T; each axis within ``range_si``."""
+
+    kind = SensorKind.MAG
+
+    def _in_range(self, v_S):
+        return bool(np.max(np.abs(v_S)) <= self.config.range_si)
+
+
+class SunChannel(SensorChannel):
+    """Sun head: unit ``sHat_B``; must be a unit vector (1e-3) within ``range_si`` of the
+    boresight (head +z). The returned vector is renormalised after the mounting rotation."""
+
+    kind = SensorKind.SUN
+
+    def __init__(self, config, health=None, time_tol_frac=0.3):
+        super().__init__(config, health, time_tol_frac)
+        self._cos_max = math.cos(config.range_si) if config.range_si < math.pi else -1.0
+
+    def _in_range(self, v_S):
+        n = float(np.linalg.norm(v_S))
+        return abs(n - 1.0) <= 1e-3 and v_S[2] / n >= self._cos_max - 1e-9
+
+    def _to_body(self, v_S):
+        v = self._R @ v_S
+        return v / np.linalg.norm(v)
+
+
+CHANNELS: dict[SensorKind, type[SensorChannel]] = {
+    SensorKind.GYRO: GyroChannel, SensorKind.MAG: MagChannel, SensorKind.SUN: SunChannel,
+}
+
+
+# --- The reader ----------------------------------------------------------------------------
+
+class TimeBase:
+    """Puts wrapped sensor times on one mission-time axis shared by every sensor of a bus.
+
+    A wrapped tick count is unwrapped to the value nearest (modulo the wrap) to the bus's
+    predicted time: the newest accepted sample time plus the reader's monotonic time elapsed
+    since. So unwrapping survives any silence as long as the sensor clocks and the reader's
+    clock agree to within half a wrap (21 s for CAN frames, 36 min for serial packets); a
+    sensor-time speed-up (``ads sim --speed``) shortens that to half a wrap of wall time / speed.
+    """
+
+    def __init__(self, t0_s: float = 0.0, clock: Callable[[], float] = time.monotonic,
+                 max_skew_s: float = 1.0):
+        self._clock = clock
+        self.t_ref_s = float(t0_s)
+        self._wall_ref = None
+        self.max_skew_s = max_skew_s
+
+    def predicted(self) -> float:
+        if self._wall_ref is None:
+            return self.t_ref_s
+        return self.t_ref_s + (self._clock() - self._wall_ref)
+
+    def place(self, raw: RawReading) -> tuple[float, bool]:
+        """(t_s, agrees): the unwrapped time and whether it is within ``max_skew_s`` of the
+        prediction (always True before the first accepted sample)."""
+        pred = self.predicted()
+        period = raw.t_mod * raw.tick_s
+        t_raw = raw.t_ticks * raw.tick_s
+        t_s = t_raw + period * round((pred - t_raw) / period)
+        agrees = self._wall_ref is None or abs(t_s - pred) <= self.max_skew_s
+        return t_s, agrees
+
+    def advance(self, t_s: float) -> None:
+        if self._wall_ref is None or t_s > self.t_ref_s:
+            self.t_ref_s = t_s
+            self._wall_ref = self._clock()
+
+
+class SensorBus(abc.ABC):
+    """All sensors on one transport (one CAN bus or one serial port), read as one stream.
+
+    The flight loop calls :meth:`poll`; a backend implements only :meth:`_recv_raw`.
+
+    Parameters
+    ----------
+    layout : SensorLayout
+        Which sensors exist, their rates, ranges and mounting (default: ads.config's suite).
+    t0_s : float
+        Mission time near which the first sensor timestamp lies (wrap disambiguation).
+    clock : callable
+        Monotonic wall clock, s (the reader's; tests may inject one).
+    max_skew_s : float
+        A sample whose time is further than this from the bus's predicted time is a time jump.
+    """
+
+    #: what the backend says it is, e.g. "can:virtual:chan0"
+    channel_info: str = "unknown"
+
+    def __init__(self, layout: SensorLayout | None = None, *, t0_s: float = 0.0,
+                 clock: Callable[[], float] = time.monotonic, max_skew_s: float = 1.0):
+        self.layout = layout or SensorLayout.from_suite()
+        self.bus_health = BusHealth()
+        self.sensor_health: dict[tuple[SensorKind, int], SensorHealth] = {}
+        self._channels: dict[tuple[SensorKind, int], SensorChannel] = {}
+        for cfg in self.layout.sensors:
+            h = self.sensor_health[cfg.key] = SensorHealth()
+            self._channels[cfg.key] = CHANNELS[cfg.kind](cfg, h)
+        self.timebase = TimeBase(t0_s, clock, max_skew_s)
+        self._clock = clock
+
+    # the hook ---------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def _recv_raw(self, timeout_s: float | None) -> Iterable[RawReading]:
+        """Wait up to ``timeout_s`` (None: forever) for input, return the readings decoded from
+        what arrived (maybe none). Count undecodable input in ``bus_health`` /
+        ``sensor_health``; never raise for bad data."""
+
+    # the public API -----------------------------------------------------------------------
+    def poll(self, timeout_s: float | None = 0.0) -> list[Sample]:
+        """Samples that arrived, in arrival order, waiting up to ``timeout_s`` for the first.
+
+        Returns an empty list on timeout. Only samples that passed every check are returned;
+        ``valid=False`` ones are sensor-declared unusable (sun not in view, saturation) with a
+        NaN value. Everything dropped is counted in :meth:`health`.
+        """
+        deadline = None if timeout_s is None else self._clock() + max(timeout_s, 0.0)
+        out: list[Sample] = []
+        while True:
+            remaining = None if deadline is None else max(deadline - self._clock(), 0.0)
+            for raw in self._recv_raw(remaining):
+                s = self._accept(raw)
+                if s is not None:
+                    out.append(s)
+            if out or (deadline is not None and self._clock() >= deadline):
+                return out
+
+    def _accept(self, raw: RawReading) -> Sample | None:
+        ch = self._channels.get((raw.kind, raw.sensor_id))
+        if ch is None:
+            self.bus_health.unknown_sensor += 1
+            return None
+        t_s, agrees = self.timebase.place(raw)
+        s = ch.accept(raw, t_s, agrees)
+        if s is not None:
+            self.timebase.advance(t_s)
+        return s
+
+    def health(self) -> dict[str, dict]:
+        """``{"bus": {...}, "gyro0": {...}, "mag0": {...}, "sun0": {...}, ...}`` (counters)."""
+        out = {"bus": self.bus_health.as_dict()}
+        for (kind, sid), h in self.sensor_health.items():
+            out[f"{kind.value}{sid}"] = h.as_dict()
+        return out
+
+    def close(self) -> None:
+        """Release the transport (idempotent)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self):
+        return f"{type(self).__name__}({self.channel_info!r})"
+
+
+class SensorGroup:
+    """Several :class:`SensorBus` read as one (e.g. gyro+magnetometer on CAN, sun on a UART).
+
+    :meth:`poll` waits on every member; samples keep each bus's arrival order and are merged
+    in the order the members were polled. With file descriptors available (socketcan, serial)
+    it sleeps in ``select``; otherwise it polls the members in turn in slices of 2 ms.
+    """
+
+    def __init__(self, buses: Iterable[SensorBus], clock: Callable[[], float] = time.monotonic):
+        self.buses = list(buses)
+        if not self.buses:
+            raise DriverConfigError("SensorGroup needs at least one bus")
+        self._clock = clock
+        self.layout = self.buses[0].layout
+        self.channel_info = " + ".join(b.channel_info for b in self.buses)
+
+    def poll(self, timeout_s: float | None = 0.0) -> list[Sample]:
+        deadline = None if timeout_s is None else self._clock() + max(timeout_s, 0.0)
+        while True:
+            out: list[Sample] = []
+            for b in self.buses:
+                out.extend(b.poll(0.0))
+            if out:
+                return out
+            remaining = None if deadline is None else deadline - self._clock()
+            if remaining is not None and remaining <= 0:
+                return out
+            step = 0.002 if remaining is None else min(0.002, remaining)
+            out.extend(self.buses[0].poll(step))
+            if out:
+                return out
+
+    def health(self) -> dict[str, dict]:
+        """Bus counters as ``bus0``, ``bus1``...; a sensor's counters summed over the buses."""
+        out: dict[str, dict] = {}
+        for i, b in enumerate(self.buses):
+            for name, d in b.health().items():
+                if name == "bus":
+                    out[f"bus{i}"] = d
+                elif name not in out:
+                    out[name] = dict(d)
+                else:
+                    acc = out[name]
+                    for key, v in d.items():
+                        if key == "last_t_s":
+                            acc[key] = v if math.isnan(acc[key]) else max(acc[key], v)
+                        else:
+                            acc[key] += v
+        return out
+
+    def close(self) -> None:
+        for b in self.buses:
+            b.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+__all__ = [
+    "BusHealth", "DriverConfigError", "GyroChannel", "MagChannel", "RawReading", "SensorBus",
+    "SensorChannel", "SensorConfig", "SensorGroup", "SensorHealth", "SensorLayout",
+    "SunChannel", "TimeBase", "head_mounting",
+]
