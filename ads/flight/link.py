@@ -1,0 +1,186 @@
+"""The flight side's MAVLink 2 link: connection, signing, sending, and ground commands.
+
+Any pymavlink connection string works (``udpout:127.0.0.1:14550``, ``udpin:0.0.0.0:14551``,
+``tcp:HOST:PORT``, ``tcpin:0.0.0.0:5760``, ``/dev/ttyUSB0`` with ``baud``); the link always
+speaks the ``cubesat_ads`` dialect in MAVLink 2 (:func:`ads.telemetry.codec.attach`) as system
+``sysid``, component 1 (what QGroundControl needs to create a vehicle).
+
+Signing (optional): with a key, every outgoing packet is signed and an incoming command
+(COMMAND_LONG, COMMAND_INT, SETUP_SIGNING) is acted on only if correctly signed. pymavlink calls
+``allow_unsigned_callback`` for each packet that is unsigned *or* failed the signature check;
+:meth:`TelemetryLink._allow_unsigned` tells the two apart by pymavlink's ``badsig_count`` (it is
+incremented just before the callback for a bad signature), counts them, rejects every badly signed
+packet and every unsigned command, and lets other unsigned traffic (a GCS's HEARTBEAT) through.
+A rejected packet never reaches :meth:`poll`: pymavlink turns it into BAD_DATA, counted here too.
+
+Known limitation of pymavlink 2.4.50's ``check_signature``: it records a stream's timestamp before
+checking the hash, so a forged packet with a far-future timestamp on a genuine stream's
+(link id, system, component) can make later genuine packets of that stream look replayed. They
+are then rejected and counted (never acted on), so this is a denial-of-service, not a way in;
+a ground station recovers by using a new link id.
+
+Errors writing to the port (serial unplugged, TCP peer gone) are counted in ``tx_dropped`` and
+never raised into the flight loop. UDP sends are fire-and-forget (mavutil swallows ``sendto``
+errors); the ground counts losses from MAVLink sequence numbers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ads.telemetry import codec
+
+mavlink = codec.mavlink
+
+# Message ids that command the vehicle: never accepted unsigned while signing is on.
+COMMAND_MSG_IDS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
+                             mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
+# MAVLink 2 signing timestamps count 10 us units since 2015-01-01 00:00 UTC.
+SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+class KeyFileError(ValueError):
+    """The signing key file is missing or unusable."""
+
+
+def load_key(path: str | Path) -> bytes:
+    """The 32-byte signing key from ``path``: 64 hex characters, or a passphrase (SHA-256 of it,
+    as MAVProxy's ``signing setup``). Surrounding whitespace is ignored."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise KeyFileError(f"signing key file {p}: cannot read: {exc.strerror or exc}") from None
+    if not text:
+        raise KeyFileError(f"signing key file {p} is empty")
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    """Receive-side accounting of the link (the flight status reports these)."""
+
+    rx_packets: int = 0
+    rx_bad_data: int = 0          # BAD_DATA from the parser (CRC, framing, rejected signature)
+    rejected_unsigned: int = 0    # unsigned commands while signing is on
+    rejected_badsig: int = 0      # badly signed packets of any kind
+    rejected_badsig_cmd: int = 0  # ... of which commands
+    tx_dropped: int = 0
+
+
+class TelemetryLink:
+    """One MAVLink 2 connection of the flight loop.
+
+    Parameters
+    ----------
+    url : pymavlink connection string.
+    sysid : MAVLink system id of the spacecraft (component is 1).
+    baud : serial baud rate (serial devices only).
+    key : 32-byte signing key, or None for no signing.
+    link_id : MAVLink 2 signing link id of this link.
+    """
+
+    def __init__(self, url: str, sysid: int = 1, baud: int = 57600, key: bytes | None = None,
+                 link_id: int = 1):
+        from pymavlink import mavutil  # heavy: imported where the link is made
+
+        self.url = url
+        self.sysid = sysid
+        self.counters = LinkCounters()
+        self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=sysid,
+                                               source_component=1, autoreconnect=True)
+        self.mav = codec.attach(self.conn, sysid, 1)
+        self.mav.file = self  # writes go through self.write, which counts errors
+        self.signing = key is not None
+        self._seen_badsig = 0
+        if key is not None:
+            if len(key) != 32:
+                raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
+            ts = int((max(time.time(), SIGNING_EPOCH_UNIX_S) - SIGNING_EPOCH_UNIX_S) * 1e5)
+            self.conn.setup_signing(key, sign_outgoing=True,
+                                    allow_unsigned_callback=self._allow_unsigned,
+                                    initial_timestamp=ts, link_id=link_id)
+
+    # -------------------------------------------------------------------------- sending
+    def write(self, buf: bytes) -> None:
+        """File interface for pymavlink's encoder: write, counting (not raising) port errors."""
+        try:
+            self.conn.write(buf)
+        except (OSError, ValueError):
+            self.counters.tx_dropped += 1
+
+    def send(self, msg) -> None:
+        """Send one encoded message (sequence number, signature added by pymavlink)."""
+        self.mav.send(msg)
+
+    def send_all(self, msgs) -> None:
+        for m in msgs:
+            self.mav.send(m)
+
+    # -------------------------------------------------------------------------- receiving
+    def _allow_unsigned(self, mav, msg_id: int) -> bool:
+        """pymavlink's callback for a packet that is unsigned or whose signature failed."""
+        bad = mav.signing.badsig_count != self._seen_badsig
+        self._seen_badsig = mav.signing.badsig_count
+        if bad:
+            self.counters.rejected_badsig += 1
+            if msg_id in COMMAND_MSG_IDS:
+                self.counters.rejected_badsig_cmd += 1
+            return False
+        if msg_id in COMMAND_MSG_IDS:
+            self.counters.rejected_unsigned += 1
+            return False
+        return True
+
+    def poll(self, max_messages: int = 64) -> list:
+        """Drain what has arrived (non-blocking); return the ground commands addressed to us.
+
+        Returns a list of :class:`ads.telemetry.codec.Command`. Messages other than our commands
+        are read and dropped (the flight side listens only for commands).
+        """
+        out = []
+        for _ in range(max_messages):
+            try:
+                m = self.conn.recv_msg()
+            except (OSError, ValueError):
+                break
+            if m is None:
+                break
+            self.counters.rx_packets += 1
+            t = m.get_type()
+            if t == "BAD_DATA":
+                self.counters.rx_bad_data += 1
+                continue
+            if t != "COMMAND_LONG" or m.target_system not in (0, self.sysid):
+                continue
+            if m.target_component not in (0, 1):
+                continue
+            cmd = codec.decode(m)
+            if cmd is None:
+                out.append(codec.Command("unknown", None, m.command, m.get_srcSystem(),
+                                         m.get_srcComponent(), cmd_signed(m)))
+                continue
+            if self.signing and not cmd.signed:  # cannot happen through pymavlink; belt and braces
+                self.counters.rejected_unsigned += 1
+                continue
+            out.append(cmd)
+        return out
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+def cmd_signed(msg) -> bool:
+    """True if ``msg`` arrived with a MAVLink 2 signature."""
+    return bool(msg.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED)

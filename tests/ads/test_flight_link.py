@@ -1,0 +1,152 @@
+"""The flight link over real UDP loopback: MAVLink 2, component 1, signing and commands."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from ads.flight.link import KeyFileError, TelemetryLink, load_key
+from ads.telemetry import codec
+
+KEY = bytes(range(32))
+WRONG = bytes(32)
+
+
+def _free_udp_port() -> int:
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _recv(conn, type_, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type=type_, blocking=True, timeout=0.05)
+        if m is not None:
+            return m
+    raise AssertionError(f"no {type_} within {timeout} s")
+
+
+def _poll(link, timeout=0.5, want=1):
+    deadline = time.monotonic() + timeout
+    got = []
+    while time.monotonic() < deadline and len(got) < want:
+        got += link.poll()
+        time.sleep(0.005)
+    return got
+
+
+@pytest.fixture
+def pair():
+    port = _free_udp_port()
+    ground = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
+                                        source_component=190)
+    codec.attach(ground)
+    links = []
+
+    def make(key=None):
+        link = TelemetryLink(f"udpout:127.0.0.1:{port}", sysid=42, key=key)
+        links.append(link)
+        link.send(codec.heartbeat_message(link.mav, "sun"))
+        hb = _recv(ground, "HEARTBEAT")  # the ground learns where the flight side is
+        return link, hb
+
+    yield ground, make
+    for link in links:
+        link.close()
+    ground.close()
+
+
+def _flight_addr(link) -> str:
+    host, port = link.conn.port.getsockname()
+    return f"udpout:127.0.0.1:{port}"
+
+
+def test_heartbeat_is_mavlink2_from_component_1_and_custom_messages_decode(pair):
+    ground, make = pair
+    link, hb = make()
+    assert hb.get_srcSystem() == 42 and hb.get_srcComponent() == 1
+    assert hb.get_header().mlen >= 0 and hb._header.incompat_flags == 0
+    assert ground.WIRE_PROTOCOL_VERSION == "2.0"
+    link.send(codec.loop_status_message(link.mav, codec.LoopStatus(t_s=3.0, steps=60)))
+    m = _recv(ground, "ADS_LOOP_STATUS")
+    assert codec.decode(m).steps == 60
+
+
+def test_without_signing_an_unsigned_command_is_accepted(pair):
+    ground, make = pair
+    link, _ = make(key=None)
+    ground.mav.send(codec.command_message(ground.mav, "set_q_dy", 0.01, target_system=42))
+    (cmd,) = _poll(link)
+    assert cmd.kind == "set_q_dy" and cmd.value == pytest.approx(0.01) and not cmd.signed
+
+
+def test_commands_for_another_system_are_ignored(pair):
+    ground, make = pair
+    link, _ = make(key=None)
+    ground.mav.send(codec.command_message(ground.mav, "reset", target_system=43))
+    assert _poll(link, timeout=0.2) == []
+
+
+def test_signing_unsigned_and_forged_are_counted_and_ignored_signed_acts(pair):
+    ground, make = pair
+    link, hb = make(key=KEY)
+    assert hb.get_header().incompat_flags & 1, "flight side signs what it sends"
+
+    # unsigned command
+    ground.mav.send(codec.command_message(ground.mav, "force_mode", "eclipse", target_system=42))
+    assert _poll(link, timeout=0.3) == []
+    assert link.counters.rejected_unsigned == 1 and link.counters.rejected_badsig == 0
+
+    # unsigned heartbeat from the GCS is fine (not a command), and not counted as rejected
+    ground.mav.send(ground.mav.heartbeat_encode(6, 8, 0, 0, 0))
+    assert _poll(link, timeout=0.2) == []
+    assert link.counters.rejected_unsigned == 1
+
+    # forged: signed with the wrong key, from another socket, on its own link id
+    forger = mavutil.mavlink_connection(_flight_addr(link), source_system=255, source_component=190)
+    try:
+        codec.attach(forger)
+        forger.setup_signing(WRONG, sign_outgoing=True, link_id=9)
+        forger.mav.send(codec.command_message(forger.mav, "reset", target_system=42))
+        assert _poll(link, timeout=0.3) == []
+        assert link.counters.rejected_badsig == 1 and link.counters.rejected_badsig_cmd == 1
+    finally:
+        forger.close()
+
+    # signed with the right key: accepted
+    ground.setup_signing(KEY, sign_outgoing=True, link_id=2)
+    msg = codec.command_message(ground.mav, "force_mode", "eclipse", target_system=42)
+    ground.mav.send(msg)
+    (cmd,) = _poll(link)
+    assert cmd.kind == "force_mode" and cmd.value == "eclipse" and cmd.signed
+
+    # the same signed bytes replayed: old timestamp -> bad signature, ignored
+    replay = mavutil.mavlink_connection(_flight_addr(link), source_system=255, source_component=190)
+    try:
+        replay.write(msg.get_msgbuf())
+        assert _poll(link, timeout=0.3) == []
+        assert link.counters.rejected_badsig == 2
+    finally:
+        replay.close()
+    assert link.counters.rx_bad_data >= 3
+
+
+def test_key_file(tmp_path):
+    hexfile = tmp_path / "k.hex"
+    hexfile.write_text(KEY.hex() + "\n")
+    assert load_key(hexfile) == KEY
+    phrase = tmp_path / "k.txt"
+    phrase.write_text("correct horse battery staple")
+    key = load_key(phrase)
+    assert len(key) == 32 and key != KEY
+    with pytest.raises(KeyFileError, match="cannot read"):
+        load_key(tmp_path / "none")
+    (tmp_path / "empty").write_text("  \n")
+    with pytest.raises(KeyFileError, match="empty"):
+        load_key(tmp_path / "empty")
