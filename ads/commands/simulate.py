@@ -1,0 +1,79 @@
+"""Simulate a scenario and write a sensor log (CSV contract of DESIGN.md) with truth.
+
+The log has one row per gyro sample; magnetometer and sun cells are empty on rows without a
+sample of that sensor (and sun cells when no head sees the sun). Columns: the measurements, the
+references ``sun_ref_*``/``mag_ref_*`` (ECI), the truth ``q_*``, ``w_*``, ``eclipse``, the known
+control torque ``tau_*`` only when the scenario has one, and two extra truth groups that the
+contract's readers ignore: ``bias_*`` (true gyro bias, rad/s) and ``tau_d_*`` (true disturbance
+torque, N m). The resolved scenario (epoch, orbit, seed, grade, rates, models) is written as
+``#`` comment lines at the top. Rows are written and flushed every 100 s of simulated time.
+
+Scenarios: paper-1000s, orbit, pass (see ``ads.sim.scenarios``).
+"""
+
+from __future__ import annotations
+
+HELP = "simulate a scenario and write a sensor log CSV with truth and reference columns"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--scenario", default="paper-1000s",
+                   help="paper-1000s | orbit | pass (default paper-1000s)")
+    p.add_argument("--tau", type=float, default=None,
+                   help="disturbance sinusoid amplitude, N m (paper-1000s; default 5e-7)")
+    p.add_argument("--seed", type=int, default=1, help="run seed (default 1)")
+    p.add_argument("--duration", type=float, default=None, help="duration, s (scenario default)")
+    p.add_argument("--grade", default=None, help="sensor grade from ads.config.GRADES "
+                                                 "(default, low-cost, tactical)")
+    p.add_argument("--gyro-hz", type=float, default=None, help="gyro rate, Hz (base grid)")
+    p.add_argument("--mag-hz", type=float, default=None, help="magnetometer rate, Hz")
+    p.add_argument("--sun-hz", type=float, default=None, help="sun sensor rate, Hz")
+    p.add_argument("--epoch", default=None, help="UTC epoch, ISO 8601 (e.g. 2025-03-20T12:00:00Z)")
+    p.add_argument("--field", default=None, help="igrf | tilted-dipole | dipole")
+    p.add_argument("--disturbance", default=None, help="sinusoid | physical | none")
+    p.add_argument("--out", required=True, help="output CSV path")
+    p.add_argument("--quiet", action="store_true", help="print nothing on success")
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ads.models.environment import parse_epoch
+    from ads.sensorlog import LogWriter
+    from ads.sim.scenarios import get_scenario
+    from ads.sim.truth import iter_chunks
+
+    try:
+        scn = get_scenario(args.scenario, tau_Nm=args.tau, duration_s=args.duration,
+                           grade=args.grade, gyro_hz=args.gyro_hz, mag_hz=args.mag_hz,
+                           sun_hz=args.sun_hz, field=args.field, disturbance=args.disturbance,
+                           epoch=parse_epoch(args.epoch) if args.epoch else None)
+    except ValueError as exc:
+        print(f"ads simulate: {exc}")
+        return 2
+    control = any(c != 0.0 for c in scn.control_Nm)
+    groups = ["sun_I", "mag_I", "q_ib", "omega_B", "eclipse"] + (["tau_B"] if control else [])
+    extra = ["bias_x", "bias_y", "bias_z", "tau_d_x", "tau_d_y", "tau_d_z"]
+    meta = {"generator": "ads simulate", **scn.meta(args.seed),
+            "frame": "ECI = true equator/equinox of date (TEME-like); body; q_ib body->ECI"}
+    rows = 0
+    ecl = 0
+    with LogWriter(args.out, groups=groups, meta=meta, extra=extra) as w:
+        for c in iter_chunks(scn, [args.seed], chunk_s=100.0):
+            K = c["t"].shape[0]
+            cols = {
+                "gyro_B": c["gyro_B"][0], "mag_B": c["mag_B"][0], "sun_B": c["sun_B"][0],
+                "sun_I": c["sun_I"], "mag_I": c["mag_I"], "q_ib": c["q_ib"][0],
+                "omega_B": c["omega_B"][0], "eclipse": c["eclipse"].astype(float),
+                "tau_B": np.broadcast_to(np.asarray(scn.control_Nm, dtype=float), (K, 3)),
+            }
+            for i, a in enumerate("xyz"):
+                cols[f"bias_{a}"] = c["bias_B"][0][:, i]
+                cols[f"tau_d_{a}"] = c["tau_B"][0][:, i]
+            w.write(c["t"], **cols)
+            rows += K
+            ecl += int(c["eclipse"].sum())
+    if not args.quiet:
+        print(f"wrote {args.out}: scenario {scn.name}, seed {args.seed}, {rows} rows, "
+              f"{scn.duration_s:g} s, sun invalid (eclipse) {100.0 * ecl / max(rows, 1):.1f} % of rows")
+    return 0

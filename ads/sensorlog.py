@@ -1,0 +1,396 @@
+"""The sensor-log CSV contract of DESIGN.md: read and write it, exactly.
+
+This is the one module of the estimation side that touches files (Skyfield's ``iokit`` habit):
+the simulator, the filters and the study stay pure and exchange :class:`SensorLog` arrays.
+
+The contract
+------------
+One row per time step, a header row first, comma separated; lines starting with ``#`` are
+comments (anywhere in the file); blank lines are skipped. Columns (units SI, frames in brackets):
+
+======================================  =====================================================
+``t``                                   mission time, s (required; must not decrease)
+``gyro_x, gyro_y, gyro_z``              rate, rad/s [body]
+``mag_x, mag_y, mag_z``                 magnetic field, T [body]
+``sun_x, sun_y, sun_z``                 unit sun vector [body]; empty when no valid sun sample
+``sun_ref_x, sun_ref_y, sun_ref_z``     optional: unit sun vector [ECI] (reference)
+``mag_ref_x, mag_ref_y, mag_ref_z``     optional: magnetic field, T [ECI] (reference)
+``q_w, q_x, q_y, q_z``                  optional truth: ``q_ib`` (body -> ECI, scalar first)
+``w_x, w_y, w_z``                       optional truth: body rate, rad/s [body]
+``eclipse``                             optional truth: 0/1
+``tau_x, tau_y, tau_z``                 optional: known control torque, N m [body]
+======================================  =====================================================
+
+A measurement cell is empty or ``nan`` when that sensor gave nothing that step. Extra columns are
+ignored by the reader: not parsed, any text allowed (their names are in :attr:`SensorLog.extra`).
+
+Choice made here: the contract names ``t`` as required and lists the measurement columns; we
+require the header to carry ``t`` *and* all nine measurement columns (a log says which sensors it
+could have carried, and an empty cell says "no sample this step"), and an optional group is
+all-or-nothing (``sun_ref_x`` without ``sun_ref_y`` is an error, not a silently ignored column).
+
+Errors
+------
+Every problem with a file raises :class:`SensorLogError` (a ``ValueError``) whose one-line message
+names the file and the line, e.g. ``log.csv:17: column 'mag_y': not a number: 'abc'``.
+
+Speed
+-----
+The reader parses with numpy's C tokenizer (``np.loadtxt``) after turning empty cells into
+``nan`` with one regular-expression pass; only when that fails does it walk the lines in Python
+to find and name the bad one. Measured on this project's 2-core machine: a 24-hour, 10 Hz log
+(864,000 rows, 27 columns, 150 MB) loads in about 6 s (see ``tests/ads/test_sensorlog.py``).
+
+Writing
+-------
+:class:`LogWriter` writes the resolved configuration as ``# key: value`` comment lines before the
+header (so a log says how it was made), then blocks of rows, flushing after every block: a crash
+loses at most the rows of the block being written.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+import numpy as np
+
+__all__ = [
+    "SensorLogError",
+    "SensorLog",
+    "LogWriter",
+    "read_log",
+    "write_log",
+    "REQUIRED_COLUMNS",
+    "GROUPS",
+]
+
+
+class SensorLogError(ValueError):
+    """A sensor log that breaks the contract; the message names ``file:line``."""
+
+    def __init__(self, path: str, line: int | None, message: str):
+        self.path = str(path)
+        self.line = line
+        self.reason = message
+        where = f"{self.path}:{line}" if line is not None else self.path
+        super().__init__(f"{where}: {message}")
+
+
+def _xyz(prefix: str) -> tuple[str, str, str]:
+    return (f"{prefix}_x", f"{prefix}_y", f"{prefix}_z")
+
+
+# Column groups: attribute name on SensorLog -> CSV column names, in order.
+GROUPS: dict[str, tuple[str, ...]] = {
+    "gyro_B": _xyz("gyro"),
+    "mag_B": _xyz("mag"),
+    "sun_B": _xyz("sun"),
+    "sun_I": _xyz("sun_ref"),
+    "mag_I": _xyz("mag_ref"),
+    "q_ib": ("q_w", "q_x", "q_y", "q_z"),
+    "omega_B": ("w_x", "w_y", "w_z"),
+    "eclipse": ("eclipse",),
+    "tau_B": _xyz("tau"),
+}
+MEASUREMENT_GROUPS = ("gyro_B", "mag_B", "sun_B")
+OPTIONAL_GROUPS = ("sun_I", "mag_I", "q_ib", "omega_B", "eclipse", "tau_B")
+REQUIRED_COLUMNS: tuple[str, ...] = ("t",) + sum((GROUPS[g] for g in MEASUREMENT_GROUPS), ())
+
+
+@dataclass
+class SensorLog:
+    """A sensor log in memory. Shapes ``(K,)``/``(K, 3)``/``(K, 4)``; NaN where a sensor gave nothing.
+
+    Optional groups are ``None`` when the file has no such columns. ``meta`` holds the ``# key:
+    value`` comment lines (strings); ``extra`` the names of the columns outside the contract
+    (ignored: not parsed).
+    """
+
+    t: np.ndarray
+    gyro_B: np.ndarray
+    mag_B: np.ndarray
+    sun_B: np.ndarray
+    sun_I: np.ndarray | None = None
+    mag_I: np.ndarray | None = None
+    q_ib: np.ndarray | None = None
+    omega_B: np.ndarray | None = None
+    eclipse: np.ndarray | None = None
+    tau_B: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+    extra: list = field(default_factory=list)
+    path: str = ""
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def has_truth(self) -> bool:
+        return self.q_ib is not None
+
+    @property
+    def has_reference(self) -> bool:
+        return self.sun_I is not None and self.mag_I is not None
+
+
+# --- reading ----------------------------------------------------------------------------------
+_META_RE = re.compile(r"^#\s*([A-Za-z0-9_.\-]+)\s*[:=]\s*(.*?)\s*$")
+# An empty cell: at line start before a comma, between two commas, or after the last comma.
+_EMPTY_RE = re.compile(r"(?m)(?:^|(?<=,))[ \t]*(?=,|\r?$)")
+
+
+def _skip(line: str, meta: dict) -> bool:
+    """True for a blank or comment line; a ``# key: value`` comment is recorded in ``meta``."""
+    s = line.strip()
+    if not s:
+        return True
+    if s.startswith("#"):
+        m = _META_RE.match(s)
+        if m:
+            meta.setdefault(m.group(1), m.group(2))
+        return True
+    return False
+
+
+def _number(cell: str) -> float:
+    s = cell.strip()
+    if s == "":
+        return math.nan
+    return float(s)
+
+
+def _find_bad_line(path: str, lines: list[str], numbers: list[int], header: list[str],
+                   check: set) -> None:
+    """Walk the data lines in Python and raise the error for the first bad one."""
+    n = len(header)
+    for text, lineno in zip(lines, numbers):
+        cells = text.rstrip("\r").split(",")
+        if len(cells) != n:
+            raise SensorLogError(path, lineno, f"expected {n} fields (header), found {len(cells)}")
+        for name, cell in zip(header, cells):
+            if name not in check:
+                continue
+            try:
+                _number(cell)
+            except ValueError:
+                raise SensorLogError(path, lineno,
+                                     f"column {name!r}: not a number: {cell.strip()!r}") from None
+    raise SensorLogError(path, None, "could not parse the file (no single bad line found)")
+
+
+def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLUMNS) -> SensorLog:
+    """Read a sensor log in the CSV contract (module docstring).
+
+    Parameters
+    ----------
+    path : the CSV file.
+    required : the columns that must be in the header (default :data:`REQUIRED_COLUMNS`).
+
+    Raises
+    ------
+    SensorLogError
+        Missing file, no header, a missing required column, a partial optional group, a row with
+        the wrong number of fields, a cell of a contract column that is not a number, a
+        non-finite time, or time going backwards; the message names ``file:line``.
+    """
+    path = str(path)
+    try:
+        with open(path, "r", encoding="utf-8", newline="") as f:
+            text = f.read()
+    except OSError as exc:
+        raise SensorLogError(path, None, f"cannot read: {exc.strerror or exc}") from None
+
+    meta: dict[str, str] = {}
+    header: list[str] | None = None
+    header_line = 0
+    data: list[str] = []
+    numbers: list[int] = []
+    all_lines = text.split("\n")
+    # The header and the comments before it are found in Python; the data lines in bulk below.
+    start = 0
+    for i, line in enumerate(all_lines):
+        if _skip(line, meta):
+            continue
+        header = [c.strip() for c in line.strip().split(",")]
+        header_line = i + 1
+        start = i + 1
+        break
+    if header is None:
+        raise SensorLogError(path, None, "no header row")
+    dup = {c for c in header if header.count(c) > 1}
+    if dup:
+        raise SensorLogError(path, header_line, f"duplicate column(s) {sorted(dup)}")
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise SensorLogError(path, header_line,
+                             f"missing required column{'s' if len(missing) > 1 else ''} "
+                             + ", ".join(repr(c) for c in missing))
+    for g in OPTIONAL_GROUPS:
+        have = [c for c in GROUPS[g] if c in header]
+        if have and len(have) != len(GROUPS[g]):
+            lack = [c for c in GROUPS[g] if c not in header]
+            raise SensorLogError(path, header_line,
+                                 f"partial column group: has {have} but not {lack}")
+
+    body = all_lines[start:]
+    while body and not body[-1].strip():
+        body.pop()
+    # Fast path: no comments or blank lines in the body (the normal case). Otherwise filter.
+    if any((not ln.strip()) or ln.lstrip().startswith("#") for ln in body):
+        for j, ln in enumerate(body):
+            if _skip(ln, meta):
+                continue
+            data.append(ln)
+            numbers.append(start + j + 1)
+    else:
+        data = body
+        numbers = list(range(start + 1, start + 1 + len(body)))
+
+    known = {"t"}.union(*[set(v) for v in GROUPS.values()])
+    use = [i for i, c in enumerate(header) if c in known]
+    used = [header[i] for i in use]
+    if data:
+        joined = "\n".join(data)
+        joined = _EMPTY_RE.sub("nan", joined)
+        try:
+            arr = np.loadtxt(io.StringIO(joined), delimiter=",", dtype=float, ndmin=2,
+                             comments=None, usecols=use)
+        except ValueError:
+            _find_bad_line(path, data, numbers, header, set(used))
+            raise  # pragma: no cover  (_find_bad_line always raises)
+    else:
+        arr = np.empty((0, len(use)))
+
+    col = {name: i for i, name in enumerate(used)}
+    t = arr[:, col["t"]].copy() if "t" in col else np.arange(arr.shape[0], dtype=float)
+    bad_t = ~np.isfinite(t)
+    if bad_t.any():
+        k = int(np.argmax(bad_t))
+        raise SensorLogError(path, numbers[k], f"column 't': time is not finite: {t[k]!r}")
+    back = np.diff(t) < 0.0
+    if back.any():
+        k = int(np.argmax(back)) + 1
+        raise SensorLogError(path, numbers[k],
+                             f"time goes backwards: t = {t[k]:.9g} s after {t[k - 1]:.9g} s")
+
+    def group(g: str) -> np.ndarray | None:
+        names = GROUPS[g]
+        if names[0] not in col:
+            return None
+        out = arr[:, [col[c] for c in names]]
+        return out[:, 0].copy() if len(names) == 1 else np.ascontiguousarray(out)
+
+    k_rows = arr.shape[0]
+    nan3 = np.full((k_rows, 3), np.nan)
+    return SensorLog(
+        t=t,
+        gyro_B=group("gyro_B") if "gyro_x" in col else nan3.copy(),
+        mag_B=group("mag_B") if "mag_x" in col else nan3.copy(),
+        sun_B=group("sun_B") if "sun_x" in col else nan3.copy(),
+        sun_I=group("sun_I"),
+        mag_I=group("mag_I"),
+        q_ib=group("q_ib"),
+        omega_B=group("omega_B"),
+        eclipse=group("eclipse"),
+        tau_B=group("tau_B"),
+        meta=meta,
+        extra=[c for c in header if c not in known],
+        path=path,
+    )
+
+
+# --- writing ----------------------------------------------------------------------------------
+def columns_for(groups: Iterable[str], extra: Iterable[str] = ()) -> list[str]:
+    """CSV column names for ``t`` + the given :data:`GROUPS` (measurements always) + extras."""
+    cols = list(REQUIRED_COLUMNS)
+    for g in groups:
+        if g in MEASUREMENT_GROUPS:
+            continue
+        cols.extend(GROUPS[g])
+    cols.extend(extra)
+    return cols
+
+
+class LogWriter:
+    """Write a sensor log block by block; the file is flushed after every block.
+
+    ``LogWriter(path, groups=("sun_I", "mag_I", "q_ib", "omega_B", "eclipse"), meta={...})``
+    then ``write(t=..., gyro_B=..., ...)`` with arrays of one block (``(K,)``/``(K, 3)``) for
+    every group named, and ``close()`` (or use it as a context manager). NaN measurements are
+    written as empty cells. Numbers are written with 12 significant digits (``%.12g``): 0.1 us
+    in ``t`` up to 10^5 s, and far below every sensor's noise.
+    """
+
+    FMT = "%.12g"
+
+    def __init__(self, path: str | os.PathLike, groups: Iterable[str] = (),
+                 meta: Mapping[str, object] | None = None, extra: Iterable[str] = ()):
+        self.path = str(path)
+        self.groups = [g for g in MEASUREMENT_GROUPS] + [g for g in groups
+                                                         if g not in MEASUREMENT_GROUPS]
+        for g in self.groups:
+            if g not in GROUPS:
+                raise ValueError(f"unknown column group {g!r}; known: {', '.join(GROUPS)}")
+        self.extra = list(extra)
+        self.columns = columns_for(self.groups, self.extra)
+        parent = os.path.dirname(os.path.abspath(self.path))
+        os.makedirs(parent, exist_ok=True)
+        self._f = open(self.path, "w", encoding="utf-8", newline="\n")
+        for key, value in (meta or {}).items():
+            for i, part in enumerate(str(value).splitlines() or [""]):
+                self._f.write(f"# {key}: {part}\n" if i == 0 else f"#   {part}\n")
+        self._f.write(",".join(self.columns) + "\n")
+        self._f.flush()
+        self.rows = 0
+
+    def write(self, t: np.ndarray, **arrays: np.ndarray) -> None:
+        t = np.asarray(t, dtype=float).reshape(-1)
+        k = t.shape[0]
+        parts = [t[:, None]]
+        for g in self.groups:
+            if g not in arrays or arrays[g] is None:
+                if g in MEASUREMENT_GROUPS:
+                    parts.append(np.full((k, 3), np.nan))
+                    continue
+                raise ValueError(f"LogWriter.write: missing group {g!r}")
+            a = np.asarray(arrays[g], dtype=float).reshape(k, -1)
+            if a.shape[1] != len(GROUPS[g]):
+                raise ValueError(f"LogWriter.write: {g} has {a.shape[1]} columns, "
+                                 f"expected {len(GROUPS[g])}")
+            parts.append(a)
+        for name in self.extra:
+            parts.append(np.asarray(arrays[name], dtype=float).reshape(k, 1))
+        block = np.hstack(parts)
+        buf = io.StringIO()
+        np.savetxt(buf, block, fmt=self.FMT, delimiter=",")
+        out = buf.getvalue().replace("nan", "")
+        self._f.write(out)
+        self._f.flush()
+        self.rows += k
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._f.close()
+
+    def __enter__(self) -> "LogWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_log(path: str | os.PathLike, log: SensorLog, meta: Mapping[str, object] | None = None,
+              block_rows: int = 10000) -> None:
+    """Write a whole :class:`SensorLog` (its optional groups that are not ``None``)."""
+    groups = [g for g in OPTIONAL_GROUPS if getattr(log, g) is not None]
+    m = dict(log.meta)
+    m.update(meta or {})
+    with LogWriter(path, groups=groups, meta=m) as w:
+        for s in range(0, len(log), block_rows):
+            sl = slice(s, s + block_rows)
+            w.write(log.t[sl], **{g: getattr(log, g)[sl] for g in w.groups})
