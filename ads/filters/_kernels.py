@@ -1,0 +1,376 @@
+"""Compiled single-run kernels: the hot operations of :mod:`ads.filters.mekf`, in place.
+
+Why: one filter step is a few thousand flops (about a microsecond of arithmetic) but some forty
+numpy calls on 3- and 9-element arrays, each costing about a microsecond of interpreter and
+dispatch overhead; the step is then ~100x its arithmetic. These kernels are the same formulas as
+:mod:`ads.filters.equations` (written out with loops, in the same order of operations), compiled
+with Numba when it is installed (``pip install numba``, the ``[fast]`` extra), and they update
+preallocated arrays in place. Without Numba, :func:`load` returns None and the filters call the
+broadcasting equations directly (same results, slower). ``tests/ads/test_filters_fast.py``
+checks the kernels against the equations to 1e-12; ``bench/bench_filter_step.py`` measures them.
+
+The kernels assume valid arguments (the filter validates samples before calling them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_SMALL_ANGLE = 1e-2   # must equal equations._SMALL_ANGLE
+_loaded = None
+
+
+
+def so3(t):
+    t2 = t * t
+    if t < _SMALL_ANGLE:
+        s = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        c = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+        d = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
+    else:
+        s = math.sin(t) / t
+        c = (1.0 - math.cos(t)) / (t * t)
+        d = (t - math.sin(t)) / (t * t * t)
+    return s, c, d
+
+def quat_step(q, wx, wy, wz, dt):
+    # q <- normalise(q (x) exp(w dt)), as equations.propagate_quat / rotations.quat_from_rotvec
+    px, py, pz = wx * dt, wy * dt, wz * dt
+    angle = math.sqrt(px * px + py * py + pz * pz)
+    half = 0.5 * angle
+    if angle < 1e-6:
+        k = 0.5 - angle * angle / 48.0
+    else:
+        k = math.sin(half) / angle
+    dw, dx, dy, dz = math.cos(half), k * px, k * py, k * pz
+    quat_mul_right(q, dw, dx, dy, dz)
+
+def quat_mul_right(q, qw, qx, qy, qz):
+    pw, px, py, pz = q[0], q[1], q[2], q[3]
+    a = pw * qw - px * qx - py * qy - pz * qz
+    b = pw * qx + px * qw + py * qz - pz * qy
+    c = pw * qy - px * qz + py * qw + pz * qx
+    d = pw * qz + px * qy - py * qx + pz * qw
+    n = math.sqrt(a * a + b * b + c * c + d * d)
+    q[0] = a / n
+    q[1] = b / n
+    q[2] = c / n
+    q[3] = d / n
+
+def phi_blocks(wx, wy, wz, dt, out11, outJ):
+    # out11 = exp(-A) = I - s A + c A^2 ; outJ = (I - c A + d A^2) dt, A = skew(w dt)
+    ax, ay, az = wx * dt, wy * dt, wz * dt
+    t = math.sqrt(ax * ax + ay * ay + az * az)
+    s, c, d = so3(t)
+    A = np.empty((3, 3))
+    A[0, 0] = 0.0
+    A[0, 1] = -az
+    A[0, 2] = ay
+    A[1, 0] = az
+    A[1, 1] = 0.0
+    A[1, 2] = -ax
+    A[2, 0] = -ay
+    A[2, 1] = ax
+    A[2, 2] = 0.0
+    for i in range(3):
+        for j in range(3):
+            a2 = A[i, 0] * A[0, j] + A[i, 1] * A[1, j] + A[i, 2] * A[2, j]
+            e = 1.0 if i == j else 0.0
+            out11[i, j] = e - s * A[i, j] + c * a2
+            outJ[i, j] = (e - c * A[i, j] + d * a2) * dt
+
+def sandwich(P, Phi, Q, n):
+    # P[:n, :n] <- sym(Phi P Phi^T + Q)
+    T = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            f = Phi[i, k]
+            if f != 0.0:
+                for j in range(n):
+                    T[i, j] += f * P[k, j]
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                acc += T[i, k] * Phi[j, k]
+            T2 = acc
+            P[i, j] = T2
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.5 * ((P[i, j] + Q[i, j]) + (P[i, j] + Q[j, i]))
+            P[i, j] = v
+            P[j, i] = v
+
+def prop_conv(q, P, w, dt, arw2, rrw2, stuck_var):
+    """Gyro-driven step (equations.propagate_quat, transition_conventional, process_noise_conventional)."""
+    quat_step(q, w[0], w[1], w[2], dt)
+    Phi = np.zeros((6, 6))
+    J = np.empty((3, 3))
+    P11 = np.empty((3, 3))
+    phi_blocks(w[0], w[1], w[2], dt, P11, J)
+    for i in range(3):
+        for j in range(3):
+            Phi[i, j] = P11[i, j]
+            Phi[i, 3 + j] = -J[i, j]
+        Phi[3 + i, 3 + i] = 1.0
+    Q = np.zeros((6, 6))
+    q11 = arw2 * dt + rrw2 * dt ** 3 / 3.0
+    q12 = -0.5 * rrw2 * dt ** 2
+    for i in range(3):
+        Q[i, i] = q11 + stuck_var[i]
+        Q[i, 3 + i] = q12
+        Q[3 + i, i] = q12
+        Q[3 + i, 3 + i] = rrw2 * dt
+    sandwich(P, Phi, Q, 6)
+
+def euler_rhs(wx, wy, wz, J, tau):
+    Jx, Jy, Jz = J[0], J[1], J[2]
+    return ((Jy - Jz) * wy * wz / Jx + tau[0] / Jx,
+            (Jz - Jx) * wz * wx / Jy + tau[1] / Jy,
+            (Jx - Jy) * wx * wy / Jz + tau[2] / Jz)
+
+def rk4(w, h, J, tau, out):
+    wx, wy, wz = w[0], w[1], w[2]
+    k1 = euler_rhs(wx, wy, wz, J, tau)
+    k2 = euler_rhs(wx + 0.5 * h * k1[0], wy + 0.5 * h * k1[1], wz + 0.5 * h * k1[2], J, tau)
+    k3 = euler_rhs(wx + 0.5 * h * k2[0], wy + 0.5 * h * k2[1], wz + 0.5 * h * k2[2], J, tau)
+    k4 = euler_rhs(wx + h * k3[0], wy + h * k3[1], wz + h * k3[2], J, tau)
+    for i in range(3):
+        out[i] = w[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+def prop_dyn(q, w, P, h, J, tau, rrw2, qdy):
+    """Dynamics step (equations.euler_rk4, propagate_quat, transition_dynamics, process_noise_dynamics)."""
+    w1 = np.empty(3)
+    rk4(w, h, J, tau, w1)
+    mx, my, mz = 0.5 * (w[0] + w1[0]), 0.5 * (w[1] + w1[1]), 0.5 * (w[2] + w1[2])
+    quat_step(q, mx, my, mz, h)
+    P11 = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    phi_blocks(mx, my, mz, h, P11, Jr)
+    ax, ay, az = (J[1] - J[2]) / J[0], (J[2] - J[0]) / J[1], (J[0] - J[1]) / J[2]
+    F = np.zeros((3, 3))
+    F[0, 1] = ax * mz * h
+    F[0, 2] = ax * my * h
+    F[1, 0] = ay * mz * h
+    F[1, 2] = ay * mx * h
+    F[2, 0] = az * my * h
+    F[2, 1] = az * mx * h
+    Phi = np.zeros((9, 9))
+    p33 = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            f2 = F[i, 0] * F[0, j] + F[i, 1] * F[1, j] + F[i, 2] * F[2, j]
+            p33[i, j] = (1.0 if i == j else 0.0) + F[i, j] + 0.5 * f2
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += Jr[i, k] * ((1.0 if k == j else 0.0) + p33[k, j])
+            Phi[i, 6 + j] = -0.5 * acc
+            Phi[i, j] = P11[i, j]
+            Phi[6 + i, 6 + j] = p33[i, j]
+        Phi[3 + i, 3 + i] = 1.0
+    Q = np.zeros((9, 9))
+    for i in range(3):
+        Q[i, i] = qdy * h ** 3 / 3.0
+        Q[i, 6 + i] = -0.5 * qdy * h ** 2
+        Q[6 + i, i] = -0.5 * qdy * h ** 2
+        Q[3 + i, 3 + i] = rrw2 * h
+        Q[6 + i, 6 + i] = qdy * h
+    sandwich(P, Phi, Q, 9)
+    for i in range(3):
+        w[i] = w1[i]
+
+def update(P, n, H, Rd, y, dx, gate):
+    """Gate then fuse: S = H P H^T + R, nis = y^T S^-1 y (Cholesky); if nis <= gate:
+    K = P H^T S^-1, dx = K y, P <- Joseph form, symmetrised. Returns nis (inf if S not PD)."""
+    m = H.shape[0]
+    PHt = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(n):
+                h = H[j, k]
+                if h != 0.0:
+                    acc += P[i, k] * h
+            PHt[i, j] = acc
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            acc = 0.0
+            for k in range(n):
+                h = H[i, k]
+                if h != 0.0:
+                    acc += h * PHt[k, j]
+            S[i, j] = acc
+        S[i, i] += Rd[i]
+    for i in range(m):   # symmetric S (the equations' solve sees the same S up to rounding)
+        for j in range(i + 1, m):
+            v = 0.5 * (S[i, j] + S[j, i])
+            S[i, j] = v
+            S[j, i] = v
+    # Cholesky S = L L^T
+    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = S[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if acc <= 0.0:
+                    return math.inf
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    # z = L^-1 y ; nis = |z|^2
+    z = np.empty(m)
+    for i in range(m):
+        acc = y[i]
+        for k in range(i):
+            acc -= L[i, k] * z[k]
+        z[i] = acc / L[i, i]
+    d2 = 0.0
+    for i in range(m):
+        d2 += z[i] * z[i]
+    if not d2 <= gate:
+        return d2
+    # K^T = S^-1 PHt^T by two triangular solves per state column
+    K = np.empty((n, m))
+    col = np.empty(m)
+    for r in range(n):
+        for i in range(m):
+            acc = PHt[r, i]
+            for k in range(i):
+                acc -= L[i, k] * col[k]
+            col[i] = acc / L[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = col[i]
+            for k in range(i + 1, m):
+                acc -= L[k, i] * col[k]
+            col[i] = acc / L[i, i]
+        for i in range(m):
+            K[r, i] = col[i]
+    for r in range(n):
+        acc = 0.0
+        for i in range(m):
+            acc += K[r, i] * y[i]
+        dx[r] = acc
+    # Joseph: A = I - K H ; P <- A P A^T + K R K^T
+    A = np.zeros((n, n))
+    for i in range(n):
+        A[i, i] = 1.0
+        for j in range(n):
+            acc = 0.0
+            for k in range(m):
+                acc += K[i, k] * H[k, j]
+            A[i, j] -= acc
+    T = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    T[i, j] += a * P[k, j]
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                acc += T[i, k] * A[j, k]
+            kr = 0.0
+            kr2 = 0.0
+            for k in range(m):
+                kr += K[i, k] * Rd[k] * K[j, k]
+                kr2 += K[j, k] * Rd[k] * K[i, k]
+            P[i, j] = 0.5 * ((acc + kr) + (acc + kr2))
+    for i in range(n):
+        for j in range(i):
+            P[i, j] = P[j, i]
+    return d2
+
+def update_vector(q, P, n, b, r, sigma, dx, gate):
+    """Unit-vector measurement (4)/(5): y = b - C_bi r, H = [skew(C_bi r), 0]."""
+    w, x, yq, zq = q[0], q[1], q[2], q[3]
+    # C_bi = R(q)^T: pred = R^T r
+    R00 = 1.0 - 2.0 * (yq * yq + zq * zq)
+    R01 = 2.0 * (x * yq - w * zq)
+    R02 = 2.0 * (x * zq + w * yq)
+    R10 = 2.0 * (x * yq + w * zq)
+    R11 = 1.0 - 2.0 * (x * x + zq * zq)
+    R12 = 2.0 * (yq * zq - w * x)
+    R20 = 2.0 * (x * zq - w * yq)
+    R21 = 2.0 * (yq * zq + w * x)
+    R22 = 1.0 - 2.0 * (x * x + yq * yq)
+    px = R00 * r[0] + R10 * r[1] + R20 * r[2]
+    py = R01 * r[0] + R11 * r[1] + R21 * r[2]
+    pz = R02 * r[0] + R12 * r[1] + R22 * r[2]
+    H = np.zeros((3, n))
+    H[0, 1] = -pz
+    H[0, 2] = py
+    H[1, 0] = pz
+    H[1, 2] = -px
+    H[2, 0] = -py
+    H[2, 1] = px
+    yv = np.empty(3)
+    yv[0] = b[0] - px
+    yv[1] = b[1] - py
+    yv[2] = b[2] - pz
+    Rd = np.empty(3)
+    Rd[:] = sigma * sigma
+    return update(P, n, H, Rd, yv, dx, gate)
+
+def apply_reset(q, bias, wdy, dsum, dx, n):
+    """q <- q (x) dq(dtheta) (renormalised), bias += dbias, omega_dy -= domega."""
+    hx, hy, hz = 0.5 * dx[0], 0.5 * dx[1], 0.5 * dx[2]
+    nn = math.sqrt(1.0 + hx * hx + hy * hy + hz * hz)
+    quat_mul_right(q, 1.0 / nn, hx / nn, hy / nn, hz / nn)
+    for i in range(3):
+        bias[i] += dx[3 + i]
+    if n == 9:
+        for i in range(3):
+            wdy[i] -= dx[6 + i]
+            dsum[i] += dx[6 + i]
+
+
+_ORDER = ["so3", "quat_mul_right", "quat_step", "phi_blocks", "sandwich", "prop_conv",
+          "euler_rhs", "rk4", "prop_dyn", "update", "update_vector", "apply_reset"]
+
+
+class Kernels:
+    """Namespace of the kernel functions (attributes named as the module functions)."""
+
+    def __init__(self, funcs: dict):
+        self.__dict__.update(funcs)
+
+
+def python_kernels() -> Kernels:
+    """The kernels uncompiled (slow; for tests of the formulas without Numba)."""
+    return Kernels({name: globals()[name] for name in _ORDER})
+
+
+def _compile():
+    import types
+
+    import numba
+
+    # Copies of the module functions sharing one globals dict in which each name is replaced by
+    # its jitted version, so that jitted kernels call jitted helpers.
+    g = dict(globals())
+    jitted: dict = {}
+    for name in _ORDER:
+        f = globals()[name]
+        nf = types.FunctionType(f.__code__, g, name, f.__defaults__)
+        jitted[name] = g[name] = numba.njit(cache=True, nogil=True)(nf)
+    return Kernels(jitted)
+
+
+def load():
+    """The compiled kernels, or None when Numba is not installed (then the equations are used)."""
+    global _loaded
+    if _loaded is None:
+        try:
+            _loaded = _compile()
+        except ImportError:
+            _loaded = False
+    return _loaded or None

@@ -1,0 +1,319 @@
+"""The filter equations as pure, broadcasting functions (paper eqs. 3-13).
+
+Every function works on one run (a ``(3,)`` rate, a ``(9, 9)`` covariance) or on a stack of runs
+(``(N, 3)``, ``(N, 9, 9)``: any leading axes), with ``@``/``np.matmul`` and ``...`` indexing and
+no Python loop over runs. The single-run filters (:mod:`ads.filters.mekf`) and the batched Monte
+Carlo filter use exactly these functions (the single-run fast kernels of
+:mod:`ads.filters._kernels` are tested against them to 1e-12).
+
+Error-state conventions (the signs every Jacobian below is derived with)
+----------------------------------------------------------------------
+State blocks: ``ATT = slice(0, 3)``, ``BIAS = slice(3, 6)``, ``DOMEGA = slice(6, 9)``.
+
+* ``dtheta`` (ATT, rad, body frame): ``q_true = q_est (x) dq(dtheta)``, the body-frame
+  multiplicative error of :mod:`ads.rotations`. The paper's inertial-frame ``psi`` with
+  ``C_hat_b^i = (I - [psi x]) C_b^i`` is ``psi = -C_ib dtheta`` to first order, so the paper's
+  ``psi_dot = -C_b^i (...)`` (eq. 3, 11-2) becomes ``dtheta_dot = -[w x] dtheta + (w_true - w_est)``
+  here, and the paper's ``H = C_i^b R_ref`` (12, 13) becomes ``skew(C_bi r)`` (same information,
+  opposite sign because ``psi`` and ``dtheta`` have opposite senses).
+* ``dbias`` (BIAS, rad/s): ``dbias = b_true - b_est`` (the paper's ``eps``). The gyro model is
+  ``omega_gy = omega_true + b_true + n`` with white ``n`` (ARW) and ``b_dot`` white (RRW).
+* ``domega`` (DOMEGA, rad/s): ``domega = omega_dy_est - omega_true`` (the paper's
+  ``d_omega_dy``), the sign for which the gyro-minus-dynamics measurement reads as eq. (7):
+  ``dz = omega_gy - b_est - omega_dy_est = dbias - domega + n``, ``H = [0, I, -I]``.
+
+Error dynamics used (continuous time):
+
+* conventional, gyro-driven (6 states): ``omega_est = omega_gy - b_est`` so
+  ``dtheta_dot = -[omega_est x] dtheta - dbias - n``, ``dbias_dot = u``.
+* dynamics-aided (9 states, eq. 11): attitude propagated with ``omega_dy`` (eq. 11-2: no gyro
+  term), so ``dtheta_dot = -[omega_dy x] dtheta - domega``, ``dbias_dot = u``,
+  ``domega_dot = F33(omega_dy) domega - J^-1 d_tau`` (eq. 10 as corrected in PAPER.md, F33 of
+  eq. 11-6), with ``J^-1 d_tau`` white of PSD ``q_dy``.
+
+Discretisation
+--------------
+The nonlinear propagation is ``omega_{k+1} = RK4(omega_k)`` (Euler's equation (8) with the known
+control torque held over the step) and ``q_{k+1} = q_k (x) exp(omega_mid dt)`` with
+``omega_mid`` the mean of the rates at both ends (for the gyro: of the two bias-corrected
+samples). The transition matrices are the Jacobians of exactly this discrete map:
+``Phi_att = exp(-[omega_mid dt x])`` (exact), ``Phi_att,bias = -J_r(omega_mid dt) dt`` (exact,
+``J_r`` the right Jacobian of SO(3)), ``Phi_domega = I + F33 dt + (F33 dt)^2 / 2`` (the RK4
+Jacobian to second order; the third-order term is below 1e-6 relative at 1 rad/s and 20 Hz) and
+``Phi_att,domega = -J_r dt (I + Phi_domega) / 2``. The process noise is the integrated random
+walk of the white inputs over the step, neglecting the rotation of the error frame within one step
+(an isotropic noise is invariant to it; the neglected part is ``O(|omega| dt)`` relative).
+
+Q_dy units: a continuous power spectral density in rad^2/s^3 per axis (the angular-acceleration
+noise ``J^-1 d_tau`` is white with ``E[w(t) w(s)^T] = q_dy I delta(t - s)``), so
+``||Q_dy|| = q_dy`` (spectral norm). The per-step covariance of the rate error it adds is
+``q_dy dt``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ads.rotations import quat_from_rotvec, quat_from_small_angle, quat_mul, rotate_inverse, skew
+
+__all__ = [
+    "ATT", "BIAS", "DOMEGA", "N_CONV", "N_DYN",
+    "euler_rhs", "euler_rk4", "f33",
+    "so3_coefficients", "phi_att", "right_jacobian_dt",
+    "propagate_quat", "transition_conventional", "transition_dynamics",
+    "process_noise_conventional", "process_noise_dynamics",
+    "vector_predict", "vector_jacobian", "H_GYRO_DYN", "H_BIAS_ONLY",
+    "kalman_gain", "nis", "joseph", "symmetrize", "reset_attitude",
+    "augment_dynamics", "marginalize_dynamics",
+]
+
+ATT = slice(0, 3)
+BIAS = slice(3, 6)
+DOMEGA = slice(6, 9)
+N_CONV = 6   # conventional / bias-aided error state: [dtheta, dbias]
+N_DYN = 9    # dynamics-aided error state: [dtheta, dbias, domega]
+
+_I3 = np.eye(3)
+_SMALL_ANGLE = 1e-2  # below this rotation angle (rad) the SO(3) coefficients use their series
+
+# --- Rigid-body dynamics (eq. 8, 9, 11-6) ----------------------------------------------------
+
+
+def euler_rhs(omega_B: np.ndarray, J_diag: np.ndarray, tau_B: np.ndarray | None = None) -> np.ndarray:
+    """Euler's rotation equation (8): ``omega_dot = J^-1 (tau - omega x J omega)``.
+
+    ``omega_B`` (..., 3) rad/s, body; ``J_diag`` (3,) or (..., 3) principal moments kg m^2 (eq. 9,
+    products of inertia neglected); ``tau_B`` (..., 3) N m, body, or None. Returns rad/s^2.
+    """
+    w = np.asarray(omega_B, dtype=float)
+    J = np.asarray(J_diag, dtype=float)
+    Jx, Jy, Jz = J[..., 0], J[..., 1], J[..., 2]
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+    out = np.stack([(Jy - Jz) * wy * wz / Jx, (Jz - Jx) * wz * wx / Jy, (Jx - Jy) * wx * wy / Jz],
+                   axis=-1)
+    if tau_B is not None:
+        out = out + np.asarray(tau_B, dtype=float) / J
+    return out
+
+
+def euler_rk4(omega_B: np.ndarray, dt_s, J_diag: np.ndarray, tau_B: np.ndarray | None = None) -> np.ndarray:
+    """One classical RK4 step of eq. (8) over ``dt_s`` (scalar or (...,)), torque held constant."""
+    dt = np.asarray(dt_s, dtype=float)[..., None]
+    k1 = euler_rhs(omega_B, J_diag, tau_B)
+    k2 = euler_rhs(omega_B + 0.5 * dt * k1, J_diag, tau_B)
+    k3 = euler_rhs(omega_B + 0.5 * dt * k2, J_diag, tau_B)
+    k4 = euler_rhs(omega_B + dt * k3, J_diag, tau_B)
+    return omega_B + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def f33(omega_B: np.ndarray, J_diag: np.ndarray) -> np.ndarray:
+    """F33 of eq. (11-6): the Jacobian of eq. (8) w.r.t. omega at ``omega_B``; (..., 3, 3), 1/s."""
+    w = np.asarray(omega_B, dtype=float)
+    J = np.asarray(J_diag, dtype=float)
+    Jx, Jy, Jz = J[..., 0], J[..., 1], J[..., 2]
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+    ax, ay, az = (Jy - Jz) / Jx, (Jz - Jx) / Jy, (Jx - Jy) / Jz
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    out[..., 0, 1] = ax * wz
+    out[..., 0, 2] = ax * wy
+    out[..., 1, 0] = ay * wz
+    out[..., 1, 2] = ay * wx
+    out[..., 2, 0] = az * wy
+    out[..., 2, 1] = az * wx
+    return out
+
+
+# --- SO(3) pieces --------------------------------------------------------------------------
+
+
+def so3_coefficients(angle: np.ndarray):
+    """``(sin t / t, (1 - cos t) / t^2, (t - sin t) / t^3)`` for rotation angles ``t`` (rad).
+
+    Series below ``_SMALL_ANGLE`` (the truncation error there is below 1e-13).
+    """
+    t = np.asarray(angle, dtype=float)
+    t2 = t * t
+    small = t < _SMALL_ANGLE
+    ts = np.where(small, 1.0, t)
+    s = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
+    c = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
+    d = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (ts - np.sin(ts)) / (ts * ts * ts))
+    return s, c, d
+
+
+def phi_att(omega_B: np.ndarray, dt_s) -> np.ndarray:
+    """``exp(-[omega dt x])``: the attitude-error transition over one step; (..., 3, 3)."""
+    phi = np.asarray(omega_B, dtype=float) * np.asarray(dt_s, dtype=float)[..., None]
+    s, c, _ = so3_coefficients(np.linalg.norm(phi, axis=-1))
+    A = skew(phi)
+    return _I3 - s[..., None, None] * A + c[..., None, None] * (A @ A)
+
+
+def right_jacobian_dt(omega_B: np.ndarray, dt_s) -> np.ndarray:
+    """``J_r(omega dt) dt``: how a rate error over the step becomes an attitude error; (..., 3, 3), s."""
+    dt = np.asarray(dt_s, dtype=float)
+    phi = np.asarray(omega_B, dtype=float) * dt[..., None]
+    _, c, d = so3_coefficients(np.linalg.norm(phi, axis=-1))
+    A = skew(phi)
+    return (_I3 - c[..., None, None] * A + d[..., None, None] * (A @ A)) * dt[..., None, None]
+
+
+def propagate_quat(q_ib: np.ndarray, omega_B: np.ndarray, dt_s) -> np.ndarray:
+    """``q (x) exp(omega dt)``, renormalised: the attitude kinematics with a constant body rate."""
+    dq = quat_from_rotvec(np.asarray(omega_B, dtype=float) * np.asarray(dt_s, dtype=float)[..., None])
+    q = quat_mul(q_ib, dq)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+# --- Transition matrices and process noise -------------------------------------------------
+
+
+def transition_conventional(omega_mid_B: np.ndarray, dt_s) -> np.ndarray:
+    """Phi (..., 6, 6) of the gyro-driven error state ``[dtheta, dbias]`` (paper 2.1, eq. 3).
+
+    ``omega_mid_B``: the bias-corrected gyro rate used over the step (rad/s).
+    ``Phi = [[exp(-[w dt x]), -J_r(w dt) dt], [0, I]]``.
+    """
+    w = np.asarray(omega_mid_B, dtype=float)
+    out = np.zeros(w.shape[:-1] + (6, 6))
+    out[..., ATT, ATT] = phi_att(w, dt_s)
+    out[..., ATT, BIAS] = -right_jacobian_dt(w, dt_s)
+    out[..., BIAS, BIAS] = _I3
+    return out
+
+
+def transition_dynamics(omega_mid_B: np.ndarray, dt_s, J_diag: np.ndarray) -> np.ndarray:
+    """Phi (..., 9, 9) of ``[dtheta, dbias, domega]`` for the dynamics-aided filter (eq. 11).
+
+    ``omega_mid_B``: mean of ``omega_dy`` at the start and end of the step (rad/s).
+    """
+    w = np.asarray(omega_mid_B, dtype=float)
+    dt = np.asarray(dt_s, dtype=float)
+    Fdt = f33(w, J_diag) * dt[..., None, None]
+    phi33 = _I3 + Fdt + 0.5 * (Fdt @ Fdt)
+    out = np.zeros(w.shape[:-1] + (9, 9))
+    out[..., ATT, ATT] = phi_att(w, dt)
+    out[..., ATT, DOMEGA] = -0.5 * (right_jacobian_dt(w, dt) @ (_I3 + phi33))
+    out[..., BIAS, BIAS] = _I3
+    out[..., DOMEGA, DOMEGA] = phi33
+    return out
+
+
+def process_noise_conventional(dt_s, arw2: float, rrw2: float) -> np.ndarray:
+    """Qd (..., 6, 6) of the gyro-driven state over ``dt_s``.
+
+    ``arw2``: ARW PSD, rad^2/s (sigma_v^2); ``rrw2``: bias random-walk PSD, rad^2/s^3 (sigma_u^2).
+    """
+    dt = np.asarray(dt_s, dtype=float)[..., None, None]
+    out = np.zeros(dt.shape[:-2] + (6, 6))
+    out[..., ATT, ATT] = (arw2 * dt + rrw2 * dt ** 3 / 3.0) * _I3
+    out[..., ATT, BIAS] = -0.5 * rrw2 * dt ** 2 * _I3
+    out[..., BIAS, ATT] = -0.5 * rrw2 * dt ** 2 * _I3
+    out[..., BIAS, BIAS] = rrw2 * dt * _I3
+    return out
+
+
+def process_noise_dynamics(dt_s, rrw2: float, q_dy: float) -> np.ndarray:
+    """Qd (..., 9, 9) of the dynamics-aided state over ``dt_s``.
+
+    ``rrw2``: bias random-walk PSD (rad^2/s^3); ``q_dy``: PSD of ``J^-1 d_tau`` (rad^2/s^3, eq. 11-5).
+    The attitude error gets noise only through ``domega`` (eq. 11-2 has no gyro term).
+    """
+    dt = np.asarray(dt_s, dtype=float)[..., None, None]
+    out = np.zeros(dt.shape[:-2] + (9, 9))
+    out[..., ATT, ATT] = (q_dy * dt ** 3 / 3.0) * _I3
+    out[..., ATT, DOMEGA] = -0.5 * q_dy * dt ** 2 * _I3
+    out[..., DOMEGA, ATT] = -0.5 * q_dy * dt ** 2 * _I3
+    out[..., BIAS, BIAS] = rrw2 * dt * _I3
+    out[..., DOMEGA, DOMEGA] = q_dy * dt * _I3
+    return out
+
+
+# --- Measurements (eq. 4-7, 12-13) -----------------------------------------------------------
+
+
+def vector_predict(q_ib: np.ndarray, ref_I: np.ndarray) -> np.ndarray:
+    """Predicted body unit vector ``C_bi r / |r|`` of a reference ``ref_I`` (ECI), eq. (4)/(5)."""
+    r = np.asarray(ref_I, dtype=float)
+    return rotate_inverse(q_ib, r / np.linalg.norm(r, axis=-1, keepdims=True))
+
+
+def vector_jacobian(pred_B: np.ndarray, n_states: int) -> np.ndarray:
+    """H (..., 3, n) of a unit-vector measurement: ``[skew(C_bi r), 0, ...]`` (body form of (12)).
+
+    From ``C_bi,true = (I - [dtheta x]) C_bi,est``: ``b = b_est + [b_est x] dtheta``.
+    """
+    p = np.asarray(pred_B, dtype=float)
+    out = np.zeros(p.shape[:-1] + (3, n_states))
+    out[..., :, ATT] = skew(p)
+    return out
+
+
+def _gyro_rows(n_states: int, with_domega: bool) -> np.ndarray:
+    H = np.zeros((3, n_states))
+    H[:, BIAS] = _I3
+    if with_domega:
+        H[:, DOMEGA] = -_I3
+    return H
+
+
+H_GYRO_DYN = _gyro_rows(N_DYN, True)      # eq. (7): dz = dbias - domega + n, rows [0, I, -I]
+H_BIAS_ONLY = _gyro_rows(N_CONV, False)   # eq. (6): dz = dbias + n, rows [0, I]
+H_GYRO_DYN.setflags(write=False)
+H_BIAS_ONLY.setflags(write=False)
+
+
+# --- Update, reset, augmentation -------------------------------------------------------------
+
+
+def kalman_gain(P: np.ndarray, H: np.ndarray, R: np.ndarray):
+    """Gain and innovation covariance: ``S = H P H^T + R``, ``K = P H^T S^-1`` (by a solve).
+
+    Returns ``(K (..., n, m), S (..., m, m))``.
+    """
+    PHt = P @ np.swapaxes(H, -1, -2)
+    S = H @ PHt + R
+    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
+    return K, S
+
+
+def nis(y: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Normalised innovation squared ``y^T S^-1 y`` (...,), chi-square with m dof when consistent."""
+    return np.einsum("...i,...i->...", y, np.linalg.solve(S, y[..., None])[..., 0])
+
+
+def joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Joseph-form covariance update ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised."""
+    A = np.eye(P.shape[-1]) - K @ H
+    return symmetrize(A @ P @ np.swapaxes(A, -1, -2) + K @ R @ np.swapaxes(K, -1, -2))
+
+
+def symmetrize(P: np.ndarray) -> np.ndarray:
+    """``(P + P^T) / 2``."""
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def reset_attitude(q_ib: np.ndarray, dtheta_B: np.ndarray) -> np.ndarray:
+    """Multiplicative reset ``q <- q (x) dq(dtheta)``, renormalised."""
+    q = quat_mul(q_ib, quat_from_small_angle(dtheta_B))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def augment_dynamics(P6: np.ndarray, gyro_var_rad2_s2: float) -> np.ndarray:
+    """6 -> 9 states when ``omega_dy`` is initialised from the bias-corrected gyro.
+
+    ``omega_dy = omega_gy - b_est`` gives ``domega = dbias + n``, so
+    ``P_ww = P_bb + sigma_n^2 I``, ``P_w. = P_b.`` (the cross-covariance to attitude and bias).
+    ``gyro_var_rad2_s2``: the white-noise variance of one gyro sample (rad^2/s^2).
+    """
+    out = np.zeros(P6.shape[:-2] + (9, 9))
+    out[..., :6, :6] = P6
+    out[..., :6, DOMEGA] = P6[..., :, BIAS]
+    out[..., DOMEGA, :6] = P6[..., BIAS, :]
+    out[..., DOMEGA, DOMEGA] = P6[..., BIAS, BIAS] + gyro_var_rad2_s2 * _I3
+    return out
+
+
+def marginalize_dynamics(P9: np.ndarray) -> np.ndarray:
+    """9 -> 6 states: the marginal covariance of ``[dtheta, dbias]`` (drop DOMEGA)."""
+    return np.array(P9[..., :6, :6])

@@ -1,0 +1,597 @@
+"""The four sample-driven attitude filters (paper 2.1, eq. 6, 2.2 and Fig. 1).
+
+All four share one engine, :class:`AttitudeFilter`, which holds the nominal state (``q_ib``, gyro
+bias, and for the dynamics mode the Euler-propagated rate ``omega_dy``), the error-state
+covariance in a preallocated 9x9 array (the first 6 rows/columns are used in the gyro-driven
+mode), the counters, and the robustness logic. The subclasses differ only in which mode they run
+when the sun is valid or not:
+
+========================  ====================================  =============================
+filter                    sun valid                             sun invalid (eclipse/blind)
+========================  ====================================  =============================
+``ConventionalMEKF``      6 states, gyro, sun + mag             6 states, gyro, mag only
+``BiasAidedMEKF``         as conventional                       + eq. (6): gyro minus an
+                                                                uncorrected Euler rate, H=[0,I]
+``DynamicsAidedFilter``   9 states, Euler rate, (12)            9 states, Euler rate, (13)
+``HybridFilter``          conventional (6 states)               dynamics-aided (9 states)
+========================  ====================================  =============================
+
+Sample flow (the caller owns time): ``propagate(t, gyro)`` advances the filter to ``t`` with one
+gyro sample (and, in the dynamics mode, fuses the eq.-(7) measurement of that sample); then
+``update_sun`` / ``update_mag`` fuse vector samples at the filter's current time (the caller
+feeds the gyro sample of a time step first; vector samples are not propagated to their own
+stamps, so feed them within a gyro period of it). The per-step outputs of :meth:`estimate`
+(``rejected``, ``fused``, ``nis``) cover everything since the last ``propagate``.
+
+Dynamics-mode reset (a decision the paper leaves open): ``omega_dy`` is the nominal rate and is
+corrected with the estimated ``domega`` after each update (error-state reset,
+``omega_dy <- omega_dy - domega``), so the linearisation of eq. (10) stays about the best rate
+over a long eclipse. The reported ``domega_B`` (``dw_*`` in the estimate CSV) is the **running sum
+of those corrections since the dynamics model was (re)started** (filter start, or eclipse entry
+for the hybrid): ``omega_dy = Euler-only prediction - domega_B`` to first order, i.e. minus the
+rate change that the known torque does not explain (the disturbance's integrated effect plus the
+initial rate error). It is NaN when the filter has no dynamics state.
+
+Robustness (issue item 6), per sensor and counted in :attr:`AttitudeFilter.counters`:
+
+* NaN/inf samples are skipped (``nan_skipped``); a sample older than the filter time is skipped
+  (``time_skipped``).
+* Chi-square innovation gate on every measurement (3 dof, probability ``gate_prob``): a gated
+  sample is counted in ``rejected[sensor]`` and not fused.
+* A sun vector flagged valid but inconsistent with the magnetometer (the angle between the
+  body vectors differs from the angle between their references by more than
+  ``sun_mag_angle_tol_rad``; attitude-independent, so it works before initialisation too) is
+  rejected (``rejected['sun']`` and ``sun_inconsistent``).
+* Stuck gyro axis: an axis whose raw output is bit-identical for ``stuck_window_s`` while another
+  axis changes is flagged (``stuck_events``; :attr:`stuck_axes`). Then: the hybrid runs the
+  dynamics-aided mode whatever the sun does (the model replaces the dead axis) and every filter
+  in the dynamics mode drops that axis from the eq.-(7)/(6) measurement; in the gyro-driven mode
+  (the conventional filter cannot do without the gyro) the axis' rate is kept but its attitude
+  process noise is raised by ``stuck_rate_sigma_rad_s`` so the vector measurements dominate.
+  The flag clears when the axis changes again.
+* Divergence: ``diverge_consecutive`` vector measurements gated out in a row, or a 1-sigma
+  attitude above ``sigma_att_limit_rad``, declares divergence (``resets``): the attitude
+  covariance is re-inflated to ``reinit_att_sigma_rad`` (cross-covariances cleared) so that the
+  magnetometer is accepted again ("mag-only keep"), and the attitude is re-initialised by TRIAD
+  from the next consistent sun + mag pair.
+* Long runs: every covariance update is Joseph form and symmetrised; the quaternion is
+  renormalised after every propagation and reset.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ads.config import SNUSAT1, SpacecraftSpec
+from ads.filters import equations as eq
+from ads.filters.equations import ATT, BIAS, DOMEGA
+from ads.filters.tuning import FilterTuning, chi2_quantile
+from ads.rotations import triad
+from ads.samples import Estimate
+
+__all__ = ["AttitudeFilter", "ConventionalMEKF", "BiasAidedMEKF", "DynamicsAidedFilter",
+           "HybridFilter", "MODE_CODES"]
+
+MODE_CODES = {"init": 0, "sun": 1, "eclipse": 2}
+_I3 = np.eye(3)
+
+
+class AttitudeFilter:
+    """Shared engine. Use a subclass (or :func:`ads.filters.make_filter`)."""
+
+    name = "base"
+    #: filter uses the 9-state dynamics mode when the sun is valid / invalid
+    _dyn_in_sun = False
+    _dyn_in_eclipse = False
+    #: bias-only aid of eq. (6) in eclipse (gyro-driven mode)
+    _bias_aid = False
+
+    def __init__(self, tuning: FilterTuning, spacecraft: SpacecraftSpec = SNUSAT1, fast: bool = True):
+        self.tuning = tuning
+        self.J_diag = np.asarray(spacecraft.J_kg_m2, dtype=float)
+        self.gate3 = chi2_quantile(tuning.gate_prob, 3)
+        self._gate_by_dof = {m: chi2_quantile(tuning.gate_prob, m) for m in (1, 2, 3)}
+        self._arw2 = tuning.gyro_arw_rad_sqrt_s ** 2
+        self._rrw2 = tuning.gyro_rrw_rad_s_sqrt_s ** 2
+        self._r_gyro = tuning.gyro_dyn_sigma_rad_s ** 2
+        self._r_gyro_diag = np.full(3, self._r_gyro)
+        self._stuck_var = np.zeros(3)
+        self._stuck_n = max(2, int(round(tuning.stuck_window_s * 20.0)))  # refined on first dt
+        self._kernels = None
+        if fast:
+            from ads.filters import _kernels
+            self._kernels = _kernels.load()
+        # Nominal state
+        self.t_s = math.nan
+        self.q_ib = np.array([1.0, 0.0, 0.0, 0.0])
+        self.bias_B = np.zeros(3)
+        self.omega_dy_B = np.zeros(3)
+        self.omega_B = np.zeros(3)          # best rate estimate (gyro - bias, or omega_dy)
+        self.domega_sum_B = np.zeros(3)     # running sum of omega_dy corrections (see module doc)
+        self.P = np.zeros((9, 9))
+        self.n = 6
+        self._dx = np.zeros(9)
+        self.initialized = False
+        self.forced_mode: str | None = None
+        # Sensor bookkeeping
+        self._g_prev: np.ndarray | None = None
+        self._g_last: np.ndarray | None = None
+        self._same = [0, 0, 0]
+        self.stuck_axes = [False, False, False]
+        self._sun_flag = False
+        self._t_sun_ok = -math.inf
+        self._last_sun = None   # (t, sun_B unit, sun_I unit)
+        self._last_mag = None   # (t, mag_B unit, mag_I unit)
+        self._omega_aid: np.ndarray | None = None
+        self._consec_rej = 0
+        self._pending_reinit = False
+        self._dt_nominal = math.nan
+        # Counters (cumulative) and per-step outputs
+        self.counters = {
+            "steps": 0, "fused": 0, "resets": 0, "stuck_events": 0, "sun_inconsistent": 0,
+            "time_skipped": 0, "mode_switches": 0,
+            "rejected": {"sun": 0, "mag": 0, "gyro": 0},
+            "nan_skipped": {"sun": 0, "mag": 0, "gyro": 0},
+        }
+        self._step_rejected = 0
+        self._step_fused = 0
+        self._step_nis = math.nan
+        self._step_dof = 0
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def mode(self) -> str:
+        if not self.initialized:
+            return "init"
+        return "eclipse" if self.sun_invalid(self.t_s) else "sun"
+
+    def sun_invalid(self, t_s: float) -> bool:
+        """Sun judged unusable: forced, last sample flagged invalid, or none valid for > timeout."""
+        if self.forced_mode == "eclipse":
+            return True
+        if self.forced_mode == "sun":
+            return False
+        return (not self._sun_flag) or (t_s - self._t_sun_ok > self.tuning.sun_timeout_s)
+
+    def force_mode(self, mode: str | None) -> None:
+        """Ground command: ``"sun"``, ``"eclipse"`` or ``None`` (automatic)."""
+        if mode not in (None, "sun", "eclipse"):
+            raise ValueError(f"forced mode must be 'sun', 'eclipse' or None, not {mode!r}")
+        self.forced_mode = mode
+
+    def initialize(self, t_s: float, q_ib, bias_B=None, omega_B=None) -> None:
+        """Start the filter at ``t_s`` with attitude ``q_ib`` (body -> ECI).
+
+        ``bias_B`` (rad/s) defaults to zero with the tuning's ``p0_bias``; ``omega_B`` (rad/s,
+        dynamics mode) defaults to the last gyro sample minus the bias, else zero.
+        """
+        q = np.asarray(q_ib, dtype=float)
+        self.q_ib[:] = q / np.linalg.norm(q)
+        self.bias_B[:] = 0.0 if bias_B is None else bias_B
+        tu = self.tuning
+        self.P[:] = 0.0
+        self.P[ATT, ATT] = tu.p0_att_rad ** 2 * _I3
+        self.P[BIAS, BIAS] = tu.p0_bias_rad_s ** 2 * _I3
+        self.n = 6
+        self.t_s = float(t_s)
+        self._pending_reinit = False
+        self._consec_rej = 0
+        if self._wants_dynamics(self.t_s):
+            self._enter_dynamics(omega_B)
+            self.initialized = True
+        else:
+            self.initialized = True
+            self.omega_B[:] = (self._g_last - self.bias_B) if (omega_B is None and self._g_last is not None) \
+                else (0.0 if omega_B is None else omega_B)
+
+    def propagate(self, t_s: float, gyro_B, tau_ctrl_B=None) -> None:
+        """Advance to ``t_s`` with one gyro sample ``gyro_B`` (rad/s, body).
+
+        Gyro-driven mode: attitude by the mean of the previous and this bias-corrected sample.
+        Dynamics mode: ``omega_dy`` by RK4 of Euler's equation (8) with the known control torque
+        ``tau_ctrl_B`` (N m, body; None = zero) held over the step, attitude by ``omega_dy``
+        (eq. 11-2), then the eq.-(7) update with this sample.
+        """
+        self._step_rejected = 0
+        self._step_fused = 0
+        self._step_nis = math.nan
+        self._step_dof = 0
+        g = np.asarray(gyro_B, dtype=float)
+        c = self.counters
+        if not (math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2])):
+            c["nan_skipped"]["gyro"] += 1
+            return
+        if not self.initialized:
+            self._g_prev = self._g_last = g.copy()
+            return
+        dt = t_s - self.t_s
+        if not dt > 0.0:
+            if dt < 0.0 or dt != dt:
+                c["time_skipped"] += 1
+            return
+        if self._dt_nominal != self._dt_nominal:
+            self._dt_nominal = dt
+            self._stuck_n = max(2, int(round(self.tuning.stuck_window_s / dt)))
+        self._check_stuck(g)
+        c["steps"] += 1
+        want_dyn = self._wants_dynamics(t_s)
+        if want_dyn and self.n == 6:
+            self._g_last = g  # the augmentation uses the newest sample
+            self._enter_dynamics(None)
+        elif not want_dyn and self.n == 9:
+            self._leave_dynamics()
+        tau = None if tau_ctrl_B is None else np.asarray(tau_ctrl_B, dtype=float)
+        if tau is not None and not np.all(np.isfinite(tau)):
+            tau = None
+        if self.n == 6:
+            g_prev = self._g_prev if self._g_prev is not None else g
+            w_mid = 0.5 * (g_prev + g) - self.bias_B
+            self._prop_conv(dt, w_mid)
+            self.omega_B[:] = g - self.bias_B
+            if self._bias_aid and self.sun_invalid(t_s):
+                if self._omega_aid is None:
+                    self._omega_aid = self.omega_B.copy()   # rate estimate at eclipse entry
+                else:
+                    self._omega_aid = self._rk4_sub(self._omega_aid, dt, tau)
+                    self._fuse_gyro(g - self.bias_B - self._omega_aid, with_domega=False)
+            else:
+                self._omega_aid = None
+        else:
+            self._prop_dyn(dt, tau)
+            self._fuse_gyro(g - self.bias_B - self.omega_dy_B, with_domega=True)
+            self.omega_B[:] = self.omega_dy_B
+        self._g_prev = g.copy()
+        self._g_last = self._g_prev
+        self.t_s = float(t_s)
+        if self.initialized and math.sqrt(max(self.P[0, 0], self.P[1, 1], self.P[2, 2])) \
+                > self.tuning.sigma_att_limit_rad:
+            self._declare_divergence()
+
+    def update_sun(self, t_s: float, sun_B, sun_I, valid: bool = True) -> bool:
+        """Fuse a sun unit vector (body) with its ECI reference, eq. (4). Returns True if fused.
+
+        ``valid=False`` (no sun in the field of view, eclipse) only informs the mode logic.
+        """
+        if not valid:
+            self._sun_flag = False
+            return False
+        b, r, _ = self._unit_pair(sun_B, sun_I, "sun")
+        if b is None:
+            return False
+        m = self._last_mag
+        if m is not None and abs(t_s - m[0]) <= self.tuning.pair_window_s:
+            ang_b = math.acos(max(-1.0, min(1.0, float(b @ m[1]))))
+            ang_r = math.acos(max(-1.0, min(1.0, float(r @ m[2]))))
+            if abs(ang_b - ang_r) > self.tuning.sun_mag_angle_tol_rad:
+                self.counters["rejected"]["sun"] += 1
+                self.counters["sun_inconsistent"] += 1
+                self._step_rejected += 1
+                return False
+        self._last_sun = (t_s, b, r)
+        if not self.initialized or self._pending_reinit:
+            if self._try_pair_init(t_s):
+                self._sun_ok(t_s)
+                return True
+            if not self.initialized:
+                return False
+        return self._fuse_vector(b, r, self.tuning.sun_sigma_rad, "sun", t_s)
+
+    def update_mag(self, t_s: float, mag_B, mag_I) -> bool:
+        """Fuse a magnetometer sample (T, body) with the field model (T, ECI), eq. (5)."""
+        b, r, nb = self._unit_pair(mag_B, mag_I, "mag")
+        if b is None:
+            return False
+        self._last_mag = (t_s, b, r)
+        if not self.initialized or self._pending_reinit:
+            if self._try_pair_init(t_s):
+                return True
+            if not self.initialized:
+                return False
+        return self._fuse_vector(b, r, self.tuning.mag_sigma_T / nb, "mag", t_s)
+
+    def _unit_pair(self, body, ref, kind: str):
+        """Unit body and reference vectors and the body norm; (None, None, 0) counted if unusable."""
+        b = np.asarray(body, dtype=float)
+        r = np.asarray(ref, dtype=float)
+        nb = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        nr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        if not (math.isfinite(nb) and math.isfinite(nr)) or nb == 0.0 or nr == 0.0:
+            self.counters["nan_skipped"][kind] += 1
+            return None, None, 0.0
+        return b / nb, r / nr, nb
+
+    def estimate(self) -> Estimate:
+        """The current estimate (copies; allocation here is fine, it is not the hot path)."""
+        n = self.n
+        return Estimate(
+            t_s=self.t_s, q_ib=self.q_ib.copy(), omega_B=self.omega_B.copy(),
+            bias_B=self.bias_B.copy(),
+            domega_B=self.domega_sum_B.copy() if n == 9 else np.full(3, np.nan),
+            P=self.P[:n, :n].copy(), mode=self.mode, nis=self._step_nis, nis_dof=self._step_dof,
+            rejected=self._step_rejected, fused=self._step_fused)
+
+    def write_row(self, out: np.ndarray) -> None:
+        """Write the estimate into a preallocated float row (the estimate CSV's numeric columns).
+
+        Layout: ``q_w..q_z (4), w (3), bias (3), dw (3, NaN if none), sigma_att (3), nis,
+        rejected, mode code`` (:data:`MODE_CODES`): 19 values.
+        """
+        out[0:4] = self.q_ib
+        out[4:7] = self.omega_B
+        out[7:10] = self.bias_B
+        if self.n == 9:
+            out[10:13] = self.domega_sum_B
+        else:
+            out[10:13] = math.nan
+        P = self.P
+        out[13] = math.sqrt(P[0, 0])
+        out[14] = math.sqrt(P[1, 1])
+        out[15] = math.sqrt(P[2, 2])
+        out[16] = self._step_nis
+        out[17] = self._step_rejected
+        out[18] = MODE_CODES[self.mode]
+
+    # ------------------------------------------------------------------ mode logic
+
+    def _wants_dynamics(self, t_s: float) -> bool:
+        return self._dyn_in_eclipse if self.sun_invalid(t_s) else self._dyn_in_sun
+
+    def _enter_dynamics(self, omega_B) -> None:
+        """6 -> 9: ``omega_dy`` from the bias-corrected gyro, covariance of eq.-(7) consistency."""
+        if self.n == 9:
+            return
+        if omega_B is not None:
+            self.omega_dy_B[:] = omega_B
+            self.P[:, DOMEGA] = 0.0
+            self.P[DOMEGA, :] = 0.0
+            self.P[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
+        elif self._g_last is not None:
+            self.omega_dy_B[:] = self._g_last - self.bias_B
+            self.P[:, :] = eq.augment_dynamics(self.P[:6, :6], self._r_gyro)
+        else:
+            self.omega_dy_B[:] = 0.0
+            self.P[:, DOMEGA] = 0.0
+            self.P[DOMEGA, :] = 0.0
+            self.P[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
+        self.omega_B[:] = self.omega_dy_B
+        self.domega_sum_B[:] = 0.0
+        if self.initialized and self.n != 9:
+            self.counters["mode_switches"] += 1
+        self.n = 9
+
+    def _leave_dynamics(self) -> None:
+        """9 -> 6: marginalise (the attitude and bias and their covariance are untouched)."""
+        self.P[:, DOMEGA] = 0.0
+        self.P[DOMEGA, :] = 0.0
+        self.n = 6
+        self.counters["mode_switches"] += 1
+
+    def _sun_ok(self, t_s: float) -> None:
+        self._sun_flag = True
+        self._t_sun_ok = t_s
+
+    # ------------------------------------------------------------------ robustness
+
+    def _check_stuck(self, g: np.ndarray) -> None:
+        p = self._g_prev
+        if p is None:
+            return
+        same = self._same
+        for i in range(3):
+            same[i] = same[i] + 1 if g[i] == p[i] else 0
+        n = self._stuck_n
+        for i in range(3):
+            moving_other = any(same[j] < n for j in range(3) if j != i)
+            stuck = same[i] >= n and moving_other
+            if stuck and not self.stuck_axes[i]:
+                self.counters["stuck_events"] += 1
+            if not stuck and same[i] < n:
+                self.stuck_axes[i] = False
+            elif stuck:
+                self.stuck_axes[i] = True
+
+    def _declare_divergence(self) -> None:
+        self.counters["resets"] += 1
+        s2 = self.tuning.reinit_att_sigma_rad ** 2
+        self.P[ATT, :] = 0.0
+        self.P[:, ATT] = 0.0
+        self.P[ATT, ATT] = s2 * _I3
+        self._pending_reinit = True
+        self._consec_rej = 0
+
+    def _try_pair_init(self, t_s: float) -> bool:
+        s, m = self._last_sun, self._last_mag
+        w = self.tuning.pair_window_s
+        if s is None or m is None or abs(s[0] - m[0]) > w or abs(t_s - s[0]) > w or abs(t_s - m[0]) > w:
+            return False
+        try:
+            q = triad(s[1], m[1], s[2], m[2])
+        except ValueError:
+            return False  # sun and field (anti)parallel: wait for a better pair
+        self._sun_ok(s[0])
+        if not self.initialized:
+            self.initialize(t_s, q)
+        else:
+            self.q_ib[:] = q
+            self._pending_reinit = False
+            self._consec_rej = 0
+        return True
+
+    # ------------------------------------------------------------------ the hot operations
+
+    def _rk4_sub(self, omega, dt, tau):
+        nsub = max(1, int(math.ceil(dt / self.tuning.max_substep_s)))
+        h = dt / nsub
+        for _ in range(nsub):
+            omega = eq.euler_rk4(omega, h, self.J_diag, tau)
+        return omega
+
+    def _prop_conv(self, dt: float, w_mid: np.ndarray) -> None:
+        stuck_var = 0.0
+        if self.stuck_axes[0] or self.stuck_axes[1] or self.stuck_axes[2]:
+            stuck_var = self.tuning.stuck_rate_sigma_rad_s ** 2 * dt
+        k = self._kernels
+        if k is not None:
+            sv = self._stuck_var
+            for i in range(3):
+                sv[i] = stuck_var if self.stuck_axes[i] else 0.0
+            k.prop_conv(self.q_ib, self.P, w_mid, dt, self._arw2, self._rrw2, sv)
+            return
+        self.q_ib[:] = eq.propagate_quat(self.q_ib, w_mid, dt)
+        Phi = eq.transition_conventional(w_mid, dt)
+        Q = eq.process_noise_conventional(dt, self._arw2, self._rrw2)
+        for i in range(3):
+            if self.stuck_axes[i]:
+                Q[i, i] += stuck_var
+        self.P[:6, :6] = eq.symmetrize(Phi @ self.P[:6, :6] @ Phi.T + Q)
+
+    def _prop_dyn(self, dt: float, tau) -> None:
+        nsub = max(1, int(math.ceil(dt / self.tuning.max_substep_s)))
+        h = dt / nsub
+        k = self._kernels
+        for _ in range(nsub):
+            if k is not None:
+                k.prop_dyn(self.q_ib, self.omega_dy_B, self.P, h, self.J_diag,
+                           _ZERO3 if tau is None else tau, self._rrw2, self.tuning.q_dy_rad2_s3)
+                continue
+            w0 = self.omega_dy_B
+            w1 = eq.euler_rk4(w0, h, self.J_diag, tau)
+            w_mid = 0.5 * (w0 + w1)
+            self.q_ib[:] = eq.propagate_quat(self.q_ib, w_mid, h)
+            Phi = eq.transition_dynamics(w_mid, h, self.J_diag)
+            Q = eq.process_noise_dynamics(h, self._rrw2, self.tuning.q_dy_rad2_s3)
+            self.P[:, :] = eq.symmetrize(Phi @ self.P @ Phi.T + Q)
+            self.omega_dy_B[:] = w1
+
+    def _fuse_gyro(self, y: np.ndarray, with_domega: bool) -> None:
+        """Eq. (7) (``with_domega``) or eq. (6): ``y = omega_gy - b_est - omega_dy`` (rad/s)."""
+        H = eq.H_GYRO_DYN if with_domega else eq.H_BIAS_ONLY
+        if self.stuck_axes[0] or self.stuck_axes[1] or self.stuck_axes[2]:
+            rows = [i for i in range(3) if not self.stuck_axes[i]]
+            if not rows:
+                return
+            H = H[rows]
+            y = y[rows]
+        m = H.shape[0]
+        n = self.n
+        gate = self._gate_by_dof[m]
+        k = self._kernels
+        if k is not None:
+            d2 = k.update(self.P, n, H, self._r_gyro_diag[:m], y, self._dx, gate)
+        else:
+            R = self._r_gyro * np.eye(m)
+            K, S = eq.kalman_gain(self.P[:n, :n], H, R)
+            d2 = float(eq.nis(y, S))
+            if d2 <= gate:
+                self._dx[:n] = K @ y
+                self.P[:n, :n] = eq.joseph(self.P[:n, :n], K, H, R)
+        if not d2 <= gate:
+            self.counters["rejected"]["gyro"] += 1
+            self._step_rejected += 1
+            return
+        self._apply(d2, m)
+
+    def _fuse_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, kind: str, t_s: float) -> bool:
+        """Unit-vector measurement (4)/(5) with H of (12)/(13) in body form; ``R = sigma^2 I3``."""
+        n = self.n
+        k = self._kernels
+        if k is not None:
+            d2 = k.update_vector(self.q_ib, self.P, n, b, r, sigma, self._dx, self.gate3)
+        else:
+            pred = eq.vector_predict(self.q_ib, r)
+            H = eq.vector_jacobian(pred, n)
+            R = sigma * sigma * _I3
+            K, S = eq.kalman_gain(self.P[:n, :n], H, R)
+            d2 = float(eq.nis(b - pred, S))
+            if d2 <= self.gate3:
+                self._dx[:n] = K @ (b - pred)
+                self.P[:n, :n] = eq.joseph(self.P[:n, :n], K, H, R)
+        if not d2 <= self.gate3:
+            self.counters["rejected"][kind] += 1
+            self._step_rejected += 1
+            self._consec_rej += 1
+            if self._consec_rej >= self.tuning.diverge_consecutive:
+                self._declare_divergence()
+            return False
+        self._consec_rej = 0
+        self._apply(d2, 3)
+        if kind == "sun":
+            self._sun_ok(t_s)
+            if self.n == 9 and not self._wants_dynamics(t_s):
+                # The first 6 rows of a 9-state update whose H has no DOMEGA column equal the
+                # 6-state update on the marginal, so update-then-marginalise is exact.
+                self._leave_dynamics()
+        return True
+
+    def _apply(self, d2: float, dof: int) -> None:
+        """Error-state reset after a fused measurement (multiplicative attitude, additive rest)."""
+        dx = self._dx
+        k = self._kernels
+        if k is not None:
+            k.apply_reset(self.q_ib, self.bias_B, self.omega_dy_B, self.domega_sum_B, dx, self.n)
+        else:
+            self.q_ib[:] = eq.reset_attitude(self.q_ib, dx[ATT])
+            self.bias_B += dx[BIAS]
+            if self.n == 9:
+                self.omega_dy_B -= dx[DOMEGA]
+                self.domega_sum_B += dx[DOMEGA]
+        if self.n == 9:
+            self.omega_B[:] = self.omega_dy_B
+        elif self._g_last is not None:
+            self.omega_B[:] = self._g_last - self.bias_B
+        self._step_fused += 1
+        self.counters["fused"] += 1
+        self._step_nis = d2
+        self._step_dof = dof
+
+
+_ZERO3 = np.zeros(3)
+
+
+class ConventionalMEKF(AttitudeFilter):
+    """Paper 2.1: 6-state multiplicative EKF, gyro propagation, sun + mag; mag alone without sun."""
+
+    name = "conventional"
+
+
+class BiasAidedMEKF(AttitudeFilter):
+    """The earlier-work baseline of eq. (6): conventional, plus in eclipse the gyro minus an
+    uncorrected Euler-propagated rate (started from the rate estimate at eclipse entry) fused as a
+    bias-only measurement ``H = [0, I]``. The disturbance's effect on the rate leaks into the
+    bias: this is what the paper argues against."""
+
+    name = "bias-aided"
+    _bias_aid = True
+
+
+class DynamicsAidedFilter(AttitudeFilter):
+    """Paper 2.2: 9 states, attitude propagated with the Euler rate ``omega_dy`` (RK4, known
+    control torque), the gyro fused through eq. (7); H of (12) with the sun, (13) without."""
+
+    name = "dynamics"
+    _dyn_in_sun = True
+    _dyn_in_eclipse = True
+
+
+class HybridFilter(AttitudeFilter):
+    """Paper Fig. 1: conventional while the sun sensor is valid, dynamics-aided when it is not
+    (or when a gyro axis is stuck), carrying state and covariance across each switch: 9 -> 6
+    marginalises; 6 -> 9 starts ``omega_dy`` from the bias-corrected gyro with
+    ``P_ww = P_bb + sigma_gyro^2 I`` and cross-covariance ``P_b``, see
+    :func:`ads.filters.equations.augment_dynamics`. Modes ``"sun"`` (6 states) and
+    ``"eclipse"`` (9 states)."""
+
+    name = "hybrid"
+    _dyn_in_eclipse = True
+
+    @property
+    def mode(self) -> str:
+        if not self.initialized:
+            return "init"
+        return "eclipse" if self.n == 9 else "sun"
+
+    def _wants_dynamics(self, t_s: float) -> bool:
+        return self.sun_invalid(t_s) or any(self.stuck_axes)

@@ -1,0 +1,142 @@
+"""Filter tuning: one frozen dataclass derived from the sensor specs of :mod:`ads.config`.
+
+Q_dy units (the paper gives none): **continuous power spectral density, rad^2/s^3 per axis**, of
+the unmodelled angular acceleration ``J^-1 d_tau`` in eq. (11-5); ``||Q_dy||`` is its spectral
+norm, i.e. ``q_dy`` itself since ``Q_dy = q_dy I``. The rate-error variance it adds per step is
+``q_dy * dt``.
+
+Default ``q_dy`` and why: the unmodelled acceleration is the disturbance torque over the smallest
+moment, ``a = tau_d / I_min``. With ``tau_d = 5e-7 N m`` (Table 3's total) and
+``I_min = 0.003 kg m^2``, ``a = 1.7e-4 rad/s^2``. A random walk of PSD ``q`` has a 1-sigma growth
+``sqrt(q T)`` over ``T``; asking it to cover the deterministic drift ``a T`` of the rate over one
+second (a few gyro samples, the horizon over which the gyro-minus-dynamics measurement checks the
+model) gives ``q = a^2 * 1 s = 2.8e-8 rad^2/s^3``. It is a physical prior, not a value fitted to
+the study's results; the sweep of docs/filters.md shows the sensitivity.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from ads.config import DEG, SNUSAT1, SensorSuite, SUITE_DEFAULT
+
+TAU_D_NOMINAL_N_M = 5e-7                    # Table 3: total disturbance, N m
+Q_DY_DEFAULT = (TAU_D_NOMINAL_N_M / min(SNUSAT1.J_kg_m2)) ** 2 * 1.0   # rad^2/s^3, see docstring
+
+
+@dataclass(frozen=True)
+class FilterTuning:
+    """Everything a filter is tuned with. SI units; the unit is in each name.
+
+    Noise
+        ``gyro_arw_rad_sqrt_s``: gyro white-rate noise (ARW), rad/s^0.5 (propagation noise of the
+        conventional filter). ``gyro_rrw_rad_s_sqrt_s``: bias random walk, rad/s^1.5.
+        ``gyro_dyn_sigma_rad_s``: 1-sigma per axis of the gyro-minus-dynamics measurement (7)/(6),
+        the white noise of one gyro sample (ARW * sqrt(rate)), rad/s.
+        ``sun_sigma_rad``: 1-sigma of the sun unit vector per axis (R = sigma^2 I3).
+        ``mag_sigma_T``: 1-sigma magnetometer error per axis, white noise and residual hard-iron
+        bias combined (the bias is not a state: it is treated as noise), T; divided by |B| per
+        sample it gives the direction sigma in rad.
+        ``q_dy_rad2_s3``: PSD of ``J^-1 d_tau`` (module docstring).
+    Initial covariance
+        ``p0_att_rad``, ``p0_bias_rad_s``, ``p0_domega_rad_s`` (1-sigma per axis; ``p0_domega``
+        applies when the rate is given, not derived from the gyro).
+    Robustness
+        ``gate_prob``: chi-square gate probability of the innovation test (3 dof per vector).
+        ``sun_timeout_s``: sun judged invalid after this long without a valid sun sample.
+        ``pair_window_s``: sun and mag samples closer than this form a TRIAD pair.
+        ``sun_mag_angle_tol_rad``: a valid-flagged sun vector whose angle to the magnetic field
+        differs by more than this from the reference angle is rejected (attitude-independent).
+        ``stuck_window_s``: an axis whose raw output is bit-identical this long while another
+        axis moves is flagged stuck. ``stuck_rate_sigma_rad_s``: 1-sigma rate error assumed on a
+        stuck axis when it must still be used (gyro-driven mode).
+        ``diverge_consecutive``: this many vector measurements gated out in a row (no acceptance
+        in between) declares divergence; ``sigma_att_limit_rad``: so does a 1-sigma attitude
+        above this. ``reinit_att_sigma_rad``: the attitude sigma restored on divergence.
+        ``max_substep_s``: the dynamics model is integrated in steps no longer than this.
+    """
+
+    gyro_arw_rad_sqrt_s: float
+    gyro_rrw_rad_s_sqrt_s: float
+    gyro_dyn_sigma_rad_s: float
+    sun_sigma_rad: float
+    mag_sigma_T: float
+    q_dy_rad2_s3: float = Q_DY_DEFAULT
+    p0_att_rad: float = 5.0 * DEG
+    p0_bias_rad_s: float = 0.05 * DEG
+    p0_domega_rad_s: float = 0.5 * DEG
+    gate_prob: float = 0.999
+    sun_timeout_s: float = 2.0
+    pair_window_s: float = 0.2
+    sun_mag_angle_tol_rad: float = 3.0 * DEG
+    stuck_window_s: float = 2.0
+    stuck_rate_sigma_rad_s: float = 1.0 * DEG
+    diverge_consecutive: int = 50
+    sigma_att_limit_rad: float = 50.0 * DEG
+    reinit_att_sigma_rad: float = 30.0 * DEG
+    max_substep_s: float = 0.25
+
+    def __post_init__(self):
+        for name in ("gyro_arw_rad_sqrt_s", "gyro_dyn_sigma_rad_s", "sun_sigma_rad", "mag_sigma_T",
+                     "p0_att_rad", "p0_bias_rad_s", "p0_domega_rad_s", "sun_timeout_s",
+                     "max_substep_s", "reinit_att_sigma_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"FilterTuning.{name} must be a positive finite number, got {v!r}")
+        for name in ("gyro_rrw_rad_s_sqrt_s", "q_dy_rad2_s3"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"FilterTuning.{name} must be finite and >= 0, got {v!r}")
+        if not 0.5 < self.gate_prob < 1.0:
+            raise ValueError(f"FilterTuning.gate_prob must be in (0.5, 1), got {self.gate_prob!r}")
+
+    @classmethod
+    def from_suite(cls, suite: SensorSuite = SUITE_DEFAULT, q_dy: float | None = None,
+                   **overrides) -> "FilterTuning":
+        """Tuning matched to a sensor suite of :mod:`ads.config` (the grade the log was made with).
+
+        ``q_dy``: PSD of ``J^-1 d_tau`` in rad^2/s^3 (None: :data:`Q_DY_DEFAULT`).
+        """
+        g = suite.gyro
+        t = cls(
+            gyro_arw_rad_sqrt_s=g.arw_rad_sqrt_s,
+            gyro_rrw_rad_s_sqrt_s=g.rrw_rad_s_sqrt_s,
+            gyro_dyn_sigma_rad_s=g.white_sigma_rad_s(),
+            sun_sigma_rad=suite.sun.noise_rad,
+            mag_sigma_T=math.hypot(suite.mag.noise_T, suite.mag.bias_sigma_T),
+            q_dy_rad2_s3=Q_DY_DEFAULT if q_dy is None else float(q_dy),
+            p0_bias_rad_s=max(g.bias_init_sigma_rad_s, 1e-6),
+        )
+        return replace(t, **overrides) if overrides else t
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    """Quantile of the chi-square distribution (integer ``dof``), by bisection on its CDF.
+
+    Pure Python (the flight side has no SciPy); accurate to 1e-10 in x.
+    """
+    def cdf(x: float) -> float:
+        # Regularised lower incomplete gamma P(dof/2, x/2) by its series (converges for all x).
+        a, z = 0.5 * dof, 0.5 * x
+        if z <= 0.0:
+            return 0.0
+        term = 1.0 / a
+        total = term
+        n = 1
+        while abs(term) > 1e-16 * abs(total) and n < 10000:
+            term *= z / (a + n)
+            total += term
+            n += 1
+        return math.exp(-z + a * math.log(z) - math.lgamma(a)) * total
+
+    lo, hi = 0.0, 10.0 * dof + 100.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-10:
+            break
+    return 0.5 * (lo + hi)
