@@ -1,0 +1,281 @@
+"""The ground station: the receive loop and the sinks it feeds, live or from a ``.tlog``.
+
+Layers (fprime-gds style): :class:`ground.receiver.Receiver` turns link bytes into packets;
+:class:`Pipeline` hands each packet to the sinks — the ``.tlog`` recorder first (the source of
+truth: it is written before anything else can fail), then link statistics, the Rerun view, the
+alarm table and the pass export. Replay builds the same :class:`Pipeline` without a recorder and
+feeds it :func:`ground.receiver.packets_from_tlog`, so it shows and raises exactly what the live
+pass did.
+
+Rerun sinks (:func:`open_recording`): an ``.rrd`` file, a spawned viewer, or a served gRPC
+stream. ``rerun.serve_grpc`` of the SDK binds every interface (0.0.0.0, checked with ``ss
+-ltn`` on rerun-sdk 0.41.0) and has no bind option, so ``--serve`` instead starts the ``rerun``
+CLI as a server-only proxy (``rerun --serve-grpc --bind ADDR --port PORT``) on 127.0.0.1 unless
+an address is given, and the recording streams to it. A viewer that is not there (nothing
+listening, no display for ``--spawn``) is reported in the log and changes nothing else: the
+``.tlog`` and the ``.rrd`` are still written.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ground.alarms import AlarmTable, link_signals, signals_from
+from ground.decode import DecodeError, decode, onboard_time_s
+from ground.linkstats import LinkStats
+from ground.receiver import LinkEvent, Packet, PacketKind
+
+log = logging.getLogger("ground")
+
+APP_ID = "cubesat-ads"
+DEFAULT_SERVE = "127.0.0.1:9876"
+
+
+@dataclass
+class Pipeline:
+    """Sinks for packets. Every sink is optional; none reads a clock (packet times only).
+
+    ``link_report_s``: period (s of receive time) of link-statistics reports to the view, the
+    export and the alarms.
+    """
+
+    recorder: object = None          # ground.recorder.TlogWriter
+    view: object = None              # ground.view.TelemetryView
+    alarms: AlarmTable | None = None
+    exporter: object = None          # ground.export.PassExporter
+    stats: LinkStats = field(default_factory=LinkStats)
+    link_report_s: float = 1.0
+    bad_report_s: float = 10.0
+    decoded: int = 0                 # messages of the dialect received (OK packets)
+    undecodable: int = 0
+    alarm_events: list = field(default_factory=list)
+    _next_report_s: float | None = None
+    _bad_since_report: dict = field(default_factory=dict)
+    _next_bad_report_s: float = 0.0
+
+    def handle_packet(self, p: Packet) -> None:
+        if self.recorder is not None and p.recordable:
+            self.recorder.write(p.raw, p.recv_time_s)
+        self.stats.update(p)
+        t = p.recv_time_s
+        if p.kind is PacketKind.OK:
+            self._handle_message(p.msg, t)
+        elif p.kind is not PacketKind.UNKNOWN:
+            self._bad_packet(p)
+        if self._next_report_s is None:
+            self._next_report_s = t
+        if t >= self._next_report_s:
+            self.report_link(t)
+            self._next_report_s = t + self.link_report_s
+
+    def _handle_message(self, msg, t: float) -> None:
+        name = msg.get_type()
+        try:
+            d = decode(msg)
+        except DecodeError as exc:
+            self.undecodable += 1
+            if self.undecodable == 1:
+                log.warning("cannot decode %s", exc)
+                if self.view is not None:
+                    self.view.log_event("link", f"cannot decode: {exc}", "WARN", t)
+            return
+        self.decoded += 1
+        if d is None:
+            return
+        t_on = onboard_time_s(msg)
+        if self.view is not None:
+            self.view.handle_decoded(name, d, t_on, t)
+        if self.exporter is not None:
+            self.exporter.handle_decoded(name, d, t_on, t)
+        if self.alarms is not None:
+            sig = signals_from(name, d)
+            if sig:
+                self._alarm_events(self.alarms.evaluate(sig, t_on if t_on is not None else t, t, t_on))
+
+    def _bad_packet(self, p: Packet) -> None:
+        """Say so, without flooding: the first of each kind at once, then a count every 10 s."""
+        k = p.kind.value
+        first = self.stats.counts[p.kind] == 1
+        self._bad_since_report[k] = self._bad_since_report.get(k, 0) + 1
+        if first:
+            text = f"first {k} packet ({len(p.raw)} bytes): {getattr(p.msg, 'reason', '')}"
+            log.warning(text)
+            if self.view is not None:
+                self.view.log_event("link", text, "WARN", p.recv_time_s)
+            self._bad_since_report[k] = 0
+        elif p.recv_time_s >= self._next_bad_report_s:
+            self._flush_bad(p.recv_time_s)
+
+    def _flush_bad(self, t: float) -> None:
+        parts = [f"{n} {k}" for k, n in self._bad_since_report.items() if n]
+        if parts:
+            text = "bad packets in the last interval: " + ", ".join(parts)
+            log.warning(text)
+            if self.view is not None:
+                self.view.log_event("link", text, "WARN", t)
+        self._bad_since_report.clear()
+        self._next_bad_report_s = t + self.bad_report_s
+
+    def _alarm_events(self, events) -> None:
+        for ev in events:
+            self.alarm_events.append(ev)
+            (log.warning if ev.kind == "raise" else log.info)(ev.text)
+            if self.view is not None:
+                self.view.log_alarm(ev, self.alarms.active)
+
+    def report_link(self, t: float) -> None:
+        snap = self.stats.snapshot(t)
+        if self.view is not None:
+            self.view.log_link(snap)
+        if self.exporter is not None:
+            self.exporter.log_link(snap)
+        if self.alarms is not None:
+            self._alarm_events(self.alarms.evaluate(link_signals(snap), t, t, None))
+
+    def handle_link_event(self, ev: LinkEvent) -> None:
+        level = "INFO" if ev.kind in ("restored", "reopened") else "WARN"
+        if self.view is not None:
+            self.view.log_event("link", ev.text, level, ev.recv_time_s)
+
+    def close(self) -> None:
+        if self.view is not None:
+            self.view.close()
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+# -- Rerun sinks -----------------------------------------------------------------------------
+def _port_open(host: str, port: int, timeout_s: float = 0.2) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def parse_addr(addr: str | None) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``PORT``) -> (host, port); host defaults to loopback."""
+    addr = addr or DEFAULT_SERVE
+    host, _, port = addr.rpartition(":")
+    try:
+        return (host or "127.0.0.1"), int(port)
+    except ValueError:
+        raise ValueError(f"serve address {addr!r} is not HOST:PORT") from None
+
+
+@dataclass
+class RerunSinks:
+    """The recording and what it streams to; ``close`` tears down what was started here."""
+
+    recording: object
+    server: subprocess.Popen | None = None
+    url: str | None = None
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        try:
+            self.recording.flush(timeout_sec=timeout_s)
+        except RuntimeError as exc:   # a viewer that is not there: the file sink is done anyway
+            log.warning("rerun flush: %s", exc)
+        try:
+            self.recording.disconnect()
+        except RuntimeError as exc:
+            log.warning("rerun disconnect: %s", exc)
+        if self.server is not None:
+            self.server.terminate()
+            try:
+                self.server.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.server.kill()
+
+
+def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
+                   serve: str | None = None, recording_id: str | None = None) -> RerunSinks | None:
+    """A RecordingStream with the requested sinks (None if none was requested)."""
+    if rrd is None and not spawn and serve is None:
+        return None
+    import rerun as rr
+
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    sinks = []
+    server = None
+    url = None
+    if rrd is not None:
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(rrd)))
+    if serve is not None:
+        host, port = parse_addr(serve)
+        exe = shutil.which("rerun")
+        if exe is None:
+            raise RuntimeError("--serve needs the rerun CLI (it comes with rerun-sdk) on PATH")
+        server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port)],
+                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
+        connect_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        deadline = time.monotonic() + 10.0
+        while not _port_open(connect_host, port) and time.monotonic() < deadline:
+            if server.poll() is not None:
+                raise RuntimeError(f"rerun server on {host}:{port} exited ({server.returncode})")
+            time.sleep(0.1)
+        url = f"rerun+http://{connect_host}:{port}/proxy"
+        sinks.append(rr.GrpcSink(url))
+        log.info("serving the Rerun stream at %s (bound to %s); view with: rerun %s", url, host, url)
+    if spawn:
+        port = 9876
+        if not _port_open("127.0.0.1", port):
+            try:
+                rr.spawn(port=port, connect=False, recording=rec)
+            except Exception as exc:  # noqa: BLE001 - no viewer is not fatal
+                log.warning("could not spawn a Rerun viewer (%s); still recording", exc)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        sinks.append(rr.GrpcSink(url))
+        deadline = time.monotonic() + 5.0
+        while not _port_open("127.0.0.1", port) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if not _port_open("127.0.0.1", port):
+            log.warning("no Rerun viewer is listening on 127.0.0.1:%d (no display?); "
+                        "still recording to the tlog%s", port, " and the rrd" if rrd else "")
+    rec.set_sinks(*sinks)
+    return RerunSinks(rec, server, url)
+
+
+# -- the station ---------------------------------------------------------------------------
+class GroundStation:
+    """Receive loop: poll the link, feed the pipeline, flush the recorder on time."""
+
+    def __init__(self, receiver, pipeline: Pipeline) -> None:
+        self.receiver = receiver
+        self.pipeline = pipeline
+        self._stop = False
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def run(self, duration_s: float | None = None, poll_s: float = 0.1) -> None:
+        """Run until ``duration_s`` of wall time has passed, SIGINT/SIGTERM, or :meth:`stop`."""
+        end = None if duration_s is None else time.monotonic() + duration_s
+        old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[sig] = signal.signal(sig, self.stop)
+            except ValueError:       # not the main thread
+                pass
+        try:
+            rec = self.pipeline.recorder
+            while not self._stop and (end is None or time.monotonic() < end):
+                packets, events = self.receiver.poll(poll_s)
+                for p in packets:
+                    self.pipeline.handle_packet(p)
+                for ev in events:
+                    self.pipeline.handle_link_event(ev)
+                if rec is not None:
+                    rec.tick()
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)

@@ -1,0 +1,162 @@
+"""Telemetry messages into named SI quantities for the view, the alarms and the export.
+
+The dialect's own messages are decoded by the project's codec (:func:`ads.telemetry.codec.decode`:
+one schema for flight, ground and replay); this module adds the standard messages the ground
+shows (ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV, HIGHRES_IMU, STATUSTEXT), the onboard time of
+any message, and the chi-square bounds the NIS is plotted against. Works on pymavlink message
+objects from any source (live link or ``.tlog``).
+
+Names follow the project (``q_ib`` scalar first body->ECI, ``omega_B`` rad/s body, ``P``
+error-state covariance with blocks ATT, BIAS[, DOMEGA]).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ads.telemetry import codec
+
+ATT = slice(0, 3)
+BIAS = slice(3, 6)
+DOMEGA = slice(6, 9)
+
+GAUSS = 1.0e-4  # T
+
+# MAV_SEVERITY -> Rerun TextLog level.
+SEVERITY_LEVEL = {0: "CRITICAL", 1: "CRITICAL", 2: "CRITICAL", 3: "ERROR", 4: "WARN",
+                  5: "INFO", 6: "INFO", 7: "DEBUG"}
+
+# Two-sided 95 % bounds of a chi-square variable with k degrees of freedom: the band a
+# consistent filter's NIS falls in 95 % of the time (Bar-Shalom, Li & Kirubarajan, 5.4.2).
+# Values from scipy.stats.chi2.ppf(0.025 / 0.975, k), scipy 1.17.1.
+_CHI2_95 = {
+    1: (0.000982069, 5.02389),
+    2: (0.0506356, 7.37776),
+    3: (0.215795, 9.3484),
+    4: (0.484419, 11.1433),
+    5: (0.831212, 12.8325),
+    6: (1.23734, 14.4494),
+    7: (1.68987, 16.0128),
+    8: (2.17973, 17.5345),
+    9: (2.70039, 19.0228),
+    10: (3.24697, 20.4832),
+    11: (3.81575, 21.92),
+    12: (4.40379, 23.3367),
+}
+
+
+def nis_bounds(dof: int) -> tuple[float, float]:
+    """95 % two-sided chi-square bounds ``(lower, upper)`` for NIS with ``dof`` degrees of freedom.
+
+    ``(nan, nan)`` for ``dof`` 0 (no measurement). Beyond the table, the Wilson-Hilferty
+    approximation (relative error below 1e-3 for k > 12).
+    """
+    if dof <= 0:
+        return math.nan, math.nan
+    if dof in _CHI2_95:
+        return _CHI2_95[dof]
+    z = 1.959964
+    a = 2.0 / (9.0 * dof)
+    return (dof * (1 - a - z * math.sqrt(a)) ** 3, dof * (1 - a + z * math.sqrt(a)) ** 3)
+
+
+def onboard_time_s(msg) -> float | None:
+    """Onboard (mission) time of a message in s, from ``time_usec`` or ``time_boot_ms``; None if neither."""
+    d = msg.__dict__
+    if "time_usec" in d:
+        return d["time_usec"] * 1.0e-6
+    if "time_boot_ms" in d:
+        return d["time_boot_ms"] * 1.0e-3
+    return None
+
+
+def sigma(P_block: np.ndarray) -> np.ndarray:
+    """1-sigma per axis (sqrt of the diagonal, negative round-off clipped) of a covariance block."""
+    return np.sqrt(np.clip(np.diag(P_block), 0.0, None))
+
+
+def sensor_name(s: "codec.SensorStatus") -> str:
+    """``gyro0``, ``mag0``, ``sun3``: kind and head number of an ADS_SENSOR_STATUS."""
+    return f"{s.kind.value}{s.sensor_id}"
+
+
+@dataclass(slots=True)
+class Attitude:
+    """ATTITUDE_QUATERNION(_COV): ``q_ib``, ``omega_B`` (rad/s); ``P_att`` (3, 3) rad^2 or None."""
+
+    t_s: float
+    q_ib: np.ndarray
+    omega_B: np.ndarray
+    P_att: np.ndarray | None = None
+
+
+@dataclass(slots=True)
+class Imu:
+    """HIGHRES_IMU: magnetic field ``mag_B`` (T) and rate ``gyro_B`` (rad/s), body frame."""
+
+    t_s: float
+    mag_B: np.ndarray
+    gyro_B: np.ndarray
+
+
+@dataclass(slots=True)
+class StatusText:
+    severity: int
+    text: str
+
+
+def _attitude_quaternion(m) -> Attitude:
+    return Attitude(m.time_boot_ms * 1e-3, np.array([m.q1, m.q2, m.q3, m.q4], dtype=float),
+                    np.array([m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float))
+
+
+def _attitude_quaternion_cov(m) -> Attitude:
+    cov = np.asarray(m.covariance, dtype=float)
+    # MAVLink: a NaN first element means "covariance unknown".
+    P_att = cov.reshape(3, 3) if np.isfinite(cov[0]) else None
+    return Attitude(m.time_usec * 1e-6, np.asarray(m.q, dtype=float),
+                    np.array([m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float), P_att)
+
+
+def _highres_imu(m) -> Imu:
+    return Imu(m.time_usec * 1e-6, GAUSS * np.array([m.xmag, m.ymag, m.zmag], dtype=float),
+               np.array([m.xgyro, m.ygyro, m.zgyro], dtype=float))
+
+
+def _statustext(m) -> StatusText:
+    text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+    return StatusText(int(m.severity), text.rstrip("\x00"))
+
+
+STANDARD = {
+    "ATTITUDE_QUATERNION": _attitude_quaternion,
+    "ATTITUDE_QUATERNION_COV": _attitude_quaternion_cov,
+    "HIGHRES_IMU": _highres_imu,
+    "STATUSTEXT": _statustext,
+}
+
+
+class DecodeError(ValueError):
+    """A message that parsed (CRC good) but whose content this dialect version cannot read."""
+
+
+def decode(msg):
+    """The codec's dataclass for a dialect message, one of this module's for a standard one the
+    ground shows, or None (the message is still recorded and counted).
+
+    Raises :class:`DecodeError` for content the dialect cannot interpret (an enum value from a
+    newer dialect): the caller counts it and goes on.
+    """
+    name = msg.get_type()
+    f = STANDARD.get(name)
+    try:
+        if f is not None:
+            return f(msg)
+        if name == "COMMAND_LONG":
+            return None
+        return codec.decode(msg)
+    except (KeyError, ValueError, IndexError) as exc:
+        raise DecodeError(f"{name}: {exc!r}") from None

@@ -1,0 +1,100 @@
+"""Synthetic telemetry at the flight loop's nominal rates, for tests, the benchmark and the docs.
+
+Not a simulator (that is :mod:`ads.sim`): a smooth, known stream encoded with the project's codec
+exactly as the flight link sends it (docs/telemetry.md), so ground code can be tested without
+the flight side. Per estimate step (10 Hz): ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV,
+ADS_ESTIMATE, ADS_COVARIANCE; per second: HEARTBEAT, ADS_FILTER_STATUS, one ADS_SENSOR_STATUS per
+head (gyro, magnetometer, five sun heads), ADS_LOOP_STATUS and a HIGHRES_IMU with the measured
+magnetic field; STATUSTEXT at each mode change. That is 50 + 1 messages per second.
+
+The pass: a slow tumble (0.5 deg/s about a fixed axis), the sun sensor lost from 1/3 to 2/3 of
+the duration (eclipse mode, attitude 1-sigma growing from 0.3 deg to ``eclipse_sigma_deg``),
+NIS drawn from its chi-square distribution (seeded).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+from ads.rotations import quat_from_rotvec, rotate_inverse
+from ads.samples import Estimate, SensorKind
+from ads.telemetry import codec
+
+ESTIMATE_HZ = 10.0
+STATUS_HZ = 1.0
+HEADS = [(SensorKind.GYRO, 0), (SensorKind.MAG, 0)] + [(SensorKind.SUN, i) for i in range(5)]
+NOMINAL_MSG_PER_S = 4 * ESTIMATE_HZ + STATUS_HZ * (1 + 1 + len(HEADS) + 1 + 1)
+DEG = math.pi / 180.0
+MAG_I_T = np.array([2.0e-5, -1.0e-5, 3.0e-5])   # a plausible LEO field, ECI, T
+
+
+@dataclass(frozen=True)
+class SynthPacket:
+    """One encoded packet: mission time ``t_s`` and the bytes on the wire."""
+
+    t_s: float
+    name: str
+    data: bytes
+
+
+def synth_stream(duration_s: float, *, seed: int = 1, key: bytes | None = None, sysid: int = 1,
+                 eclipse_sigma_deg: float = 4.0, imu: bool = True) -> Iterator[SynthPacket]:
+    """Packets of a ``duration_s`` pass in send order (mission time from 0)."""
+    rng = np.random.default_rng(seed)
+    mav = codec.new_mav(None, sysid=sysid, compid=1)
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = 1
+        mav.signing.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 1e5)
+    axis = np.array([0.3, 0.5, 0.81])
+    axis /= np.linalg.norm(axis)
+    rate = 0.5 * DEG
+    e0, e1 = duration_s / 3.0, 2.0 * duration_s / 3.0
+    n_steps = int(round(duration_s * ESTIMATE_HZ))
+    status = codec.FilterStatus()
+    mode = None
+    for k in range(n_steps):
+        t = k / ESTIMATE_HZ
+        eclipse = e0 <= t < e1
+        q = quat_from_rotvec(axis * rate * t)
+        sig_att = 0.3 * DEG + (eclipse_sigma_deg - 0.3) * DEG * ((t - e0) / (e1 - e0) if eclipse else 0.0)
+        P = np.diag([sig_att ** 2] * 3 + [(0.01 * DEG) ** 2] * 3 + [(0.002 * DEG) ** 2] * 3)
+        dof = 6 if eclipse else 9
+        new_mode = "eclipse" if eclipse else "sun"
+        est = Estimate(t_s=t, q_ib=q, omega_B=axis * rate,
+                       bias_B=np.array([0.05, -0.03, 0.02]) * DEG * (1 - math.exp(-t / 60.0)),
+                       domega_B=rng.normal(0.0, 0.001 * DEG, 3), P=P, mode=new_mode,
+                       nis=float(rng.chisquare(dof)), nis_dof=dof, fused=2 if eclipse else 3)
+        out = codec.estimate_messages(mav, est, step=k)
+        if new_mode != mode:
+            if mode is not None:
+                out.append(codec.statustext_message(mav, f"mode {mode} -> {new_mode}"))
+            status.mode_changes += mode is not None
+            mode = new_mode
+        if k % int(ESTIMATE_HZ / STATUS_HZ) == 0:
+            status.t_s, status.mode, status.nis, status.nis_dof = t, mode, est.nis, dof
+            status.flags = 0 if eclipse else 1
+            status.fused_total += 30
+            out.append(codec.heartbeat_message(mav, mode))
+            out.append(codec.filter_status_message(mav, status))
+            for kind, sid in HEADS:
+                sun_dead = kind is SensorKind.SUN and eclipse
+                out.append(codec.sensor_status_message(mav, codec.SensorStatus(
+                    kind=kind, sensor_id=sid, t_s=t, health="invalid" if sun_dead else "ok",
+                    age_s=0.05 + 0.01 * sid, samples=int(t * 10))))
+            out.append(codec.loop_status_message(mav, codec.LoopStatus(
+                t_s=t, speed=1.0, cpu_load=0.05, latency_max_s=0.002, steps=k)))
+            if imu:
+                mag_B = rotate_inverse(q, MAG_I_T) / 1.0e-4   # gauss
+                out.append(mav.highres_imu_encode(codec.time_usec(t), 0, 0, 0, *est.omega_B,
+                                                  *mag_B, 0, 0, 0, 0, 0b111000111))
+        for m in out:
+            data = bytes(m.pack(mav))        # what mav.send() writes; it also counts seq
+            mav.seq = (mav.seq + 1) % 256
+            yield SynthPacket(t, m.get_type(), data)

@@ -1,0 +1,417 @@
+"""The Rerun view of the attitude telemetry: one sink for live reception and for replay.
+
+Feed it exactly the same way from both::
+
+    rec = rr.RecordingStream("cubesat-ads")          # then rec.save(...), rec.serve_grpc(), ...
+    view = TelemetryView(rec)                        # logs the static scene and the blueprint
+    for msg, recv_time_s in messages:                # pymavlink messages, UNIX receive time
+        view.handle(msg, recv_time_s)                # (in replay: msg._timestamp from the tlog)
+    view.log_link(link_snapshot)                     # optional: ground.linkstats.LinkSnapshot
+    view.log_alarm(alarm_event)                      # optional: ground.alarms.AlarmEvent
+    view.close()                                     # flushes the buffered columns
+
+Timelines: ``onboard_time`` (duration, s of mission time, from ``time_usec``/``time_boot_ms``)
+and ``recv_time`` (timestamp, UNIX time of reception; the ``.tlog`` timestamp in replay).
+Messages without an onboard time (link statistics, STATUSTEXT, HEARTBEAT) are on
+``recv_time`` only. Rerun's own ``log_time``/``log_tick`` are switched off, so a replay of a
+``.tlog`` produces the same data as the live pass did.
+
+Entity paths (all under the recording root):
+
+=============================  =========  =========================================================
+path                           archetype  content
+=============================  =========  =========================================================
+world                          (static)   ViewCoordinates RIGHT_HAND_Z_UP: the ECI frame
+world/eci_axes                 Arrows3D   static ECI axes X_I, Y_I, Z_I
+world/sat                      Transform  q_ib (body -> ECI) per estimate
+world/sat/box                  Boxes3D    static CubeSat, 20 x 10 x 10 cm along body x, y, z
+world/sat/axes                 Arrows3D   static body axes x_B, y_B, z_B
+world/sat/mag_B                Arrows3D   measured magnetic field direction (body), HIGHRES_IMU
+world/sat/sun_B                Arrows3D   measured sun direction (body), when telemetry has it
+attitude/q                     Scalars    q_ib w, x, y, z
+attitude/euler_deg             Scalars    roll, pitch, yaw (deg, z-y-x, display only)
+rates/omega_dps                Scalars    estimated body rate (deg/s)
+gyro_bias/bias_dps             Scalars    estimated gyro bias x, y, z (deg/s)
+gyro_bias/sigma3_dps           Scalars    3-sigma of the bias, from ADS_COVARIANCE (deg/s)
+domega_dy/domega_dps           Scalars    d_omega_dy x, y, z (deg/s)
+domega_dy/sigma3_dps           Scalars    3-sigma of d_omega_dy, from ADS_COVARIANCE (deg/s)
+sigma3/att_deg                 Scalars    3-sigma attitude error per body axis (deg)
+nis/value                      Scalars    NIS of the last fused measurement
+nis/chi2_lower, nis/chi2_upper Scalars    two-sided 95 % chi-square bounds for its dof
+filter/mode                    Scalars    0 init, 1 sun, 2 eclipse, 3 other
+filter/rejected                Scalars    sun, mag, dyn measurements gated out (cumulative)
+sensors/<kind><id>/age_s       Scalars    time since that head's last sample (s)
+loop/time_slip_s, loop/cpu_load, loop/latency_ms   Scalars   flight-loop health
+link/rate_hz                   Scalars    decoded packets per second (recv_time only)
+link/loss_pct                  Scalars    packet loss from sequence numbers, last window, %
+link/errors                    Scalars    crc, forged, unsigned, unknown (cumulative counts)
+alarms/active                  Scalars    number of alarms raised and not cleared
+events/mode                    TextLog    mode changes (sun/eclipse)
+events/alarms                  TextLog    alarm raise / clear
+events/link                    TextLog    link lost / restored / errors, bad packets
+events/statustext              TextLog    STATUSTEXT from the spacecraft
+events/sensors                 TextLog    sensor health changes
+=============================  =========  =========================================================
+
+Quaternions go to Rerun through :func:`ads.rotations.to_xyzw` only.
+
+Speed: time series are buffered per entity and sent with ``send_columns`` (Rerun's column API,
+its ``imu_signals`` example) every ``flush_period_s`` of wall time or ``max_rows`` rows,
+whichever first; a row-per-message ``log`` costs about 50 us per entity, the column form about
+0.5 us per row, which is what lets a 30-minute ``.tlog`` replay in seconds. The live latency this
+adds is ``flush_period_s`` (0.25 s). Text events are rare and go out at once with ``log``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ads.config import SNUSAT1, SpacecraftSpec
+from ads.rotations import euler_zyx_from_quat, to_xyzw
+from ground.decode import BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, decode, nis_bounds, onboard_time_s, sensor_name, sigma
+
+ONBOARD = "onboard_time"
+RECV = "recv_time"
+RAD2DEG = 180.0 / math.pi
+MODE_CODE = {"init": 0.0, "sun": 1.0, "eclipse": 2.0}
+_STANDARD_ATTITUDE = ("ATTITUDE_QUATERNION", "ATTITUDE_QUATERNION_COV")
+
+# entity -> series names (for SeriesLines legends)
+SERIES = {
+    "attitude/q": ["w", "x", "y", "z"],
+    "attitude/euler_deg": ["roll", "pitch", "yaw"],
+    "rates/omega_dps": ["x", "y", "z"],
+    "gyro_bias/bias_dps": ["bias x", "bias y", "bias z"],
+    "gyro_bias/sigma3_dps": ["3σ x", "3σ y", "3σ z"],
+    "domega_dy/domega_dps": ["dω x", "dω y", "dω z"],
+    "domega_dy/sigma3_dps": ["3σ x", "3σ y", "3σ z"],
+    "sigma3/att_deg": ["3σ x", "3σ y", "3σ z"],
+    "nis/value": ["NIS"],
+    "nis/chi2_lower": ["χ² 2.5 %"],
+    "nis/chi2_upper": ["χ² 97.5 %"],
+    "filter/mode": ["mode"],
+    "filter/rejected": ["sun", "mag", "dyn"],
+    "loop/time_slip_s": ["time slip"],
+    "loop/cpu_load": ["cpu load"],
+    "loop/latency_ms": ["latency max"],
+    "link/rate_hz": ["rate"],
+    "link/loss_pct": ["loss"],
+    "link/errors": ["crc", "forged", "unsigned", "unknown"],
+    "alarms/active": ["active"],
+}
+XYZ_COLORS = [[230, 60, 60], [60, 180, 60], [60, 110, 230]]
+
+
+class _Series:
+    """Rows waiting for one ``send_columns`` call on one entity."""
+
+    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows")
+
+    def __init__(self, path: str, kind: str, onboard: bool) -> None:
+        self.path = path
+        self.kind = kind          # "scalars" | "transform" | "arrow"
+        self.onboard = onboard
+        self.t_on: list[float] = []
+        self.t_rx: list[float] = []
+        self.rows: list = []
+
+
+def default_blueprint():
+    """The layout the viewer opens on: 3D CubeSat and events left, time series right."""
+    import rerun.blueprint as rrb
+
+    ts = rrb.TimeSeriesView
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="CubeSat in ECI (estimate)", origin="/world"),
+                rrb.TextLogView(name="Mode, alarms, link events", origin="/events"),
+                ts(name="Link: rate (Hz), loss (%), errors", origin="/link"),
+                row_shares=[5, 3, 2],
+            ),
+            rrb.Grid(
+                ts(name="Attitude q_ib", origin="/attitude/q"),
+                ts(name="Euler z-y-x (deg)", origin="/attitude/euler_deg"),
+                ts(name="Attitude 3σ (deg)", origin="/sigma3"),
+                ts(name="Gyro bias and 3σ (deg/s)", origin="/gyro_bias"),
+                ts(name="d_omega_dy and 3σ (deg/s)", origin="/domega_dy"),
+                ts(name="NIS and χ² 95 % bounds", origin="/nis"),
+                ts(name="Filter mode (1 sun, 2 eclipse)", origin="/filter/mode"),
+                ts(name="Sensor age (s)", origin="/sensors"),
+                grid_columns=2,
+            ),
+            column_shares=[2, 3],
+        ),
+        rrb.TimePanel(timeline=ONBOARD),
+        collapse_panels=True,
+    )
+
+
+class TelemetryView:
+    """Rerun sink for decoded telemetry (see the module docstring for paths and timelines).
+
+    Parameters
+    ----------
+    recording : rerun.RecordingStream
+        Where to log; its sinks (file, served gRPC, viewer) are the caller's business.
+    spacecraft : SpacecraftSpec
+        Box size for the 3D view (``size_m`` along body x, y, z).
+    flush_period_s, max_rows : float, int
+        Column-buffer policy (module docstring).
+    send_blueprint : bool
+        Send :func:`default_blueprint` as the recording's default layout.
+    """
+
+    def __init__(self, recording, *, spacecraft: SpacecraftSpec = SNUSAT1,
+                 flush_period_s: float = 0.25, max_rows: int = 8192,
+                 send_blueprint: bool = True) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = recording
+        self.flush_period_s = float(flush_period_s)
+        self.max_rows = int(max_rows)
+        self._series: dict[str, _Series] = {}
+        self._rows = 0
+        self._last_flush = time.monotonic()
+        self._have_estimate = False
+        self._pending_std: list = []
+        self._mode: str | None = None
+        self._health: dict[str, str] = {}
+        self.handled = 0           # messages turned into view data
+        self.ignored = 0           # messages with nothing to show (still recorded in the tlog)
+        self.undecodable = 0       # parsed, but content this dialect cannot read
+        self._handlers = {
+            "ADS_ESTIMATE": self._on_estimate,
+            "ADS_COVARIANCE": self._on_covariance,
+            "ADS_FILTER_STATUS": self._on_filter_status,
+            "ADS_SENSOR_STATUS": self._on_sensor_status,
+            "ADS_LOOP_STATUS": self._on_loop_status,
+            "ATTITUDE_QUATERNION": self._on_attitude,
+            "ATTITUDE_QUATERNION_COV": self._on_attitude,
+            "HIGHRES_IMU": self._on_imu,
+            "STATUSTEXT": self._on_statustext,
+        }
+        self.rec.set_log_time_enabled(False)
+        self.rec.set_log_tick_enabled(False)
+        if send_blueprint:
+            self.rec.send_blueprint(default_blueprint())
+        self._log_static(spacecraft)
+
+    # -- static scene ------------------------------------------------------------------------
+    def _log_static(self, sc: SpacecraftSpec) -> None:
+        rr = self.rr
+        log = self.rec.log
+        log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        L = 0.35
+        log("world/eci_axes", rr.Arrows3D(vectors=np.eye(3) * L, colors=XYZ_COLORS,
+                                          labels=["X_I", "Y_I", "Z_I"], radii=0.002), static=True)
+        size = np.asarray(sc.size_m, dtype=float)
+        log("world/sat/box", rr.Boxes3D(half_sizes=[size / 2.0], colors=[[200, 200, 210]],
+                                        fill_mode="solid", labels=["CubeSat"]), static=True)
+        log("world/sat/axes", rr.Arrows3D(vectors=np.diag(size / 2.0 + 0.06), colors=XYZ_COLORS,
+                                          labels=["x_B", "y_B", "z_B"], radii=0.003), static=True)
+        for path, names in SERIES.items():
+            log(path, rr.SeriesLines(names=names), static=True)
+        log("nis/chi2_lower", rr.SeriesLines(names=SERIES["nis/chi2_lower"], colors=[[150, 150, 150]]),
+            static=True)
+        log("nis/chi2_upper", rr.SeriesLines(names=SERIES["nis/chi2_upper"], colors=[[150, 150, 150]]),
+            static=True)
+
+    # -- buffering ---------------------------------------------------------------------------
+    def _add(self, path: str, kind: str, t_on: float | None, t_rx: float, row) -> None:
+        s = self._series.get(path)
+        if s is None:
+            s = self._series[path] = _Series(path, kind, t_on is not None)
+        if s.onboard:
+            if t_on is None:
+                return   # an onboard-timed entity never gets rows without onboard time
+            s.t_on.append(t_on)
+        s.t_rx.append(t_rx)
+        s.rows.append(row)
+        self._rows += 1
+
+    def _scalars(self, path: str, t_on, t_rx, values) -> None:
+        self._add(path, "scalars", t_on, t_rx, values)
+
+    def _maybe_flush(self) -> None:
+        if self._rows >= self.max_rows or time.monotonic() - self._last_flush >= self.flush_period_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every buffered row to Rerun now."""
+        rr = self.rr
+        for s in self._series.values():
+            if not s.rows:
+                continue
+            idx = [rr.TimeColumn(RECV, timestamp=np.asarray(s.t_rx))]
+            if s.onboard:
+                idx.insert(0, rr.TimeColumn(ONBOARD, duration=np.asarray(s.t_on)))
+            if s.kind == "scalars":
+                cols = rr.Scalars.columns(scalars=np.asarray(s.rows, dtype=float))
+            elif s.kind == "transform":
+                cols = rr.Transform3D.columns(quaternion=np.asarray(s.rows, dtype=float))
+            else:  # arrow: one arrow per row
+                cols = rr.Arrows3D.columns(vectors=np.asarray(s.rows, dtype=float)).partition(
+                    [1] * len(s.rows))
+            self.rec.send_columns(s.path, indexes=idx, columns=cols)
+            s.t_on.clear()
+            s.t_rx.clear()
+            s.rows.clear()
+        self._rows = 0
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        self._resolve_standard(None)
+        self.flush()
+
+    # -- text events -------------------------------------------------------------------------
+    def log_event(self, path: str, text: str, level: str, recv_time_s: float,
+                  onboard_s: float | None = None) -> None:
+        """One TextLog line at ``events/<path>`` on recv_time (and onboard_time if known)."""
+        rec = self.rec
+        rec.reset_time()
+        rec.set_time(RECV, timestamp=recv_time_s)
+        if onboard_s is not None:
+            rec.set_time(ONBOARD, duration=onboard_s)
+        rec.log(f"events/{path}", self.rr.TextLog(text, level=level))
+        rec.reset_time()
+
+    # -- inputs ------------------------------------------------------------------------------
+    def handle(self, msg, recv_time_s: float) -> bool:
+        """Log one pymavlink message received at UNIX time ``recv_time_s``. True if shown.
+
+        This is the entry point for live reception and for replay alike.
+        """
+        try:
+            d = decode(msg)
+        except DecodeError as exc:
+            self.undecodable += 1
+            if self.undecodable == 1:
+                self.log_event("link", f"cannot decode: {exc}", "WARN", recv_time_s)
+            return False
+        return self.handle_decoded(msg.get_type(), d, onboard_time_s(msg), recv_time_s)
+
+    def handle_decoded(self, name: str, d, onboard_s: float | None, recv_time_s: float) -> bool:
+        """As :meth:`handle`, for a message already decoded by :func:`ground.decode.decode`."""
+        handler = self._handlers.get(name) if d is not None else None
+        if handler is None:
+            self.ignored += 1
+            return False
+        if self._pending_std and onboard_s is not None and name not in _STANDARD_ATTITUDE:
+            self._resolve_standard(onboard_s)
+        handler(d, onboard_s, recv_time_s)
+        self.handled += 1
+        self._maybe_flush()
+        return True
+
+    def _attitude(self, q_ib, t_on, t_rx) -> None:
+        if t_on is None or not np.all(np.isfinite(q_ib)) or not np.any(q_ib):
+            return
+        q = q_ib / np.linalg.norm(q_ib)
+        self._add("world/sat", "transform", t_on, t_rx, to_xyzw(q))
+        self._scalars("attitude/q", t_on, t_rx, q)
+        self._scalars("attitude/euler_deg", t_on, t_rx, euler_zyx_from_quat(q) * RAD2DEG)
+
+    def _mode_change(self, mode: str, t_on, t_rx) -> None:
+        if mode != self._mode:
+            prev = self._mode
+            self._mode = mode
+            text = f"mode {mode}" if prev is None else f"mode {prev} -> {mode}"
+            self.log_event("mode", text, "INFO", t_rx, t_on)
+        self._scalars("filter/mode", t_on, t_rx, [MODE_CODE.get(mode, 3.0)])
+
+    def _on_estimate(self, e, t_on, t_rx) -> None:      # ADS_ESTIMATE (codec.EstimateMsg)
+        self._have_estimate = True
+        self._pending_std.clear()
+        self._attitude(e.q_ib, t_on, t_rx)
+        self._scalars("rates/omega_dps", t_on, t_rx, e.omega_B * RAD2DEG)
+        self._scalars("gyro_bias/bias_dps", t_on, t_rx, e.bias_B * RAD2DEG)
+        if np.all(np.isfinite(e.domega_B)):
+            self._scalars("domega_dy/domega_dps", t_on, t_rx, e.domega_B * RAD2DEG)
+        self._scalars("sigma3/att_deg", t_on, t_rx, 3.0 * e.sigma_att * RAD2DEG)
+        if math.isfinite(e.nis):
+            lo, hi = nis_bounds(e.nis_dof)
+            self._scalars("nis/value", t_on, t_rx, [e.nis])
+            self._scalars("nis/chi2_lower", t_on, t_rx, [lo])
+            self._scalars("nis/chi2_upper", t_on, t_rx, [hi])
+        self._mode_change(e.mode, t_on, t_rx)
+
+    def _on_covariance(self, c, t_on, t_rx) -> None:    # ADS_COVARIANCE (codec.CovarianceMsg)
+        P = c.P
+        self._scalars("gyro_bias/sigma3_dps", t_on, t_rx, 3.0 * sigma(P[BIAS, BIAS]) * RAD2DEG)
+        if c.n_states >= 9:
+            self._scalars("domega_dy/sigma3_dps", t_on, t_rx, 3.0 * sigma(P[DOMEGA, DOMEGA]) * RAD2DEG)
+
+    def _on_filter_status(self, f, t_on, t_rx) -> None:  # ADS_FILTER_STATUS
+        self._scalars("filter/rejected", t_on, t_rx, [f.rejected_sun, f.rejected_mag, f.rejected_dyn])
+        self._mode_change(f.mode, t_on, t_rx)
+
+    def _on_sensor_status(self, s, t_on, t_rx) -> None:  # ADS_SENSOR_STATUS, one head
+        name = sensor_name(s)
+        if math.isfinite(s.age_s):
+            self._scalars(f"sensors/{name}/age_s", t_on, t_rx, [s.age_s])
+        prev = self._health.get(name)
+        if prev != s.health:
+            self._health[name] = s.health
+            if prev is not None or s.health not in ("ok", "unknown"):
+                level = "INFO" if s.health == "ok" else "WARN"
+                self.log_event("sensors", f"sensor {name}: {prev or 'unknown'} -> {s.health}",
+                               level, t_rx, t_on)
+
+    def _on_loop_status(self, s, t_on, t_rx) -> None:    # ADS_LOOP_STATUS
+        self._scalars("loop/time_slip_s", t_on, t_rx, [s.time_slip_s])
+        self._scalars("loop/cpu_load", t_on, t_rx, [s.cpu_load])
+        self._scalars("loop/latency_ms", t_on, t_rx, [s.latency_max_s * 1e3])
+
+    def _on_attitude(self, a, t_on, t_rx) -> None:        # ATTITUDE_QUATERNION(_COV)
+        # The standard messages mirror ADS_ESTIMATE for standard tools and are sent just before
+        # it in each step; they drive the view only for a sender without ADS_ESTIMATE. One is
+        # held until a message of a later onboard time shows that no ADS_ESTIMATE of its step
+        # came (or until flush), so the view never shows the same step twice.
+        if self._have_estimate or t_on is None:
+            return
+        self._resolve_standard(t_on)
+        self._pending_std.append((a, t_on, t_rx))
+
+    def _resolve_standard(self, t_on: float | None) -> None:
+        """Log held standard attitudes older than ``t_on`` (all if None), one row per step."""
+        while self._pending_std and (t_on is None or self._pending_std[0][1] < t_on - 1e-3):
+            t0 = self._pending_std[0][1]
+            step = []
+            while self._pending_std and abs(self._pending_std[0][1] - t0) < 1e-3:
+                step.append(self._pending_std.pop(0))
+            a, _, t_rx = step[0]
+            self._attitude(a.q_ib, t0, t_rx)
+            self._scalars("rates/omega_dps", t0, t_rx, a.omega_B * RAD2DEG)
+            for b, _, _ in step:
+                if b.P_att is not None:
+                    self._scalars("sigma3/att_deg", t0, t_rx, 3.0 * sigma(b.P_att) * RAD2DEG)
+                    break
+
+    def _on_imu(self, m, t_on, t_rx) -> None:             # HIGHRES_IMU
+        self._vector("world/sat/mag_B", m.mag_B, t_on, t_rx)
+
+    def _vector(self, path: str, v_B, t_on, t_rx, length_m: float = 0.3) -> None:
+        n = float(np.linalg.norm(v_B))
+        if t_on is not None and math.isfinite(n) and n > 0.0:
+            self._add(path, "arrow", t_on, t_rx, np.asarray(v_B) * (length_m / n))
+
+    def _on_statustext(self, m, t_on, t_rx) -> None:
+        self.log_event("statustext", m.text, SEVERITY_LEVEL.get(m.severity, "INFO"), t_rx, t_on)
+
+    def log_link(self, snap) -> None:
+        """Link statistics (a :class:`ground.linkstats.LinkSnapshot`), recv_time only."""
+        t = snap.recv_time_s
+        self._scalars("link/rate_hz", None, t, [snap.rate_hz])
+        self._scalars("link/loss_pct", None, t, [snap.loss_pct])
+        self._scalars("link/errors", None, t, [snap.crc_errors, snap.forged, snap.unsigned, snap.unknown])
+        self._maybe_flush()
+
+    def log_alarm(self, ev, active: int) -> None:
+        """An alarm raise/clear event (:class:`ground.alarms.AlarmEvent`) and the active count."""
+        self.log_event("alarms", ev.text, ev.level, ev.recv_time_s, ev.onboard_s)
+        self._scalars("alarms/active", None, ev.recv_time_s, [float(active)])
