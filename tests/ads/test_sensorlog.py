@@ -1,0 +1,152 @@
+"""The sensor-log CSV contract: round trip, error messages naming file:line, speed."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from ads.sensorlog import REQUIRED_COLUMNS, LogWriter, SensorLogError, read_log, write_log
+
+HEADER = ",".join(REQUIRED_COLUMNS)
+
+
+def _write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+def _row(t, *vals):
+    cells = [f"{t:g}"] + ["" if v is None else str(v) for v in vals]
+    cells += [""] * (len(REQUIRED_COLUMNS) - len(cells))
+    return ",".join(cells)
+
+
+def test_round_trip_with_optional_groups_and_meta(tmp_path):
+    rng = np.random.default_rng(4)
+    K = 57
+    t = np.arange(K) * 0.1
+    mag = rng.normal(size=(K, 3)) * 3e-5
+    mag[1::10] = np.nan
+    sun = rng.normal(size=(K, 3))
+    sun[::3] = np.nan
+    q = rng.normal(size=(K, 4))
+    arrays = dict(gyro_B=rng.normal(size=(K, 3)) * 0.01, mag_B=mag, sun_B=sun,
+                  sun_I=rng.normal(size=(K, 3)), mag_I=rng.normal(size=(K, 3)) * 3e-5,
+                  q_ib=q, omega_B=rng.normal(size=(K, 3)), eclipse=(t > 3).astype(float))
+    p = str(tmp_path / "log.csv")
+    with LogWriter(p, groups=["sun_I", "mag_I", "q_ib", "omega_B", "eclipse"],
+                   meta={"seed": 7, "epoch": "2025-03-20T12:00:00Z"}) as w:
+        w.write(t[:20], **{k: v[:20] for k, v in arrays.items()})
+        w.write(t[20:], **{k: v[20:] for k, v in arrays.items()})
+    log = read_log(p)
+    assert len(log) == K
+    assert log.meta["seed"] == "7" and log.meta["epoch"] == "2025-03-20T12:00:00Z"
+    np.testing.assert_allclose(log.t, t, rtol=0, atol=1e-12)
+    for k, v in arrays.items():
+        np.testing.assert_allclose(getattr(log, k), v, rtol=1e-11, atol=0, equal_nan=True)
+    assert log.tau_B is None and log.has_truth and log.has_reference
+    # NaN measurements are written as empty cells.
+    row2 = open(p).read().splitlines()[3 + 1]
+    assert ",," in row2
+    # write_log of what was read gives the same arrays back
+    p2 = str(tmp_path / "again.csv")
+    write_log(p2, log)
+    log2 = read_log(p2)
+    np.testing.assert_array_equal(log2.q_ib, log.q_ib)
+    assert log2.meta["seed"] == "7"
+
+
+def test_empty_and_nan_cells_comments_crlf_and_extra_text_columns(tmp_path):
+    text = ("# made: by hand\r\n" + HEADER + ",note\r\n"
+            + _row(0.0, 1, 2, 3, 4, 5, 6) + ",hello\r\n"
+            + "# a comment in the middle\r\n\r\n"
+            + _row(0.5, 1, 2, 3, "nan", "nan", "nan", 0, 0, 1) + ",x y z\r\n")
+    log = read_log(_write(tmp_path / "a.csv", text))
+    assert log.meta == {"made": "by hand"}
+    assert log.extra == ["note"]
+    np.testing.assert_array_equal(log.t, [0.0, 0.5])
+    assert np.isnan(log.sun_B[0]).all() and np.isnan(log.mag_B[1]).all()
+    np.testing.assert_array_equal(log.sun_B[1], [0, 0, 1])
+    assert log.q_ib is None and log.eclipse is None
+
+
+def test_missing_required_column_names_header_line(tmp_path):
+    cols = [c for c in REQUIRED_COLUMNS if c != "mag_y"]
+    p = _write(tmp_path / "m.csv", "# x: 1\n" + ",".join(cols) + "\n" + ",".join(["0"] * len(cols)))
+    with pytest.raises(SensorLogError) as ei:
+        read_log(p)
+    assert str(ei.value) == f"{p}:2: missing required column 'mag_y'"
+    assert isinstance(ei.value, ValueError)
+
+
+def test_non_numeric_cell_names_line_and_column(tmp_path):
+    lines = [HEADER] + [_row(0.1 * k, 1, 2, 3, 4, 5, 6) for k in range(20)]
+    bad = lines[16].split(",")
+    bad[REQUIRED_COLUMNS.index("mag_y")] = "abc"
+    lines[16] = ",".join(bad)
+    p = _write(tmp_path / "log.csv", "# c\n" + "\n".join(lines) + "\n")
+    with pytest.raises(SensorLogError) as ei:
+        read_log(p)
+    assert str(ei.value) == f"{p}:18: column 'mag_y': not a number: 'abc'"
+    assert "\n" not in str(ei.value)
+
+
+def test_time_backwards_and_wrong_field_count(tmp_path):
+    lines = [HEADER] + [_row(t, 1, 2, 3) for t in (0.0, 0.1, 0.2, 0.15, 0.3)]
+    p = _write(tmp_path / "b.csv", "\n".join(lines))
+    with pytest.raises(SensorLogError, match=r"b\.csv:5: time goes backwards: t = 0\.15 s after 0\.2 s"):
+        read_log(p)
+    lines = [HEADER, _row(0.0, 1), _row(0.1, 1) + ",7"]
+    p = _write(tmp_path / "c.csv", "\n".join(lines))
+    with pytest.raises(SensorLogError, match=r"c\.csv:3: expected 10 fields"):
+        read_log(p)
+
+
+def test_partial_group_empty_time_and_no_header(tmp_path):
+    p = _write(tmp_path / "g.csv", HEADER + ",q_w,q_x\n" + _row(0, 1) + ",1,0\n")
+    with pytest.raises(SensorLogError, match=r"g\.csv:1: partial column group"):
+        read_log(p)
+    p = _write(tmp_path / "e.csv", HEADER + "\n" + _row(0, 1) + "\n" + "," * 9 + "\n")
+    with pytest.raises(SensorLogError, match=r"e\.csv:3: column 't': time is not finite"):
+        read_log(p)
+    p = _write(tmp_path / "h.csv", "# only comments\n\n")
+    with pytest.raises(SensorLogError, match="no header row"):
+        read_log(p)
+    with pytest.raises(SensorLogError, match="cannot read"):
+        read_log(str(tmp_path / "absent.csv"))
+
+
+def test_writer_flushes_each_block(tmp_path):
+    p = str(tmp_path / "f.csv")
+    w = LogWriter(p, meta={"seed": 1})
+    w.write(np.array([0.0, 0.1]), gyro_B=np.zeros((2, 3)))
+    # Not closed: what a crash would leave behind is already a readable log.
+    log = read_log(p)
+    assert len(log) == 2 and np.isnan(log.mag_B).all()
+    w.close()
+
+
+@pytest.mark.slow
+def test_day_long_log_loads_fast(tmp_path):
+    """24 h at 10 Hz (864,000 rows, 24 columns) must load in well under 30 s."""
+    K = 864_000
+    rng = np.random.default_rng(0)
+    p = str(tmp_path / "day.csv")
+    with LogWriter(p, groups=["sun_I", "mag_I", "q_ib", "omega_B", "eclipse"]) as w:
+        for s in range(0, K, 144_000):
+            k = min(144_000, K - s)
+            mag = rng.normal(size=(k, 3)) * 3e-5
+            mag[1::10] = np.nan
+            w.write(np.arange(s, s + k) / 10.0, gyro_B=rng.normal(size=(k, 3)) * 0.01, mag_B=mag,
+                    sun_B=np.where(rng.random((k, 1)) < 0.4, np.nan, rng.normal(size=(k, 3))),
+                    sun_I=rng.normal(size=(k, 3)), mag_I=rng.normal(size=(k, 3)),
+                    q_ib=rng.normal(size=(k, 4)), omega_B=rng.normal(size=(k, 3)),
+                    eclipse=(rng.random(k) < 0.35).astype(float))
+    t0 = time.perf_counter()
+    log = read_log(p)
+    dt = time.perf_counter() - t0
+    print(f"read {K} rows in {dt:.1f} s")
+    assert len(log) == K
+    assert dt < 20.0
