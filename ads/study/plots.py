@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+QDY_UNIT = r"(rad$^2$/s$^3$, PSD of the angular-acceleration noise)"
 REQUIREMENT_DEG = 10.0  # the mission requirement of the paper (section 1): < 10 deg in eclipse
 
 # One style per reference filter, shared by every figure.
@@ -73,21 +74,30 @@ def fig6_max_error_vs_qdy(path: Path, q_dy: Sequence[float], tau_Nm: Sequence[fl
         drawn as horizontal lines in the colour of its disturbance.
     """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    from matplotlib.lines import Line2D
+
+    fig, ax = plt.subplots(figsize=(8.0, 4.4))
     colors = plt.cm.viridis(np.linspace(0.0, 0.85, len(tau_Nm)))
     for k, (tau, c) in enumerate(zip(tau_Nm, colors)):
-        ax.loglog(q_dy, max_deg[k], "-o", color=c, ms=4, lw=1.6,
-                  label=f"{FILTER_LABEL.get(filter_name, filter_name)}, tau = {tau:.0e} N m")
+        ax.loglog(q_dy, max_deg[k], "-o", color=c, ms=4, lw=1.6)
         for name, vals in references.items():
             st = REFERENCE_STYLE.get(name, dict(ls="--", marker="", label=name))
-            ax.axhline(vals[k], color=c, ls=st["ls"], lw=1.1, alpha=0.9,
-                       label=f"{st['label']}, tau = {tau:.0e}")
+            ax.axhline(vals[k], color=c, ls=st["ls"], lw=1.1, alpha=0.9)
     _requirement(ax)
-    ax.set_xlabel(r"$\|Q_{dy}\|$  ((rad/s$^2$)$^2$/Hz, continuous PSD)")
-    ax.set_ylabel("mean of max attitude error after sun loss (deg)")
+    # Legend: colour = disturbance, line style = filter (one entry each, not one per pair).
+    handles = [Line2D([], [], color=c, lw=2.5, label=f"tau = {tau:.0e} N m")
+               for tau, c in zip(tau_Nm, colors)]
+    handles.append(Line2D([], [], color="k", ls="-", marker="o", ms=4,
+                          label=f"{FILTER_LABEL.get(filter_name, filter_name)}"))
+    for name in references:
+        st = REFERENCE_STYLE.get(name, dict(ls="--", marker="", label=name))
+        handles.append(Line2D([], [], color="k", ls=st["ls"], label=st["label"] + " (no Q_dy)"))
+    handles.append(Line2D([], [], color="red", lw=1.5, label=f"requirement {REQUIREMENT_DEG:g} deg"))
+    ax.set_xlabel(r"$\|Q_{dy}\|$  " + QDY_UNIT)
+    ax.set_ylabel("mean of max attitude error\nafter sun loss (deg)")
     ax.set_title("Fig. 6: max error vs dynamics process noise")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="best", ncol=1, framealpha=0.85)
+    ax.legend(handles=handles, loc="center left", bbox_to_anchor=(1.01, 0.5), framealpha=0.85)
     return _save(fig, path)
 
 
@@ -110,7 +120,7 @@ def fig7_max_error_vs_tau(path: Path, q_dy: Sequence[float], tau_Nm: Sequence[fl
                   label=st["label"])
     _requirement(ax)
     ax.set_xlabel(r"disturbance amplitude $\tau_d$ (N m)")
-    ax.set_ylabel("mean of max attitude error after sun loss (deg)")
+    ax.set_ylabel("mean of max attitude error\nafter sun loss (deg)")
     ax.set_title(f"Fig. 7: max error vs disturbance, {FILTER_LABEL.get(filter_name, filter_name)}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), framealpha=0.85)
