@@ -66,6 +66,9 @@ class CanSensorBus(SensorBus):
         return self._bus.fileno()
 
     def close(self) -> None:
-        if self._owned and self._bus is not None:
-            self._bus.shutdown()
-        self._bus = None if self._owned else self._bus
+        bus, self._bus = self._bus, (None if self._owned else self._bus)
+        if self._owned and bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):
+                pass   # the adapter is already gone (unplugged, pty hung up): nothing to release

@@ -64,4 +64,7 @@ class SerialSensorBus(SensorBus):
 
     def close(self) -> None:
         if self._owned and self._port is not None and self._port.is_open:
-            self._port.close()
+            try:
+                self._port.close()
+            except (serial.SerialException, OSError):
+                pass

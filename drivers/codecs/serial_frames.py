@@ -147,9 +147,9 @@ class Deframer:
                 tail = self._decode(chunk[-ENCODED_LEN:])[0]
                 if tail is not None:
                     self._emit(tail, out)
-                    recovered += ENCODED_LEN
+                    recovered += ENCODED_LEN + 1     # the chunk's delimiter is the tail's
         if recovered:
-            bh.resyncs += recovered // ENCODED_LEN
+            bh.resyncs += recovered // ENCODED_LEN   # 1 or 2 packets
             bh.bytes_framed += recovered
             bh.bytes_discarded += n - recovered
         else:
