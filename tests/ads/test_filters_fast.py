@@ -1,0 +1,128 @@
+"""The single-run fast kernels give the broadcasting equations' results (to rounding).
+
+Checked twice: the kernel functions run as plain Python (always) and compiled by Numba (when
+installed; the [fast] extra is part of [dev], so CI runs it), and a whole filter run with the
+kernels against the same run on the equations alone.
+"""
+
+import numpy as np
+import pytest
+
+from ads import rotations as r
+from ads.filters import FILTERS, FilterTuning, _kernels
+from ads.filters import equations as eq
+from ads.config import suite
+
+J = np.array([0.003, 0.007, 0.008])
+
+KERNELS = [pytest.param(_kernels.python_kernels(), id="python")]
+try:
+    import numba  # noqa: F401
+    KERNELS.append(pytest.param(_kernels.load(), id="numba"))
+except ImportError:  # pragma: no cover
+    KERNELS.append(pytest.param(None, id="numba", marks=pytest.mark.skip(
+        reason="numba not installed (pip install -e '.[fast]')")))
+
+
+def spd(rng, n):
+    A = rng.normal(size=(n, n))
+    return A @ A.T * 1e-4 + np.eye(n) * 1e-7
+
+
+@pytest.mark.parametrize("k", KERNELS)
+@pytest.mark.parametrize("seed", range(5))
+def test_kernels_match_equations(k, seed):
+    rng = np.random.default_rng(seed)
+    P = np.zeros((9, 9))
+    P[:6, :6] = spd(rng, 6)
+    q = r.random_quat(rng)
+    w = rng.normal(size=3) * (0.3 if seed else 1e-4)   # seed 0: the small-angle series branch
+    dt = 0.1
+    stuck = np.array([0.0, 1e-6 if seed % 2 else 0.0, 0.0])
+    # gyro-driven propagation
+    q1, P1 = q.copy(), P.copy()
+    k.prop_conv(q1, P1, w, dt, 3e-9, 1e-12, stuck)
+    Phi = eq.transition_conventional(w, dt)
+    Q = eq.process_noise_conventional(dt, 3e-9, 1e-12) + np.diag(np.r_[stuck, np.zeros(3)])
+    np.testing.assert_allclose(P1[:6, :6], eq.symmetrize(Phi @ P[:6, :6] @ Phi.T + Q), rtol=1e-12, atol=1e-20)
+    np.testing.assert_allclose(q1, eq.propagate_quat(q, w, dt), rtol=0, atol=1e-15)
+    # dynamics propagation
+    P9 = spd(rng, 9)
+    tau = rng.normal(size=3) * 1e-6
+    q2, w2, P2 = q.copy(), w.copy(), P9.copy()
+    k.prop_dyn(q2, w2, P2, dt, J, tau, 1e-12, 3e-8)
+    w_end = eq.euler_rk4(w, dt, J, tau)
+    w_mid = 0.5 * (w + w_end)
+    Phi9 = eq.transition_dynamics(w_mid, dt, J)
+    Q9 = eq.process_noise_dynamics(dt, 1e-12, 3e-8)
+    np.testing.assert_allclose(w2, w_end, rtol=1e-14, atol=1e-18)
+    np.testing.assert_allclose(q2, eq.propagate_quat(q, w_mid, dt), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(P2, eq.symmetrize(Phi9 @ P9 @ Phi9.T + Q9), rtol=1e-12, atol=1e-20)
+    # gyro-minus-dynamics update
+    y = rng.normal(size=3) * 1e-3
+    Rd = np.array([1e-6, 2e-6, 3e-6])
+    P3, dx = P9.copy(), np.zeros(9)
+    d2 = k.update(P3, 9, eq.H_GYRO_DYN, Rd, y, dx, 1e30)
+    K, S = eq.kalman_gain(P9, eq.H_GYRO_DYN, np.diag(Rd))
+    assert d2 == pytest.approx(float(eq.nis(y, S)), rel=1e-12)
+    np.testing.assert_allclose(dx, K @ y, rtol=1e-11, atol=1e-20)
+    np.testing.assert_allclose(P3, eq.joseph(P9, K, eq.H_GYRO_DYN, np.diag(Rd)), rtol=1e-10, atol=1e-19)
+    # a gated-out update leaves P untouched
+    P4 = P9.copy()
+    assert k.update(P4, 9, eq.H_GYRO_DYN, Rd, y, dx, 0.0) > 0.0
+    np.testing.assert_array_equal(P4, P9)
+    # unit-vector update, 6 and 9 states
+    for n, Pn in ((6, P), (9, P9)):
+        ref = rng.normal(size=3)
+        ref /= np.linalg.norm(ref)
+        b = eq.vector_predict(q, ref) + rng.normal(size=3) * 1e-3
+        P5, dx5 = Pn.copy(), np.zeros(9)
+        d2 = k.update_vector(q, P5, n, b, ref, 2e-3, dx5, 1e30)
+        pred = eq.vector_predict(q, ref)
+        H = eq.vector_jacobian(pred, n)
+        K, S = eq.kalman_gain(Pn[:n, :n], H, 4e-6 * np.eye(3))
+        assert d2 == pytest.approx(float(eq.nis(b - pred, S)), rel=1e-10)
+        np.testing.assert_allclose(dx5[:n], K @ (b - pred), rtol=1e-9, atol=1e-18)
+        np.testing.assert_allclose(P5[:n, :n], eq.joseph(Pn[:n, :n], K, H, 4e-6 * np.eye(3)),
+                                   rtol=1e-9, atol=1e-18)
+    # reset
+    q6, bias, wdy, dsum = q.copy(), np.zeros(3), w.copy(), np.zeros(3)
+    dx = rng.normal(size=9) * 1e-3
+    k.apply_reset(q6, bias, wdy, dsum, dx, 9)
+    np.testing.assert_allclose(q6, eq.reset_attitude(q, dx[:3]), atol=1e-15)
+    np.testing.assert_allclose(wdy, w - dx[6:], atol=1e-18)
+    np.testing.assert_allclose(bias, dx[3:6], atol=1e-18)
+
+
+@pytest.fixture(scope="module")
+def log():
+    from ads.sim.truth import simulate
+    from ads.sim.scenarios import get_scenario
+
+    return simulate(get_scenario("paper-1000s", duration_s=400.0, sun_lost_after_s=250.0), seed=3,
+                    keep_heads=False)
+
+
+@pytest.mark.skipif(_kernels.load() is None, reason="numba not installed (pip install -e '.[fast]')")
+@pytest.mark.parametrize("name", list(FILTERS))
+def test_fast_filter_equals_generic_filter(log, name):
+    tuning = FilterTuning.from_suite(suite("default", gyro=10, mag=1, sun=1))
+    runs = []
+    for fast in (True, False):
+        f = FILTERS[name](tuning, fast=fast)
+        assert (f._kernels is not None) == fast
+        qs = []
+        for k in range(len(log.t)):
+            t = log.t[k]
+            f.propagate(t, log.gyro_B[k])
+            if log.sun_row[k] and np.all(np.isfinite(log.sun_B[k])):
+                f.update_sun(t, log.sun_B[k], log.sun_I[k])
+            if log.mag_row[k]:
+                f.update_mag(t, log.mag_B[k], log.mag_I[k])
+            qs.append(f.q_ib.copy())
+        runs.append((np.array(qs), f.P.copy(), f.bias_B.copy(), f.counters))
+    (qa, Pa, ba, ca), (qb, Pb, bb, cb) = runs
+    assert ca == cb
+    np.testing.assert_allclose(qa, qb, atol=1e-9)
+    np.testing.assert_allclose(Pa, Pb, rtol=1e-6, atol=1e-16)
+    np.testing.assert_allclose(ba, bb, atol=1e-12)
