@@ -1,0 +1,181 @@
+"""The pure codecs: round trips, quantisation vs noise, and fuzzing (no bus, no device)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ads.config import SUITE_DEFAULT, SUITE_TACTICAL
+from ads.samples import SensorKind
+from drivers.base import BusHealth, RawReading
+from drivers.codecs import lsb_si
+from drivers.codecs import can_frames as cf
+from drivers.codecs import serial_frames as sf
+
+KEYS = [(SensorKind.GYRO, 0), (SensorKind.MAG, 0)] + [(SensorKind.SUN, i) for i in range(5)]
+CODEC = cf.CanFrameCodec()
+
+
+def _raw_can(kind, sid, seq, t_s, v, valid=True):
+    return RawReading(kind, sid, seq, cf.SEQ_MOD, round(t_s / CODEC.tick_s), cf.TIME_MOD,
+                      CODEC.tick_s, tuple(v), valid, False)
+
+
+def _raw_ser(kind, sid, seq, t_s, v, valid=True):
+    return RawReading(kind, sid, seq, sf.SEQ_MOD, round(t_s / sf.TICK_S), sf.TIME_MOD,
+                      sf.TICK_S, tuple(v), valid, False)
+
+
+def test_crc8_is_sae_j1850():
+    assert cf.crc8_j1850(b"123456789") == 0x4B       # the catalogue check value
+
+
+def test_dbc_declares_every_sensor_twice_with_distinct_ids():
+    ids = [i for pair in CODEC.ids.values() for i in pair]
+    assert len(ids) == len(set(ids)) == 2 * (2 + 8)
+    assert all(i < 0x800 for i in ids)                # 11-bit standard IDs
+
+
+@pytest.mark.parametrize("kind,noise", [
+    (SensorKind.GYRO, SUITE_TACTICAL.gyro.white_sigma_rad_s()),   # the quietest gyro grade
+    (SensorKind.MAG, SUITE_DEFAULT.mag.noise_T),
+    (SensorKind.SUN, SUITE_DEFAULT.sun.noise_rad),                # per component ~ angle
+])
+def test_quantisation_far_below_noise(kind, noise):
+    q_sigma = lsb_si(kind) / math.sqrt(12)           # uniform quantisation noise, 1 sigma
+    assert q_sigma < noise / 50
+
+
+def test_int24_range_covers_each_sensor_range():
+    top = (1 << 23) * 0.999
+    assert lsb_si(SensorKind.GYRO) * top >= SUITE_DEFAULT.gyro.range_rad_s
+    assert lsb_si(SensorKind.MAG) * top >= SUITE_DEFAULT.mag.range_T
+    assert lsb_si(SensorKind.SUN) * top >= 1.0
+
+
+FULL = {SensorKind.GYRO: 30.0, SensorKind.MAG: 7e-4, SensorKind.SUN: 1.0}   # near full scale
+vec = st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3)
+
+
+def _can_trip(raw):
+    dec = cf.CanFrameDecoder(CODEC)
+    frames = CODEC.encode(raw)
+    assert [len(d) for _, d in frames] == [8, 8]
+    assert dec.feed(*frames[0]) is None
+    return dec.feed(*frames[1])
+
+
+def _serial_trip(raw):
+    pkt = sf.encode_packet(raw)
+    assert len(pkt) == sf.ENCODED_LEN + 1 and pkt.count(0) == 1 and pkt[-1] == 0
+    (out,) = sf.Deframer().feed(pkt)
+    return out
+
+
+@pytest.mark.parametrize("make,trip", [(_raw_can, _can_trip), (_raw_ser, _serial_trip)],
+                         ids=["can", "serial"])
+@given(key=st.sampled_from(KEYS), seq=st.integers(0, 100_000), t_s=st.floats(0, 1e5),
+       v=vec, valid=st.booleans())
+def test_round_trip(make, trip, key, seq, t_s, v, valid):
+    kind, sid = key
+    v = [x * FULL[kind] for x in v]
+    raw = make(kind, sid, seq, t_s, v, valid)
+    out = trip(raw)
+    assert (out.kind, out.sensor_id, out.valid) == (kind, sid, valid)
+    assert out.seq == seq % raw.seq_mod and out.t_ticks == raw.t_ticks % raw.t_mod
+    assert np.allclose(out.value_S, v, atol=lsb_si(kind) / 2 * 1.0001, rtol=0)
+
+
+def test_can_values_beyond_range_saturate_and_are_flagged():
+    raw = _raw_can(SensorKind.GYRO, 0, 1, 0.0, (100.0, 0.0, 0.0))
+    dec = cf.CanFrameDecoder(CODEC)
+    a, b = CODEC.encode(raw)
+    dec.feed(*a)
+    out = dec.feed(*b)
+    assert out.saturated and out.value_S[0] == pytest.approx(cf.INT24_MAX * lsb_si(SensorKind.GYRO))
+
+
+# --- fuzzing ------------------------------------------------------------------------------
+
+def _bus_errors(bh: BusHealth) -> int:
+    return bh.unknown_id + bh.bad_frames + bh.crc_errors
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(frames=st.lists(st.tuples(
+    st.one_of(st.integers(0, 0x7FF), st.sampled_from(sorted(CODEC.by_id))),
+    st.binary(min_size=0, max_size=64), st.booleans(), st.booleans(), st.booleans(),
+    st.booleans()), max_size=60))
+def test_can_decoder_never_raises_and_counts_every_frame(frames):
+    dec = cf.CanFrameDecoder(CODEC)
+    made = 0
+    for fid, data, ext, rtr, err, fd in frames:
+        made += dec.feed(fid, data, is_extended=ext, is_remote=rtr, is_error=err,
+                         is_fd=fd) is not None
+    bh = dec.bus_health
+    assert bh.frames_in == len(frames)
+    sensor_frames = sum(h.frames for h in dec.sensor_health.values())
+    assert sensor_frames + bh.unknown_id + bh.bad_frames == len(frames)
+    # a sensor frame either failed a check, is waiting for its partner, or made a reading
+    # (two frames each) or was dropped as unpaired
+    per = dec.sensor_health.values()
+    failed = sum(h.decode_errors + h.crc_errors + h.unpaired for h in per)
+    waiting = sum(len(p) for p in dec._pending.values())
+    assert failed + waiting + 2 * made == sensor_frames
+
+
+@settings(max_examples=400)
+@given(chunks=st.lists(st.binary(max_size=200), max_size=20))
+def test_deframer_never_raises_and_accounts_every_byte(chunks):
+    d = sf.Deframer()
+    for c in chunks:
+        d.feed(c)
+    bh = d.bus_health
+    assert bh.bytes_in == sum(map(len, chunks))
+    assert bh.bytes_in == bh.bytes_framed + bh.bytes_discarded + d.pending
+    assert d.pending <= sf.ENCODED_LEN
+
+
+@settings(max_examples=300)
+@given(seqs=st.lists(st.integers(0, 65535), min_size=1, max_size=20),
+       junk=st.lists(st.binary(max_size=40), min_size=21, max_size=21),
+       cut=st.integers(1, 50))
+def test_deframer_recovers_every_packet_between_garbage(seqs, junk, cut):
+    """Garbage *with its own delimiter after it* never costs a good packet."""
+    pkts = [sf.encode_packet(_raw_ser(SensorKind.MAG, 0, s, s * 0.1, (1e-5, -2e-5, 3e-5)))
+            for s in seqs]
+    stream = b"".join(j + b"\x00" + p for j, p in zip(junk, pkts)) + junk[-1]
+    d = sf.Deframer()
+    got = []
+    for i in range(0, len(stream), cut):
+        got += d.feed(stream[i:i + cut])
+    assert [r.seq for r in got] == seqs
+    bh = d.bus_health
+    assert bh.bytes_in == bh.bytes_framed + bh.bytes_discarded + d.pending
+
+
+def test_deframer_recovers_packets_around_a_destroyed_delimiter():
+    p1, p2 = (sf.encode_packet(_raw_ser(SensorKind.GYRO, 0, s, s * 0.05, (0.1, 0.2, 0.3)))
+              for s in (1, 2))
+    d = sf.Deframer()
+    got = d.feed(p1[:-1] + b"\x55" + p2)       # p1's delimiter hit
+    assert [r.seq for r in got] == [1, 2]
+    got = d.feed(b"\x13\x37junk" + p1)         # junk glued in front
+    assert [r.seq for r in got] == [1]
+    assert d.bus_health.bytes_discarded == 1 + 6 and d.bus_health.resyncs == 3
+
+
+def test_deframer_counts_crc_and_length_errors():
+    p = bytearray(sf.encode_packet(_raw_ser(SensorKind.SUN, 2, 7, 1.0, (0, 0, 1))))
+    d = sf.Deframer()
+    bad = bytearray(p)
+    bad[5] ^= 0x01 if bad[5] != 0x01 else 0x02
+    assert d.feed(bytes(bad)) == []
+    assert d.bus_health.crc_errors + d.bus_health.bad_frames == 1
+    assert d.feed(bytes(p[:10]) + b"\x00") == []
+    assert d.bus_health.bad_frames >= 1
+    assert len(d.feed(bytes(p))) == 1
