@@ -60,6 +60,7 @@ class GyroConfig:
     arw_rad_sqrt_s: float = _f(ads_config.GYRO_DEFAULT.arw_rad_sqrt_s, "rad/sqrt(s)", gt=0)
     rrw_rad_s_sqrt_s: float = _f(ads_config.GYRO_DEFAULT.rrw_rad_s_sqrt_s, "rad/s^1.5", ge=0)
     bias_init_sigma_rad_s: float = _f(ads_config.GYRO_DEFAULT.bias_init_sigma_rad_s, "rad/s", gt=0)
+    range_rad_s: float = _f(ads_config.GYRO_DEFAULT.range_rad_s, "rad/s", gt=0)
     watchdog_s: float = _f(0.5, "s", gt=0)
 
 
@@ -70,6 +71,8 @@ class MagConfig:
     can_id: int = _f(0x110, "", ge=0, le=0x7FF)
     q_bs: tuple = _f((1.0, 0.0, 0.0, 0.0), "", length=4)
     noise_T: float = _f(ads_config.MAG_DEFAULT.noise_T, "T", gt=0)
+    bias_sigma_T: float = _f(ads_config.MAG_DEFAULT.bias_sigma_T, "T", ge=0)  # residual hard iron
+    range_T: float = _f(ads_config.MAG_DEFAULT.range_T, "T", gt=0)
     watchdog_s: float = _f(1.0, "s", gt=0)
 
 
@@ -149,19 +152,27 @@ class LinkConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Filter choice and tuning. ``q_dy``: the dynamics process noise, in the unit the filters
-    document (``ads.filters``), the paper's ``||Q_dy||`` (Fig. 6/7 best 1e-3 .. 1e-2)."""
+    """Filter choice and tuning (``ads.filters``). ``q_dy_rad2_s3``: the dynamics process noise
+    Q_dy = q_dy I, as the filters take it: the continuous PSD of ``J^-1 d_tau`` in rad^2/s^3
+    (``ads.filters.tuning``; its default 2.8e-8 is Table 3's torque over the smallest moment).
+    ``gate_prob``: chi-square innovation gate probability."""
 
     name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided"))
-    q_dy: float = _f(1e-3, "", gt=0)
-    gate_chi2: float = _f(0.0, "", ge=0)  # 0: the filter's own default gate
+    q_dy_rad2_s3: float = _f(2.8e-8, "rad^2/s^3", gt=0)
+    gate_prob: float = _f(0.999, "", gt=0.5, lt=1.0)
+    sun_timeout_s: float = _f(2.0, "s", gt=0)
 
 
 @dataclass(frozen=True)
 class MissionConfig:
     """Epoch and orbit of the onboard reference models (sun and magnetic field in ECI)."""
 
-    epoch_utc: str = _f("2026-03-20T00:00:00Z")
+    epoch_utc: str = _f("2025-03-20T12:00:00Z")
+    field: str = _f("igrf", choices=("igrf", "dipole", "tilted-dipole"))
+    eclipse_model: str = _f("conical", choices=("conical", "cylindrical", "none"))
+    # A TLE instead of the Keplerian elements below, when both lines are given.
+    tle1: str = _f("")
+    tle2: str = _f("")
     a_m: float = _f(ads_config.ORBIT_TABLE1.a_m, "m", gt=6.4e6)
     e: float = _f(ads_config.ORBIT_TABLE1.e, "", ge=0, lt=1)
     inc_rad: float = _f(ads_config.ORBIT_TABLE1.inc_rad, "rad", ge=0, le=math.pi)
@@ -195,7 +206,7 @@ class LogConfig:
     dir: str = _f("rawlog")
     rotate_bytes: int = _f(16 * 1024 * 1024, "B", ge=4096)
     flush_interval_s: float = _f(0.5, "s", gt=0, le=1.0)
-    can_format: str = _f("blf", choices=("blf", "asc"))
+    can_format: str = _f("asc", choices=("asc", "blf"))
     csv: bool = _f(True)
 
 

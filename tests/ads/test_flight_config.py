@@ -31,7 +31,7 @@ def test_resolved_config_round_trips_through_toml():
 @pytest.mark.parametrize("mutate,message", [
     (lambda t: t["link"]["rates_hz"].update(estimat=5), r"\[link.rates_hz\] unknown key 'estimat'"),
     (lambda t: t.update(extra={}), r"\[top level\] unknown key 'extra'"),
-    (lambda t: t["filter"].update(q_dy=-1.0), r"\[filter\] q_dy = -1.0 out of range \(> 0\)"),
+    (lambda t: t["filter"].update(q_dy_rad2_s3=-1.0), r"\[filter\] q_dy_rad2_s3 = -1.0 out of range \(> 0\)"),
     (lambda t: t["filter"].update(name="kalman"), r"\[filter\] name = 'kalman' not one of"),
     (lambda t: t["link"].update(sysid=0), r"\[link\] sysid = 0 out of range \(>= 1\)"),
     (lambda t: t["link"].update(sysid="one"), r"\[link\] sysid must be an integer"),

@@ -1,0 +1,79 @@
+"""Run the flight estimator loop: sensors in through the drivers, MAVLink 2 telemetry out.
+
+With no --config, the example configuration shipped in the package (ads/flight/flight.toml,
+every key documented there) is used. --set TABLE.KEY=VALUE overrides one key (TOML value, or a
+bare word taken as a string); precedence: defaults < file < --set. Examples:
+
+  ads fly
+  ads fly --config flight.toml
+  ads fly --set can.interface=slcan --set can.channel=/dev/pts/5 \\
+          --set serial.port=/dev/pts/7 --set link.url=udpout:127.0.0.1:14550
+
+Telemetry (docs/telemetry.md): HEARTBEAT 1 Hz from component 1, ATTITUDE_QUATERNION(_COV),
+STATUSTEXT, and the cubesat_ads dialect (estimate, covariance, filter/sensor/loop status).
+Stops on SIGINT/SIGTERM, after --duration seconds of sensor time, or after --idle-exit seconds
+without any sensor data. Exit status: 0 done, 2 configuration error.
+"""
+
+from __future__ import annotations
+
+HELP = "run the flight estimator loop with MAVLink telemetry"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="flight configuration (TOML); default: the shipped example")
+    parser.add_argument("--set", metavar="TABLE.KEY=VALUE", action="append", default=[],
+                        dest="overrides", help="override one configuration key (repeatable)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop after this much sensor time (s)")
+    parser.add_argument("--idle-exit", type=float, default=None, metavar="S",
+                        help="stop when no sensor data has arrived for this many wall seconds")
+    parser.add_argument("--log-dir", default=None, metavar="DIR",
+                        help="raw-log directory (overrides [log] dir)")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the resolved configuration and exit")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every status text")
+
+
+def run(args) -> int:
+    import logging
+    import signal
+    import sys
+
+    from ads.flight import config as fc
+
+    try:
+        cfg = fc.load(args.config, args.overrides)
+    except fc.ConfigError as exc:
+        print(f"ads fly: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        sys.stdout.write(fc.to_toml(cfg))
+        return 0
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="ads fly: %(message)s", stream=sys.stderr)
+    from ads.flight.app import build
+    from ads.flight.link import KeyFileError
+
+    try:
+        flight = build(cfg, log_dir=args.log_dir)
+    except (fc.ConfigError, KeyFileError, ValueError) as exc:
+        print(f"ads fly: {exc}", file=sys.stderr)
+        return 2
+    loop = flight.loop
+
+    def stop(signum, frame):
+        loop.stop_requested = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        loop.run(duration_s=args.duration, idle_exit_s=args.idle_exit)
+    finally:
+        flight.close()
+    ls = loop.lstatus
+    print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
+          f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "
+          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}", file=sys.stderr)
+    return 0

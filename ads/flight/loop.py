@@ -1,0 +1,558 @@
+"""The flight estimator loop: sensor samples in, filter steps, MAVLink telemetry out.
+
+What it does with each batch the drivers return (PX4 ``EKF2.cpp`` is the model: the filter
+library has no I/O; this loop feeds it samples, owns time and reports its own health):
+
+1. **Ingest** (sensor time, not wall time). A sample older than the newest time already
+   processed is *late*: dropped and counted. One older than the newest time seen, but not yet
+   processed, is *out of order*: counted and put back in order. Samples wait in a small heap
+   until the newest sensor time is ``reorder_window_s`` past them, so arrivals that cross
+   between the CAN and serial transports are processed in time order; at equal times the gyro
+   comes first (the filter propagates to ``t`` and then fuses the vectors at ``t``).
+2. **Process** in time order: a gyro sample propagates the filter (``propagate``), a
+   magnetometer sample is fused with the onboard field model (``update_mag``), a sun sample with
+   the onboard sun ephemeris (``update_sun``). Sun validity is judged over *all* heads: a head
+   that does not see the sun says nothing about the others, so the filter is told "sun invalid"
+   only when no head gave a valid sample for ``sensors.sun.valid_window_s`` (or every head fell
+   silent); the hybrid filter then switches to its dynamics-aided mode (paper Fig. 1).
+3. **Watchdog** (sensor time): a sensor with no sample for its ``watchdog_s`` while others go on
+   is *silent*: STATUSTEXT, its ``ADS_SENSOR_STATUS.health``, a flag in ``ADS_FILTER_STATUS``,
+   HEARTBEAT ``system_status`` CRITICAL while the gyro or magnetometer is silent. All sun heads
+   silent forces the sun invalid (eclipse mode). With no sample at all for ``wall_watchdog_s``
+   (wall time: sensor time itself has stopped) every sensor is declared silent. While the gyro
+   is silent the filter is not propagated and vector samples are not fused (they would be fused
+   at a stale filter time); they are counted in ``ADS_SENSOR_STATUS.invalid``.
+4. **Telemetry**: the estimate at ``link.rates_hz.estimate`` and the status at ``status``, both in
+   sensor time (every simulated second is covered equally at any speed-up); HEARTBEAT at
+   ``heartbeat`` in wall time (it says the process is alive); STATUSTEXT and an immediate status
+   on every mode change, watchdog and command.
+5. **Commands** from the ground (:mod:`ads.flight.link`): reset the filter, set Q_dy, force a
+   mode; each acknowledged with COMMAND_ACK and a STATUSTEXT.
+
+Time slip (``ADS_LOOP_STATUS.time_slip``): sensor time that gyro propagation had to bridge in one
+step because samples were missing (the excess of each gap over one nominal period), accumulated;
+``missed_samples`` counts the gyro periods in those gaps.
+
+Hot path: no per-sample allocation beyond the sample object the driver made and the heap entry;
+the onboard reference is evaluated once per distinct sample time (sun and magnetometer share it);
+telemetry messages are built only at their rates.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import time
+from dataclasses import replace
+from typing import Callable
+
+import numpy as np
+
+from ads.samples import Sample, SensorKind
+from ads.telemetry import codec
+
+log = logging.getLogger("ads.flight")
+mavlink = codec.mavlink
+
+_ORDER = {SensorKind.GYRO: 0, SensorKind.MAG: 1, SensorKind.SUN: 2}
+_NAN3 = np.full(3, np.nan)
+
+SEV_INFO = mavlink.MAV_SEVERITY_INFO
+SEV_NOTICE = mavlink.MAV_SEVERITY_NOTICE
+SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
+SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+
+
+class SensorTrack:
+    """Per-head bookkeeping: the telemetry status record plus watchdog state."""
+
+    __slots__ = ("status", "watchdog_s", "period_s", "last_t", "silent", "name")
+
+    def __init__(self, kind: SensorKind, sensor_id: int, rate_hz: float, watchdog_s: float):
+        self.status = codec.SensorStatus(kind=kind, sensor_id=sensor_id)
+        self.watchdog_s = watchdog_s
+        self.period_s = 1.0 / rate_hz
+        self.last_t = math.nan
+        self.silent = False
+        self.name = f"{kind.value}{sensor_id}"
+
+
+class FlightLoop:
+    """The loop. Built by :func:`ads.flight.app.build` from a configuration (the composition
+    root); every collaborator is passed in, so tests can give real transports or stand-ins.
+
+    Parameters
+    ----------
+    cfg : ads.flight.config.FlightConfig
+    reader : object with ``poll(timeout_s) -> list[Sample]`` (and optionally ``health()``,
+        ``close()``): the drivers' multiplexing reader.
+    link : ads.flight.link.TelemetryLink or None (no telemetry).
+    make_filter : callable returning a fresh filter (``ads.filters`` API); called again on reset.
+    reference : object with ``at(t_s) -> (sun_I, mag_I, eclipse)`` (ads.models.environment).
+    rawlog : ads.flight.rawlog.RawLog or None.
+    wall, cpu : clocks (s): monotonic wall time and process CPU time.
+    """
+
+    def __init__(self, cfg, reader, link, make_filter: Callable, reference, rawlog=None,
+                 wall: Callable[[], float] = time.monotonic,
+                 cpu: Callable[[], float] = time.process_time):
+        self.cfg = cfg
+        self.reader = reader
+        self.link = link
+        self.make_filter = make_filter
+        self.reference = reference
+        self.rawlog = rawlog
+        self.wall = wall
+        self.cpu = cpu
+        self.filter = make_filter()
+        self._q_dy = cfg.filter.q_dy_rad2_s3
+        self._forced: str | None = None
+        s = cfg.sensors
+        self.tracks: dict[tuple[SensorKind, int], SensorTrack] = {}
+        self.tracks[(SensorKind.GYRO, 0)] = SensorTrack(SensorKind.GYRO, 0, s.gyro.rate_hz, s.gyro.watchdog_s)
+        self.tracks[(SensorKind.MAG, 0)] = SensorTrack(SensorKind.MAG, 0, s.mag.rate_hz, s.mag.watchdog_s)
+        self.sun_ids: tuple[int, ...] = ()
+        if s.sun is not None:
+            self.sun_ids = tuple(h.id for h in s.sun.heads)
+            for h in s.sun.heads:
+                self.tracks[(SensorKind.SUN, h.id)] = SensorTrack(SensorKind.SUN, h.id, s.sun.rate_hz,
+                                                                  s.sun.watchdog_s)
+        self._track_list = list(self.tracks.values())
+        self._gyro = self.tracks[(SensorKind.GYRO, 0)]
+        self._mag = self.tracks[(SensorKind.MAG, 0)]
+        self._sun_window = s.sun.valid_window_s if s.sun is not None else math.inf
+        self._gyro_period = 1.0 / s.gyro.rate_hz
+        self._tau_B = np.asarray(cfg.mission.tau_B, dtype=float) if any(cfg.mission.tau_B) else None
+        # status records (telemetry schema objects, updated in place)
+        self.fstatus = codec.FilterStatus(q_dy=self._q_dy)
+        self.lstatus = codec.LoopStatus()
+        if link is not None and link.signing:
+            self.fstatus.flags |= mavlink.ADS_STATUS_FLAGS_SIGNING
+        # reorder buffer
+        self._heap: list = []
+        self._arrivals = 0
+        self._window = cfg.loop.reorder_window_s
+        self._max_buffered = cfg.loop.max_buffered
+        self.t_newest = -math.inf       # newest sensor time seen
+        self.t_done = -math.inf         # newest sensor time processed
+        self.t_first = math.nan
+        self._last_gyro_t = math.nan
+        self._last_valid_sun_t = -math.inf
+        self._sun_invalid_told = False
+        # reference cache
+        self._ref_t = math.nan
+        self._sun_I = _NAN3
+        self._mag_I = _NAN3
+        # filter counters carried over resets
+        self._base = {"fused": 0, "sun": 0, "mag": 0, "gyro": 0, "resets": 0}
+        self._cmd_resets = 0
+        self._mode = "init"
+        # telemetry schedule
+        rates = cfg.link.rates_hz
+        self._est_period = 1.0 / rates.estimate
+        self._status_period = 1.0 / rates.status
+        self._hb_period = 1.0 / rates.heartbeat
+        self._next_est = -math.inf
+        self._next_status = -math.inf
+        self._next_hb_wall = -math.inf
+        self._next_cmd_wall = -math.inf
+        self.estimates_sent = 0
+        self.step = 0
+        # wall watchdog and loop health
+        self._last_rx_wall = math.nan
+        self._stalled = False
+        self._next_stalled_status_wall = -math.inf
+        self._rep_wall = math.nan
+        self._rep_cpu = math.nan
+        self._rep_t = math.nan
+        self._lat_max = 0.0
+        self.stop_requested = False
+        self.last_estimate = None
+        self._last_nis = (math.nan, 0)
+
+    # ============================================================================== run
+    def run(self, duration_s: float | None = None, idle_exit_s: float | None = None) -> int:
+        """Run until stopped (:attr:`stop_requested`, e.g. by a signal handler), until
+        ``duration_s`` of sensor time has been processed, or until no sample has arrived for
+        ``idle_exit_s`` wall seconds after the first one. Returns 0."""
+        timeout = self.cfg.loop.read_timeout_s
+        wall_watchdog = self.cfg.loop.wall_watchdog_s
+        start_wall = self.wall()
+        self._rep_wall, self._rep_cpu = start_wall, self.cpu()
+        self._service(start_wall)
+        try:
+            while not self.stop_requested:
+                samples = self.reader.poll(timeout)
+                now = self.wall()
+                if samples:
+                    self._last_rx_wall = now
+                    if self._stalled:
+                        self._stalled = False
+                        self._text("sensor data flowing again", SEV_NOTICE)
+                    self.ingest(samples, now)
+                elif self._last_rx_wall == self._last_rx_wall:  # not NaN: data was seen
+                    idle = now - self._last_rx_wall
+                    if idle > wall_watchdog:
+                        self._on_stall(now, idle)
+                    if idle_exit_s is not None and idle > idle_exit_s:
+                        log.info("no sensor data for %.1f s: stopping", idle)
+                        break
+                self._service(now)
+                if duration_s is not None and self.t_first == self.t_first \
+                        and self.t_done - self.t_first >= duration_s:
+                    break
+        finally:
+            self.drain()
+        return 0
+
+    def drain(self) -> None:
+        """Process every buffered sample (at the end, or when sensor time has stopped)."""
+        now = self.wall()
+        while self._heap:
+            self._process(heapq.heappop(self._heap)[3], now)
+
+    # =========================================================================== ingest
+    def ingest(self, samples: list[Sample], now_wall: float) -> None:
+        """Take one batch from the reader (arrival order) and process what the window releases."""
+        heap = self._heap
+        for s in samples:
+            tr = self.tracks.get((s.kind, s.sensor_id))
+            if tr is None:
+                continue  # the drivers return only sensors of the layout; nothing to count here
+            t = s.t_s
+            st = tr.status
+            st.samples += 1
+            if t < self.t_done:
+                st.late += 1
+                self.lstatus.late += 1
+                continue
+            if t < self.t_newest:
+                st.out_of_order += 1
+                self.lstatus.out_of_order += 1
+            else:
+                self.t_newest = t
+            if self.t_first != self.t_first:
+                self.t_first = t
+            self._arrivals += 1
+            heapq.heappush(heap, (t, _ORDER[s.kind], self._arrivals, s, now_wall))
+            if len(heap) > self._max_buffered:
+                self.lstatus.overruns += 1
+                item = heapq.heappop(heap)
+                self._process(item[3], item[4])
+        release = self.t_newest - self._window
+        while heap and heap[0][0] <= release:
+            item = heapq.heappop(heap)
+            self._process(item[3], item[4])
+
+    # ========================================================================== process
+    def _process(self, s: Sample, arrived_wall: float) -> None:
+        t = s.t_s
+        if t < self.t_done:  # can only happen for samples forced out of a full buffer
+            tr = self.tracks[(s.kind, s.sensor_id)]
+            tr.status.late += 1
+            self.lstatus.late += 1
+            return
+        self.t_done = t
+        tr = self.tracks[(s.kind, s.sensor_id)]
+        st = tr.status
+        tr.last_t = t
+        if tr.silent:
+            tr.silent = False
+            self._text(f"{tr.name} back after silence", SEV_NOTICE)
+            self._update_silent_flags()
+        st.health = "ok" if s.valid else "invalid"
+        if self.rawlog is not None:
+            self.rawlog.sample(s)
+        kind = s.kind
+        f = self.filter
+        if kind is SensorKind.GYRO:
+            self._gyro_step(s, t)
+        elif self._gyro.silent:
+            st.invalid += 1   # no propagation: not fused (module docstring)
+        elif kind is SensorKind.MAG:
+            if s.valid:
+                self._ref(t)
+                before = f.counters["rejected"]["mag"]
+                f.update_mag(t, s.value, self._mag_I)
+                if f.counters["rejected"]["mag"] != before:
+                    st.rejected += 1
+            else:
+                st.invalid += 1
+        else:  # sun head
+            if s.valid:
+                self._ref(t)
+                before = f.counters["rejected"]["sun"]
+                f.update_sun(t, s.value, self._sun_I, True)
+                if f.counters["rejected"]["sun"] != before:
+                    st.rejected += 1
+                else:
+                    self._last_valid_sun_t = t
+                    self._sun_invalid_told = False
+            else:
+                st.invalid += 1
+                if t - self._last_valid_sun_t > self._sun_window and not self._sun_invalid_told:
+                    f.update_sun(t, _NAN3, _NAN3, False)
+                    self._sun_invalid_told = True
+        lat = self.wall() - arrived_wall
+        if lat > self._lat_max:
+            self._lat_max = lat
+        self._check_watchdogs(t)
+        m = f.mode
+        if m != self._mode:
+            self._on_mode_change(self._mode, m, t)
+
+    def _gyro_step(self, s: Sample, t: float) -> None:
+        f = self.filter
+        # telemetry of the state at the previous step (all its vector updates included)
+        # (the schedules are grids in sensor time; 1 us of slack absorbs the float sums of
+        # sample times, so a 10 Hz estimate lands on every 0.1 s sample, not on alternate ones)
+        if f.t_s == f.t_s:
+            if f.t_s >= self._next_est - 1e-6:
+                self._send_estimate()
+                self._next_est = (math.floor(f.t_s / self._est_period + 1e-6) + 1) * self._est_period
+            if f.t_s >= self._next_status - 1e-6:
+                self._send_status(f.t_s)
+                self._next_status = (math.floor(f.t_s / self._status_period + 1e-6) + 1) * self._status_period
+        last = self._last_gyro_t
+        if last == last:
+            dt = t - last
+            if dt > 1.5 * self._gyro_period:
+                self.lstatus.missed_samples += int(round(dt / self._gyro_period)) - 1
+                self.lstatus.time_slip_s += dt - self._gyro_period
+        self._last_gyro_t = t
+        if not s.valid:
+            self._gyro.status.invalid += 1
+            return
+        f.propagate(t, s.value, self._tau_B)
+        self.lstatus.steps += 1
+        self.step += 1
+
+    def _ref(self, t: float) -> None:
+        if t != self._ref_t:
+            self._sun_I, self._mag_I, _ = self.reference.at(t)
+            self._ref_t = t
+
+    # ========================================================================= watchdog
+    def _check_watchdogs(self, t: float) -> None:
+        for tr in self._track_list:
+            if tr.silent:
+                continue
+            last = tr.last_t if tr.last_t == tr.last_t else self.t_first
+            if t - last > tr.watchdog_s:
+                self._declare_silent(tr, t - last)
+
+    def _declare_silent(self, tr: SensorTrack, for_s: float) -> None:
+        tr.silent = True
+        tr.status.health = "silent"
+        tr.status.silent_events += 1
+        sev = SEV_CRITICAL if tr.status.kind is not SensorKind.SUN else SEV_WARNING
+        self._text(f"{tr.name} silent for {for_s:.1f} s", sev)
+        self._update_silent_flags()
+        if self.sun_ids and all(self.tracks[(SensorKind.SUN, i)].silent for i in self.sun_ids):
+            if not self._sun_invalid_told:
+                self.filter.update_sun(self.t_done, _NAN3, _NAN3, False)
+                self._sun_invalid_told = True
+        self._send_status(self.t_done)
+
+    def _update_silent_flags(self) -> None:
+        fl = self.fstatus.flags & ~(mavlink.ADS_STATUS_FLAGS_GYRO_SILENT | mavlink.ADS_STATUS_FLAGS_MAG_SILENT
+                                    | mavlink.ADS_STATUS_FLAGS_SUN_SILENT)
+        if self._gyro.silent:
+            fl |= mavlink.ADS_STATUS_FLAGS_GYRO_SILENT
+        if self._mag.silent:
+            fl |= mavlink.ADS_STATUS_FLAGS_MAG_SILENT
+        if self.sun_ids and all(self.tracks[(SensorKind.SUN, i)].silent for i in self.sun_ids):
+            fl |= mavlink.ADS_STATUS_FLAGS_SUN_SILENT
+        self.fstatus.flags = fl
+
+    def _on_stall(self, now: float, idle_s: float) -> None:
+        """No sample at all for the wall watchdog: sensor time has stopped."""
+        if not self._stalled:
+            self._stalled = True
+            self.drain()
+            self._text(f"no sensor data for {idle_s:.1f} s", SEV_CRITICAL)
+            for tr in self._track_list:
+                if not tr.silent:
+                    self._declare_silent(tr, idle_s)
+        if now >= self._next_stalled_status_wall:   # status keeps flowing in wall time
+            self._send_status(self.t_done if self.t_done > -math.inf else 0.0)
+            self._next_stalled_status_wall = now + self._status_period
+
+    # ========================================================================= telemetry
+    def _on_mode_change(self, old: str, new: str, t: float) -> None:
+        self._mode = new
+        self.fstatus.mode_changes += 1
+        sev = SEV_NOTICE if new in ("sun", "eclipse") else SEV_WARNING
+        self._text(f"mode {old} -> {new} at t={t:.1f} s", sev)
+        self._send_status(t)
+
+    def _text(self, text: str, severity: int) -> None:
+        log.log(logging.WARNING if severity <= SEV_WARNING else logging.INFO, "%s", text)
+        if self.link is not None:
+            self.link.send(codec.statustext_message(self.link.mav, text, severity))
+
+    def _send_estimate(self) -> None:
+        est = self.filter.estimate()
+        self.last_estimate = est
+        if est.nis == est.nis:
+            self._last_nis = (float(est.nis), int(est.nis_dof))
+        if self.link is not None and est.mode != "init":
+            self.link.send_all(codec.estimate_messages(self.link.mav, est, self.step))
+            self.estimates_sent += 1
+
+    def _fill_filter_status(self, t: float) -> None:
+        f = self.filter
+        c = f.counters
+        b = self._base
+        fs = self.fstatus
+        fs.t_s = t
+        fs.mode = f.mode
+        fs.mode_request = self._forced or "auto"
+        fs.nis, fs.nis_dof = self._last_nis
+        fs.q_dy = self._q_dy
+        fs.fused_total = b["fused"] + c["fused"]
+        fs.rejected_sun = b["sun"] + c["rejected"]["sun"]
+        fs.rejected_mag = b["mag"] + c["rejected"]["mag"]
+        fs.rejected_dyn = b["gyro"] + c["rejected"]["gyro"]
+        fs.resets = b["resets"] + c["resets"] + self._cmd_resets
+        fl = fs.flags & ~(mavlink.ADS_STATUS_FLAGS_SUN_VALID | mavlink.ADS_STATUS_FLAGS_MODE_FORCED
+                          | mavlink.ADS_STATUS_FLAGS_DYNAMICS)
+        if t - self._last_valid_sun_t <= self._sun_window:
+            fl |= mavlink.ADS_STATUS_FLAGS_SUN_VALID
+        if self._forced:
+            fl |= mavlink.ADS_STATUS_FLAGS_MODE_FORCED
+        if getattr(f, "n", 6) == 9:
+            fl |= mavlink.ADS_STATUS_FLAGS_DYNAMICS
+        fs.flags = fl
+        if self.link is not None:
+            lc = self.link.counters
+            fs.cmd_rejected_unsigned = lc.rejected_unsigned
+            fs.cmd_rejected_badsig = lc.rejected_badsig_cmd
+
+    def _fill_loop_status(self, t: float) -> None:
+        ls = self.lstatus
+        now, cpu = self.wall(), self.cpu()
+        ls.t_s = t
+        d_wall = now - self._rep_wall
+        d_t = t - self._rep_t if self._rep_t == self._rep_t else math.nan
+        if d_wall > 0 and d_t == d_t:
+            ls.speed = d_t / d_wall
+        if d_t == d_t and d_t > 0:
+            ls.cpu_load = (cpu - self._rep_cpu) / d_t
+        self._rep_wall, self._rep_cpu, self._rep_t = now, cpu, t
+        ls.latency_max_s = self._lat_max
+        self._lat_max = 0.0
+        if self.rawlog is not None:
+            ls.log_bytes = self.rawlog.bytes
+            ls.log_errors = self.rawlog.errors
+            ls.log_files = self.rawlog.files
+        if self.link is not None:
+            ls.tx_dropped = self.link.counters.tx_dropped
+
+    def _fill_driver_errors(self) -> None:
+        health = getattr(self.reader, "health", None)
+        if health is None:
+            return
+        h = health()
+        for tr in self._track_list:
+            d = h.get(tr.name)
+            if d:
+                tr.status.driver_errors = (d.get("decode_errors", 0) + d.get("crc_errors", 0)
+                                           + d.get("out_of_range", 0) + d.get("time_jumps", 0))
+                tr.status.seq_gaps = d.get("dropouts", 0)
+
+    def _send_status(self, t: float) -> None:
+        self._fill_filter_status(t)
+        self._fill_loop_status(t)
+        self._fill_driver_errors()
+        for tr in self._track_list:
+            st = tr.status
+            st.t_s = t
+            st.age_s = t - tr.last_t if tr.last_t == tr.last_t else math.nan
+        if self.link is None:
+            return
+        mav = self.link.mav
+        self.link.send(codec.filter_status_message(mav, self.fstatus))
+        for tr in self._track_list:
+            self.link.send(codec.sensor_status_message(mav, tr.status))
+        self.link.send(codec.loop_status_message(mav, self.lstatus))
+
+    def _service(self, now: float) -> None:
+        """Wall-clock duties: heartbeat, ground commands, raw-log flush."""
+        if self.link is not None:
+            if now >= self._next_hb_wall:
+                critical = self._gyro.silent or self._mag.silent or self._stalled
+                self.link.send(codec.heartbeat_message(self.link.mav, self.filter.mode, critical))
+                self._next_hb_wall = now + self._hb_period
+            if now >= self._next_cmd_wall:
+                for cmd in self.link.poll():
+                    self.handle_command(cmd)
+                self._next_cmd_wall = now + 0.02
+        if self.rawlog is not None:
+            self.rawlog.tick(now)
+
+    # ========================================================================== commands
+    def handle_command(self, cmd: codec.Command) -> bool:
+        """Act on one ground command (already authenticated by the link). Returns accepted."""
+        ok = True
+        if cmd.kind == "reset":
+            self._reset_filter()
+            self._text("filter reset by ground command", SEV_NOTICE)
+        elif cmd.kind == "set_q_dy":
+            v = cmd.value
+            if isinstance(v, float) and math.isfinite(v) and v > 0:
+                self._q_dy = v
+                self._apply_q_dy()
+                self._text(f"Q_dy set to {v:.3g} by ground command", SEV_NOTICE)
+            else:
+                ok = False
+        elif cmd.kind == "force_mode":
+            if cmd.value in ("auto", "sun", "eclipse"):
+                self._forced = None if cmd.value == "auto" else cmd.value
+                self.filter.force_mode(self._forced)
+                self._text(f"mode request {cmd.value} by ground command", SEV_NOTICE)
+            else:
+                ok = False
+        else:
+            ok = False
+        if ok:
+            self.fstatus.cmd_accepted += 1
+        else:
+            self.fstatus.cmd_invalid += 1
+            self._text(f"command {cmd.kind} ({cmd.command_id}) refused", SEV_WARNING)
+        if self.link is not None:
+            self.link.send(codec.command_ack_message(self.link.mav, cmd, ok))
+        self._send_status(self.t_done if self.t_done > -math.inf else 0.0)
+        return ok
+
+    def _apply_q_dy(self) -> None:
+        f = self.filter
+        if hasattr(f, "tuning") and hasattr(f.tuning, "q_dy_rad2_s3"):
+            f.tuning = replace(f.tuning, q_dy_rad2_s3=self._q_dy)
+
+    def _reset_filter(self) -> None:
+        c = self.filter.counters
+        b = self._base
+        b["fused"] += c["fused"]
+        b["sun"] += c["rejected"]["sun"]
+        b["mag"] += c["rejected"]["mag"]
+        b["gyro"] += c["rejected"]["gyro"]
+        b["resets"] += c["resets"]
+        self._cmd_resets += 1
+        self.filter = self.make_filter()
+        self._apply_q_dy()
+        self.filter.force_mode(self._forced)
+        self._last_gyro_t = math.nan
+        self._sun_invalid_told = False
+        self.step = 0
+
+    # ============================================================================ close
+    def close(self) -> None:
+        for obj in (self.rawlog, self.link, self.reader):
+            close = getattr(obj, "close", None)
+            if close is not None:
+                try:
+                    close()
+                except Exception as exc:  # closing must not mask the real outcome
+                    log.warning("closing %r: %s", obj, exc)

@@ -1,0 +1,220 @@
+"""The flight loop on the truth simulator's sample stream (no transports: ``test_integration_fly``
+runs the real ones): sensor time, reordering, late samples, watchdogs, commands, telemetry rates."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ads.filters import make_filter
+from ads.flight import config as fc
+from ads.flight.app import filter_tuning, onboard_reference
+from ads.flight.loop import FlightLoop
+from ads.samples import Sample, SensorKind, TruthSample
+from ads.sim.scenarios import get_scenario
+from ads.sim.truth import sample_stream
+from ads.telemetry import codec
+
+DURATION_S = 40.0
+
+
+class StreamReader:
+    """A stand-in for the drivers' reader: the simulator's samples, ``per_poll`` at a time,
+    optionally delayed (``delay(sample) -> extra samples of lag``) or dropped (``drop(sample)``)."""
+
+    def __init__(self, stream, per_poll=8, drop=None, delay=None):
+        self._it = iter(stream)
+        self.per_poll = per_poll
+        self.truth: dict[float, TruthSample] = {}
+        self.drop = drop
+        self.delay = delay
+        self._held: list[tuple[int, Sample]] = []
+        self._n = 0
+        self.polls = 0
+
+    def poll(self, timeout_s=0.0):
+        self.polls += 1
+        out = []
+        for item in self._it:
+            if isinstance(item, TruthSample):
+                self.truth[round(item.t_s, 6)] = item
+                continue
+            if self.drop is not None and self.drop(item):
+                continue
+            self._n += 1
+            lag = self.delay(item) if self.delay is not None else 0
+            if lag:
+                self._held.append((self._n + lag, item))
+            else:
+                out.append(item)
+            due = [h for h in self._held if h[0] <= self._n]
+            for h in due:
+                self._held.remove(h)
+                out.append(h[1])
+            if len(out) >= self.per_poll:
+                break
+        if not out and self._held:
+            out = [h[1] for h in self._held]
+            self._held.clear()
+        return out
+
+
+class Capture:
+    """A stand-in link: records what the loop sends (the real link is tested over UDP)."""
+
+    signing = False
+
+    def __init__(self):
+        self.mav = codec.new_mav(None)
+        self.sent = []
+        self.counters = type("C", (), {"rejected_unsigned": 0, "rejected_badsig_cmd": 0,
+                                       "tx_dropped": 0})()
+        self.inbox = []
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def send_all(self, msgs):
+        self.sent.extend(msgs)
+
+    def poll(self):
+        out, self.inbox = self.inbox, []
+        return out
+
+    def of(self, type_):
+        return [m for m in self.sent if m.get_type() == type_]
+
+    def texts(self):
+        return [m.text for m in self.of("STATUSTEXT")]
+
+
+def make_loop(reader, scn, link=None, overrides=()):
+    cfg = fc.load(overrides=[f'mission.epoch_utc="{scn.epoch.isoformat()}"', "log.enabled=false",
+                             "loop.wall_watchdog_s=1000", *overrides])
+    tuning = filter_tuning(cfg)
+    return FlightLoop(cfg, reader, link, lambda: make_filter(cfg.filter.name, tuning),
+                      onboard_reference(cfg))
+
+
+@pytest.fixture(scope="module")
+def scn():
+    return get_scenario("orbit", duration_s=DURATION_S)
+
+
+@pytest.fixture(scope="module")
+def samples(scn):
+    return list(sample_stream(scn, seed=3))
+
+
+def _run(samples, scn, **kw):
+    overrides = kw.pop("overrides", ())
+    link = kw.pop("link", None)
+    reader = StreamReader(samples, **kw)
+    loop = make_loop(reader, scn, link=link, overrides=overrides)
+    loop.run(idle_exit_s=None, duration_s=DURATION_S - 1.0)
+    return loop, reader
+
+
+def test_in_order_stream_runs_at_the_configured_rates(samples, scn):
+    link = Capture()
+    loop, reader = _run(samples, scn, link=link)
+    ls = loop.lstatus
+    assert ls.steps >= 20 * (DURATION_S - 1.5) and ls.late == 0 and ls.out_of_order == 0
+    assert ls.missed_samples == 0 and ls.time_slip_s == 0.0
+    est = [codec.decode(m) for m in link.of("ADS_ESTIMATE")]
+    t = np.array([e.t_s for e in est])
+    # 10 Hz in sensor time, on the 0.1 s grid
+    assert len(est) == pytest.approx(10 * (DURATION_S - 1.0), abs=12)
+    np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)
+    assert len(link.of("ADS_COVARIANCE")) == len(est) == len(link.of("ATTITUDE_QUATERNION"))
+    # status at 1 Hz: one filter status, one per head, one loop status each time (+ events)
+    n_status = len(link.of("ADS_LOOP_STATUS"))
+    assert DURATION_S - 3 <= n_status <= DURATION_S + 5
+    assert len(link.of("ADS_SENSOR_STATUS")) == 7 * n_status
+    assert link.of("HEARTBEAT"), "heartbeat at start (wall time)"
+    # the filter initialised and its estimate is close to the truth
+    last = est[-1]
+    q_true = reader.truth[round(last.t_s, 6)].q_ib
+    from ads.rotations import attitude_error_angle
+    assert math.degrees(attitude_error_angle(q_true, last.q_ib)) < 2.0
+    assert last.mode in ("sun", "eclipse")
+
+
+def test_reordered_samples_give_the_same_estimates_and_are_counted(samples, scn):
+    la, lb = Capture(), Capture()
+    _run(samples, scn, link=la)
+    # every sun sample arrives 3 samples late: still inside the 0.1 s window
+    loop, _ = _run(samples, scn, link=lb, delay=lambda s: 3 if s.kind is SensorKind.SUN else 0)
+    assert loop.lstatus.out_of_order > 100 and loop.lstatus.late == 0
+    a = {m.time_usec: m for m in la.of("ADS_ESTIMATE")}
+    b = {m.time_usec: m for m in lb.of("ADS_ESTIMATE")}
+    common = sorted(set(a) & set(b))
+    assert len(common) > 10 * (DURATION_S - 3)
+    for t in common:  # bit for bit: reordering within the window changes nothing
+        assert a[t].pack(la.mav)[10:-2] == b[t].pack(la.mav)[10:-2]
+
+
+def test_samples_later_than_the_window_are_dropped_and_counted(samples, scn):
+    # the magnetometer's samples arrive ~40 samples (~0.3 s of sensor time) late
+    loop, _ = _run(samples, scn, delay=lambda s: 40 if s.kind is SensorKind.MAG else 0)
+    mag = loop.tracks[(SensorKind.MAG, 0)].status
+    assert mag.late > 0.8 * mag.samples and loop.lstatus.late == mag.late
+    assert loop.tracks[(SensorKind.GYRO, 0)].status.late == 0
+
+
+def test_gyro_gap_counts_missed_samples_and_time_slip(samples, scn):
+    loop, _ = _run(samples, scn, drop=lambda s: s.kind is SensorKind.GYRO and 10.0 < s.t_s < 12.0)
+    # 39 samples missing (10.05 .. 11.95); the step across the gap bridges 2.0 s, 1.95 s too long
+    assert loop.lstatus.missed_samples == 39
+    assert loop.lstatus.time_slip_s == pytest.approx(1.95, abs=1e-6)
+
+
+def test_silent_magnetometer_trips_the_watchdog_and_recovers(samples, scn):
+    link = Capture()
+    loop, _ = _run(samples, scn, link=link,
+                   drop=lambda s: s.kind is SensorKind.MAG and 15.0 <= s.t_s < 20.0)
+    mag = loop.tracks[(SensorKind.MAG, 0)].status
+    assert mag.silent_events == 1 and mag.health == "ok"
+    texts = link.texts()
+    assert any(t.startswith("mag0 silent") for t in texts)
+    assert any(t.startswith("mag0 back") for t in texts)
+    # the status sent while it was silent says so
+    flagged = [codec.decode(m) for m in link.of("ADS_FILTER_STATUS")
+               if m.flags & codec.mavlink.ADS_STATUS_FLAGS_MAG_SILENT]
+    assert flagged and all(15.0 < f.t_s < 20.5 for f in flagged)
+
+
+def test_all_sun_heads_silent_switch_the_hybrid_to_eclipse(samples, scn):
+    link = Capture()
+    loop, _ = _run(samples, scn, link=link, drop=lambda s: s.kind is SensorKind.SUN and s.t_s >= 20.0)
+    assert loop.filter.mode == "eclipse"
+    assert loop.fstatus.flags & codec.mavlink.ADS_STATUS_FLAGS_SUN_SILENT
+    texts = link.texts()
+    assert sum(t.startswith("sun") and "silent" in t for t in texts) == 5
+    assert any("-> eclipse" in t for t in texts)
+    heads = [t.status for t in loop._track_list if t.status.kind is SensorKind.SUN]
+    assert all(h.health == "silent" and h.silent_events == 1 for h in heads)
+
+
+def test_commands_act(samples, scn):
+    link = Capture()
+    reader = StreamReader(samples)
+    loop = make_loop(reader, scn, link=link)
+    loop.run(duration_s=10.0)
+    assert loop.filter.mode == "sun"
+    assert loop.handle_command(codec.Command("force_mode", "eclipse"))
+    assert loop.handle_command(codec.Command("set_q_dy", 1e-6))
+    loop.run(duration_s=15.0)
+    assert loop.filter.mode == "eclipse" and loop.filter.tuning.q_dy_rad2_s3 == 1e-6
+    assert loop.fstatus.mode_request == "eclipse" and loop.fstatus.q_dy == 1e-6
+    assert loop.handle_command(codec.Command("reset"))
+    assert loop.filter.tuning.q_dy_rad2_s3 == 1e-6 and loop.filter.forced_mode == "eclipse"
+    assert not loop.handle_command(codec.Command("set_q_dy", -1.0))
+    assert not loop.handle_command(codec.Command("unknown", None, 12345))
+    loop.run(duration_s=25.0)
+    assert loop.fstatus.cmd_accepted == 3 and loop.fstatus.cmd_invalid == 2
+    assert loop.fstatus.resets >= 1
+    acks = link.of("COMMAND_ACK")
+    assert [a.result for a in acks] == [0, 0, 0, 2, 2]  # ACCEPTED x3, DENIED x2
