@@ -262,11 +262,13 @@ class SensorChannel:
         self._candidate: tuple[float, int] | None = None   # a rejected (t_s, seq): clock step?
 
     # the kind's hooks ------------------------------------------------------------------------
-    def _in_range(self, v_S: np.ndarray) -> bool:  # pragma: no cover - abstract
+    def _in_range(self, x: float, y: float, z: float) -> bool:  # pragma: no cover - abstract
+        """Is the finite sensor-frame value (x, y, z) within the sensor's range?"""
         raise NotImplementedError
 
-    def _to_body(self, v_S: np.ndarray) -> np.ndarray:
-        return self._R @ v_S
+    def _to_body(self, x: float, y: float, z: float) -> np.ndarray:
+        """The body-frame (3,) value of a sensor-frame reading."""
+        return self._R @ (x, y, z)
 
     # the shared work -------------------------------------------------------------------------
     def _steps(self, t_s: float, seq: int, t0_s: float, seq0: int, seq_mod: int) -> int:
@@ -314,15 +316,17 @@ class SensorChannel:
             h.dropouts += k - 1
         self._candidate = None
         self._last = (t_s, raw.seq, seq_u)
-        v_S = np.array(raw.value_S, dtype=float)
+        x, y, z = raw.value_S
         valid = raw.valid and not raw.saturated
-        if valid and not (np.all(np.isfinite(v_S)) and self._in_range(v_S)):
+        # plain floats, not numpy, for the checks: this runs for every sample (~10 us budget)
+        if valid and not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+                          and self._in_range(x, y, z)):
             h.out_of_range += 1                    # a genuine frame: its counters still count
             return None
         h.samples += 1
         h.last_t_s = t_s
         if valid:
-            value = self._to_body(v_S)
+            value = self._to_body(x, y, z)
         else:
             h.invalid += 1
             value = np.full(3, np.nan)
@@ -334,17 +338,15 @@ class GyroChannel(SensorChannel):
 
     kind = SensorKind.GYRO
 
-    def _in_range(self, v_S):
-        return bool(np.max(np.abs(v_S)) <= self.config.range_si)
+    def _in_range(self, x, y, z):
+        r = self.config.range_si
+        return abs(x) <= r and abs(y) <= r and abs(z) <= r
 
 
-class MagChannel(SensorChannel):
+class MagChannel(GyroChannel):
     """Magnetometer: ``mag_B`` in T; each axis within ``range_si``."""
 
     kind = SensorKind.MAG
-
-    def _in_range(self, v_S):
-        return bool(np.max(np.abs(v_S)) <= self.config.range_si)
 
 
 class SunChannel(SensorChannel):
@@ -357,13 +359,13 @@ class SunChannel(SensorChannel):
         super().__init__(config, health, time_tol_frac)
         self._cos_max = math.cos(config.range_si) if config.range_si < math.pi else -1.0
 
-    def _in_range(self, v_S):
-        n = float(np.linalg.norm(v_S))
-        return abs(n - 1.0) <= 1e-3 and v_S[2] / n >= self._cos_max - 1e-9
+    def _in_range(self, x, y, z):
+        n = math.sqrt(x * x + y * y + z * z)
+        return abs(n - 1.0) <= 1e-3 and z / n >= self._cos_max - 1e-9
 
-    def _to_body(self, v_S):
-        v = self._R @ v_S
-        return v / np.linalg.norm(v)
+    def _to_body(self, x, y, z):
+        v = self._R @ (x, y, z)
+        return v / math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
 CHANNELS: dict[SensorKind, type[SensorChannel]] = {
