@@ -110,15 +110,17 @@ class FaultInjector:
         key = (s.kind, s.sensor_id)
         value = s.value
         if s.valid:
-            if self._hit("noise_burst"):
+            in_burst = s.t_s < self._burst_until.get(key, -math.inf)
+            if not in_burst and self._hit("noise_burst"):     # episodes do not overlap
                 self._burst_until[key] = s.t_s + cfg.burst_s
-            if s.t_s < self._burst_until.get(key, -math.inf):
+                in_burst = True
+            if in_burst:
                 value = value + self.rng.normal(0.0, cfg.burst_sigma * _noise_sigma(s.kind), 3)
                 hits.append("noise_burst")
-            if self._hit("stuck_axis"):
-                axis = int(self.rng.integers(3))
-                self._stuck[key] = (s.t_s + cfg.stuck_s, axis, float(value[axis]))
             st = self._stuck.get(key)
+            if (st is None or s.t_s >= st[0]) and self._hit("stuck_axis"):
+                axis = int(self.rng.integers(3))
+                st = self._stuck[key] = (s.t_s + cfg.stuck_s, axis, float(value[axis]))
             if st is not None and s.t_s < st[0]:
                 value = value.copy()
                 value[st[1]] = st[2]
