@@ -67,7 +67,7 @@ class Pipeline:
         t = p.recv_time_s
         if p.kind is PacketKind.OK:
             self._handle_message(p.msg, t)
-        elif p.kind is not PacketKind.UNKNOWN:
+        else:
             self._bad_packet(p)
         if self._next_report_s is None:
             self._next_report_s = t
@@ -100,7 +100,9 @@ class Pipeline:
                 self._alarm_events(self.alarms.evaluate(sig, t_on if t_on is not None else t, t, t_on))
 
     def _bad_packet(self, p: Packet) -> None:
-        """Say so, without flooding: the first of each kind at once, then a count every 10 s."""
+        """Say so, without flooding: the first of each kind at once, then a count every 10 s.
+
+        Unknown messages are reported the same way (and still recorded)."""
         k = p.kind.value
         first = self.stats.counts[p.kind] == 1
         self._bad_since_report[k] = self._bad_since_report.get(k, 0) + 1

@@ -98,3 +98,48 @@ def synth_stream(duration_s: float, *, seed: int = 1, key: bytes | None = None, 
             data = bytes(m.pack(mav))        # what mav.send() writes; it also counts seq
             mav.seq = (mav.seq + 1) % 256
             yield SynthPacket(t, m.get_type(), data)
+
+
+def send_udp(addr: tuple[str, int], duration_s: float, *, speed: float = 1.0, seed: int = 1,
+             key: bytes | None = None, skip_every: int = 0) -> int:
+    """Send a synthetic pass over UDP to ``addr`` at ``speed`` times real time; returns packets sent.
+
+    ``skip_every`` > 0 drops every n-th packet (to exercise the loss statistics).
+    """
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    t0 = time.monotonic()
+    n = 0
+    try:
+        for i, p in enumerate(synth_stream(duration_s, seed=seed, key=key)):
+            if skip_every and i % skip_every == skip_every - 1:
+                continue
+            delay = t0 + p.t_s / speed - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            sock.sendto(p.data, addr)
+            n += 1
+    finally:
+        sock.close()
+    return n
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ground.synth --to 127.0.0.1:14550 --duration 600 --speed 20``"""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m ground.synth", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--to", default="127.0.0.1:14550", help="UDP HOST:PORT (default %(default)s)")
+    ap.add_argument("--duration", type=float, default=600.0, help="pass length, s of mission time")
+    ap.add_argument("--speed", type=float, default=1.0, help="times real time")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    host, _, port = args.to.rpartition(":")
+    n = send_udp((host or "127.0.0.1", int(port)), args.duration, speed=args.speed, seed=args.seed)
+    print(f"sent {n} packets")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -12,8 +12,8 @@ Feed it exactly the same way from both::
 
 Timelines: ``onboard_time`` (duration, s of mission time, from ``time_usec``/``time_boot_ms``)
 and ``recv_time`` (timestamp, UNIX time of reception; the ``.tlog`` timestamp in replay).
-Messages without an onboard time (link statistics, STATUSTEXT, HEARTBEAT) are on
-``recv_time`` only. Rerun's own ``log_time``/``log_tick`` are switched off, so a replay of a
+Rows without an onboard time of their own (link statistics, link events, alarms on link signals)
+get the latest onboard time received so far, or none before the first telemetry message. Rerun's own ``log_time``/``log_tick`` are switched off, so a replay of a
 ``.tlog`` produces the same data as the live pass did.
 
 Entity paths (all under the recording root):
@@ -42,7 +42,8 @@ filter/mode                    Scalars    0 init, 1 sun, 2 eclipse, 3 other
 filter/rejected                Scalars    sun, mag, dyn measurements gated out (cumulative)
 sensors/<kind><id>/age_s       Scalars    time since that head's last sample (s)
 loop/time_slip_s, loop/cpu_load, loop/latency_ms   Scalars   flight-loop health
-link/rate_hz                   Scalars    decoded packets per second (recv_time only)
+link/rate_hz                   Scalars    decoded packets per second (recv_time; onboard_time
+                                          at the latest onboard time received)
 link/loss_pct                  Scalars    packet loss from sequence numbers, last window, %
 link/errors                    Scalars    crc, forged, unsigned, unknown (cumulative counts)
 alarms/active                  Scalars    number of alarms raised and not cleared
@@ -105,6 +106,12 @@ SERIES = {
 XYZ_COLORS = [[230, 60, 60], [60, 180, 60], [60, 110, 230]]
 
 
+def _ns(t_s: list[float]) -> np.ndarray:
+    """Seconds -> integer nanoseconds, rounded (a float's truncation would turn 0.1 s of
+    ``time_usec`` into 99999999 ns)."""
+    return np.round(np.asarray(t_s, dtype=float) * 1e9).astype(np.int64)
+
+
 class _Series:
     """Rows waiting for one ``send_columns`` call on one entity."""
 
@@ -123,7 +130,14 @@ def default_blueprint():
     """The layout the viewer opens on: 3D CubeSat and events left, time series right."""
     import rerun.blueprint as rrb
 
-    ts = rrb.TimeSeriesView
+    # The whole pass on the x axis (Rerun 0.41 otherwise opens plots on a window around the
+    # time cursor).
+    whole = rrb.TimeAxis(link="Independent", view_range=rrb.TimeRange(
+        start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()))
+
+    def ts(**kw):
+        return rrb.TimeSeriesView(axis_x=whole, **kw)
+
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -145,7 +159,8 @@ def default_blueprint():
             ),
             column_shares=[2, 3],
         ),
-        rrb.TimePanel(timeline=ONBOARD),
+        # Collapsed to its time bar; "following" keeps a live view at the newest data.
+        rrb.TimePanel(timeline=ONBOARD, state="collapsed", play_state="following"),
         collapse_panels=True,
     )
 
@@ -174,7 +189,8 @@ class TelemetryView:
         self.rec = recording
         self.flush_period_s = float(flush_period_s)
         self.max_rows = int(max_rows)
-        self._series: dict[str, _Series] = {}
+        self._series: dict[tuple[str, bool], _Series] = {}
+        self.last_onboard_s: float | None = None   # latest onboard time seen (s)
         self._rows = 0
         self._last_flush = time.monotonic()
         self._have_estimate = False
@@ -223,12 +239,13 @@ class TelemetryView:
 
     # -- buffering ---------------------------------------------------------------------------
     def _add(self, path: str, kind: str, t_on: float | None, t_rx: float, row) -> None:
-        s = self._series.get(path)
+        # Rows with and without an onboard time go out as separate chunks of the same entity:
+        # Rerun shows a row on every timeline it has a time for.
+        key = (path, t_on is not None)
+        s = self._series.get(key)
         if s is None:
-            s = self._series[path] = _Series(path, kind, t_on is not None)
-        if s.onboard:
-            if t_on is None:
-                return   # an onboard-timed entity never gets rows without onboard time
+            s = self._series[key] = _Series(path, kind, t_on is not None)
+        if t_on is not None:
             s.t_on.append(t_on)
         s.t_rx.append(t_rx)
         s.rows.append(row)
@@ -247,9 +264,9 @@ class TelemetryView:
         for s in self._series.values():
             if not s.rows:
                 continue
-            idx = [rr.TimeColumn(RECV, timestamp=np.asarray(s.t_rx))]
+            idx = [rr.TimeColumn(RECV, timestamp=_ns(s.t_rx).astype("datetime64[ns]"))]
             if s.onboard:
-                idx.insert(0, rr.TimeColumn(ONBOARD, duration=np.asarray(s.t_on)))
+                idx.insert(0, rr.TimeColumn(ONBOARD, duration=_ns(s.t_on).astype("timedelta64[ns]")))
             if s.kind == "scalars":
                 cols = rr.Scalars.columns(scalars=np.asarray(s.rows, dtype=float))
             elif s.kind == "transform":
@@ -271,12 +288,15 @@ class TelemetryView:
     # -- text events -------------------------------------------------------------------------
     def log_event(self, path: str, text: str, level: str, recv_time_s: float,
                   onboard_s: float | None = None) -> None:
-        """One TextLog line at ``events/<path>`` on recv_time (and onboard_time if known)."""
+        """One TextLog line at ``events/<path>`` on recv_time, and on onboard_time at
+        ``onboard_s`` (default: the latest onboard time received, if any)."""
+        if onboard_s is None:
+            onboard_s = self.last_onboard_s
         rec = self.rec
         rec.reset_time()
-        rec.set_time(RECV, timestamp=recv_time_s)
+        rec.set_time(RECV, timestamp=np.datetime64(int(round(recv_time_s * 1e9)), "ns"))
         if onboard_s is not None:
-            rec.set_time(ONBOARD, duration=onboard_s)
+            rec.set_time(ONBOARD, duration=np.timedelta64(int(round(onboard_s * 1e9)), "ns"))
         rec.log(f"events/{path}", self.rr.TextLog(text, level=level))
         rec.reset_time()
 
@@ -301,8 +321,11 @@ class TelemetryView:
         if handler is None:
             self.ignored += 1
             return False
-        if self._pending_std and onboard_s is not None and name not in _STANDARD_ATTITUDE:
-            self._resolve_standard(onboard_s)
+        if onboard_s is not None:
+            if self.last_onboard_s is None or onboard_s > self.last_onboard_s:
+                self.last_onboard_s = onboard_s
+            if self._pending_std and name not in _STANDARD_ATTITUDE:
+                self._resolve_standard(onboard_s)
         handler(d, onboard_s, recv_time_s)
         self.handled += 1
         self._maybe_flush()
@@ -404,14 +427,20 @@ class TelemetryView:
         self.log_event("statustext", m.text, SEVERITY_LEVEL.get(m.severity, "INFO"), t_rx, t_on)
 
     def log_link(self, snap) -> None:
-        """Link statistics (a :class:`ground.linkstats.LinkSnapshot`), recv_time only."""
+        """Link statistics (a :class:`ground.linkstats.LinkSnapshot`).
+
+        On recv_time, and on onboard_time at the latest onboard time received so far (so the
+        link panel lines up with the telemetry on either timeline).
+        """
         t = snap.recv_time_s
-        self._scalars("link/rate_hz", None, t, [snap.rate_hz])
-        self._scalars("link/loss_pct", None, t, [snap.loss_pct])
-        self._scalars("link/errors", None, t, [snap.crc_errors, snap.forged, snap.unsigned, snap.unknown])
+        t_on = self.last_onboard_s
+        self._scalars("link/rate_hz", t_on, t, [snap.rate_hz])
+        self._scalars("link/loss_pct", t_on, t, [snap.loss_pct])
+        self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned, snap.unknown])
         self._maybe_flush()
 
     def log_alarm(self, ev, active: int) -> None:
         """An alarm raise/clear event (:class:`ground.alarms.AlarmEvent`) and the active count."""
-        self.log_event("alarms", ev.text, ev.level, ev.recv_time_s, ev.onboard_s)
-        self._scalars("alarms/active", None, ev.recv_time_s, [float(active)])
+        t_on = ev.onboard_s if ev.onboard_s is not None else self.last_onboard_s
+        self.log_event("alarms", ev.text, ev.level, ev.recv_time_s, t_on)
+        self._scalars("alarms/active", t_on, ev.recv_time_s, [float(active)])

@@ -1,0 +1,184 @@
+"""The Rerun view end to end: real UDP loopback, real pymavlink parsing, the .rrd read back with
+Rerun's own reader (rerun.chunk.RrdReader), entity paths and sample counts asserted."""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from ads.rotations import to_xyzw
+from ground.app import Pipeline
+from ground.export import PassExporter
+from ground.linkstats import LinkStats
+from ground.receiver import Receiver, packets_from_tlog
+from ground.recorder import TlogWriter
+from ground.synth import HEADS, synth_stream
+from ground.view import TelemetryView
+
+from .conftest import UdpSender, free_udp_port, run_receiver
+
+DURATION_S = 12.0          # 120 estimate steps, 12 status rounds; eclipse from 4 s to 8 s
+N_EST = 120
+N_STATUS = 12
+
+
+def read_rrd(path):
+    """{entity: rows} of temporal data, {entity: set(timelines)}, {entity: [record batches]}."""
+    rows, timelines, batches = Counter(), defaultdict(set), defaultdict(list)
+    for ch in RrdReader(str(path)).stream():
+        if ch.is_static:
+            continue
+        rows[ch.entity_path] += ch.num_rows
+        timelines[ch.entity_path] |= set(ch.timeline_names)
+        batches[ch.entity_path].append(ch.to_record_batch())
+    return rows, timelines, batches
+
+
+def corrupt(data: bytes) -> bytes:
+    b = bytearray(data)
+    b[12] ^= 0xFF          # a payload byte: the CRC no longer matches
+    return bytes(b)
+
+
+def unknown_frame(data: bytes) -> bytes:
+    b = bytearray(data)
+    b[7], b[8], b[9] = 0x97, 0xB7, 0x00     # message id 46999: not in the dialect
+    return bytes(b)
+
+
+@pytest.fixture(scope="module")
+def live_pass(tmp_path_factory):
+    """Receive a known synthetic pass over UDP loopback into .tlog + .rrd + export."""
+    tmp = tmp_path_factory.mktemp("live")
+    port = free_udp_port()
+    packets = list(synth_stream(DURATION_S, seed=3))
+    datagrams = [p.data for p in packets]
+    first_est = next(p for p in packets if p.name == "ADS_ESTIMATE")
+    # Bad traffic among the good: a corrupted estimate, an unknown message, junk bytes.
+    datagrams.insert(50, corrupt(first_est.data))
+    datagrams.insert(60, unknown_frame(datagrams[59]))
+    datagrams.insert(70, b"not mavlink at all")
+    rec = rr.RecordingStream("cubesat-ads-test")
+    rrd = tmp / "pass.rrd"
+    rec.save(str(rrd))
+    receiver = Receiver(f"udpin:127.0.0.1:{port}")
+    exporter = PassExporter()
+    pipe = Pipeline(recorder=TlogWriter(tmp / "pass.tlog"), view=TelemetryView(rec),
+                    exporter=exporter, stats=LinkStats())
+    sender = UdpSender(port, datagrams, rate_hz=3000.0)
+    sender.start()
+    run_receiver(receiver, pipe, until=lambda: pipe.stats.received >= len(packets))
+    sender.join()
+    pipe.close()
+    receiver.close()
+    rec.flush()
+    rec.disconnect()
+    exporter.write(tmp / "pass.csv")
+    return {"tmp": tmp, "rrd": rrd, "packets": packets, "pipe": pipe, "sent": sender.sent,
+            "first_est": first_est}
+
+
+def test_entity_paths_and_sample_counts(live_pass):
+    rows, timelines, _ = read_rrd(live_pass["rrd"])
+    per_step = ["/world/sat", "/attitude/q", "/attitude/euler_deg", "/rates/omega_dps",
+                "/gyro_bias/bias_dps", "/gyro_bias/sigma3_dps", "/domega_dy/domega_dps",
+                "/domega_dy/sigma3_dps", "/sigma3/att_deg", "/nis/value", "/nis/chi2_lower",
+                "/nis/chi2_upper"]
+    for path in per_step:
+        assert rows[path] == N_EST, path
+        assert {"onboard_time", "recv_time"} <= timelines[path], path
+    per_status = ["/filter/rejected", "/loop/time_slip_s", "/loop/cpu_load", "/loop/latency_ms",
+                  "/world/sat/mag_B"] + [f"/sensors/{k.value}{i}/age_s" for k, i in HEADS]
+    for path in per_status:
+        assert rows[path] == N_STATUS, path
+    assert rows["/filter/mode"] == N_EST + N_STATUS
+    # Modes: sun at start, eclipse at 4 s, sun again at 8 s; STATUSTEXT at both changes.
+    assert rows["/events/mode"] == 3
+    assert rows["/events/statustext"] == 2
+    # Link statistics once a second of receive time (the pass arrives in well under 2 s).
+    assert 1 <= rows["/link/rate_hz"] == rows["/link/loss_pct"] == rows["/link/errors"]
+    # The three bad datagrams are reported as first-of-their-kind link events.
+    assert rows["/events/link"] == 3
+    assert set(rows) <= {p for p in rows if p.startswith(("/world", "/attitude", "/rates", "/gyro_bias",
+                         "/domega_dy", "/sigma3", "/nis", "/filter", "/sensors", "/loop", "/link",
+                         "/events", "/alarms"))}
+
+
+def test_values_and_timelines(live_pass):
+    _, _, batches = read_rrd(live_pass["rrd"])
+    q_rows = []
+    t_rows = []
+    for rb in batches["/world/sat"]:
+        q_rows += rb.column("Transform3D:quaternion").to_pylist()
+        t_rows += rb.column("onboard_time").to_pylist()
+    order = np.argsort([t.value for t in t_rows])
+    t_s = np.array([t_rows[i].value for i in order]) * 1e-9
+    np.testing.assert_allclose(t_s, np.arange(N_EST) / 10.0, atol=1e-9)  # exact ns, no truncation
+    # The first estimate's q_ib, as Rerun xyzw (float32 on the wire).
+    from ads.telemetry import codec
+    mav = codec.new_mav()
+    est = codec.decode(mav.parse_buffer(live_pass["first_est"].data)[0])
+    np.testing.assert_allclose(q_rows[order[0]][0], to_xyzw(est.q_ib), atol=1e-7)
+    # Mode text at the right onboard times.
+    texts = []
+    for rb in batches["/events/mode"]:
+        texts += list(zip([t.value * 1e-9 for t in rb.column("onboard_time").to_pylist()],
+                          [x[0] for x in rb.column("TextLog:text").to_pylist()]))
+    assert sorted(texts) == [(0.0, "mode sun"), (4.0, "mode sun -> eclipse"), (8.0, "mode eclipse -> sun")]
+
+
+def test_bad_packets_counted_not_shown_and_tlog_readable(live_pass):
+    pipe = live_pass["pipe"]
+    s = pipe.stats.snapshot(pipe.stats.last_recv_s)
+    assert s.received == len(live_pass["packets"])
+    assert s.crc_errors == 1
+    assert s.unknown == 1
+    assert s.junk_bytes >= len(b"not mavlink at all")
+    assert s.lost == 0
+    # The .tlog holds every decoded packet and the unknown one (mavutil keeps those too), in
+    # order, and pymavlink's own reader parses it without a bad byte.
+    back = list(packets_from_tlog(live_pass["tmp"] / "pass.tlog"))
+    kinds = Counter(p.kind.value for p in back)
+    assert kinds == {"ok": len(live_pass["packets"]), "unknown": 1}
+    good = [p.raw for p in back if p.kind.value == "ok"]
+    assert good == [p.data for p in live_pass["packets"]]
+    ts = [p.recv_time_s for p in back]
+    assert ts == sorted(ts)
+
+
+def test_replay_of_the_tlog_gives_the_same_view(live_pass, tmp_path):
+    """Live and replay feed the view the same way: the tlog replayed gives the same rows."""
+    rec = rr.RecordingStream("cubesat-ads-replay")
+    rrd = tmp_path / "replay.rrd"
+    rec.save(str(rrd))
+    pipe = Pipeline(view=TelemetryView(rec))
+    for p in packets_from_tlog(live_pass["tmp"] / "pass.tlog"):
+        pipe.handle_packet(p)
+    pipe.close()
+    rec.flush()
+    rec.disconnect()
+    live_rows, _, _ = read_rrd(live_pass["rrd"])
+    replay_rows, _, _ = read_rrd(rrd)
+    for path, n in live_rows.items():
+        if path.startswith(("/link", "/events/link")):
+            continue      # the corrupted and junk datagrams are not in the tlog
+        assert replay_rows[path] == n, path
+
+
+def test_export_csv_one_row_per_estimate(live_pass):
+    import csv
+
+    with open(live_pass["tmp"] / "pass.csv") as f:
+        lines = [ln for ln in f if not ln.startswith("#")]
+    rows = list(csv.DictReader(lines))
+    assert len(rows) == N_EST
+    for col in ("t", "recv_time", "q_w", "q_x", "q_y", "q_z", "bias_x", "dw_x", "sigma_att_x",
+                "mode", "nis", "cov.sigma_3", "filter.rejected_sun", "sensor.gyro0.age_s",
+                "loop.cpu_load", "link.loss_pct"):
+        assert col in rows[0], col
+    assert [r["mode"] for r in rows[::40]] == ["sun", "eclipse", "sun"]
+    assert float(rows[-1]["t"]) == pytest.approx(11.9)
