@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ads.config import SUITE_DEFAULT, SUITE_TACTICAL
+from ads.config import GRADES, SUITE_DEFAULT
 from ads.samples import SensorKind
 from drivers.base import BusHealth, RawReading
 from drivers.codecs import lsb_si
@@ -41,13 +41,13 @@ def test_dbc_declares_every_sensor_twice_with_distinct_ids():
 
 
 @pytest.mark.parametrize("kind,noise", [
-    (SensorKind.GYRO, SUITE_TACTICAL.gyro.white_sigma_rad_s()),   # the quietest gyro grade
+    (SensorKind.GYRO, min(g.gyro.white_sigma_rad_s() for g in GRADES.values())),  # quietest
     (SensorKind.MAG, SUITE_DEFAULT.mag.noise_T),
     (SensorKind.SUN, SUITE_DEFAULT.sun.noise_rad),                # per component ~ angle
 ])
 def test_quantisation_far_below_noise(kind, noise):
     q_sigma = lsb_si(kind) / math.sqrt(12)           # uniform quantisation noise, 1 sigma
-    assert q_sigma < noise / 50
+    assert q_sigma < noise / 100                     # docs/drivers.md: 108x, 1732x, 12092x
 
 
 def test_int24_range_covers_each_sensor_range():
@@ -179,3 +179,83 @@ def test_deframer_counts_crc_and_length_errors():
     assert d.feed(bytes(p[:10]) + b"\x00") == []
     assert d.bus_health.bad_frames >= 1
     assert len(d.feed(bytes(p))) == 1
+
+
+# --- fuzzing the whole reader: frames that pass the codec with arbitrary content -------------
+
+def _reader_pair():
+    import can
+
+    from drivers.can import CanSensorBus
+
+    name = f"fuzz-{next(_fuzz_chan)}"
+    tx = can.Bus(interface="virtual", channel=name)
+    return tx, CanSensorBus(can.Bus(interface="virtual", channel=name), max_skew_s=1e9)
+
+
+import itertools  # noqa: E402
+
+_fuzz_chan = itertools.count()
+
+
+def _pair(key, seq, a6, b6):
+    id_a, id_b = CODEC.ids[key]
+    a = a6 + bytes([seq])
+    b = b6 + bytes([seq])
+    return [(id_a, a + bytes([cf.e2e_crc(id_a, a)])), (id_b, b + bytes([cf.e2e_crc(id_b, b)]))]
+
+
+reading_st = st.builds(_pair, st.sampled_from(sorted(CODEC.ids, key=str)), st.integers(0, 255),
+                       st.binary(min_size=6, max_size=6), st.binary(min_size=6, max_size=6))
+
+
+@settings(max_examples=150, deadline=None)
+@given(pairs=st.lists(reading_st, max_size=60), drop=st.sets(st.integers(0, 119), max_size=10))
+def test_reader_never_raises_and_accounts_every_reading(pairs, drop):
+    """Random contents (values, time, flags, sequence) in well-formed frame pairs, some frames
+    lost, reach every check of SensorBus.poll: nothing raises, every reading is returned or
+    counted, and what is returned is in range."""
+    frames = [f for i, f in enumerate(x for p in pairs for x in p) if i not in drop]
+    import can
+
+    tx, rx = _reader_pair()
+    ref = cf.CanFrameDecoder(CODEC)
+    readings = 0
+    for fid, data in frames:
+        readings += ref.feed(fid, data) is not None
+        tx.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+    got = rx.poll(0.0)
+    for s in got:
+        cfg = rx.layout.get(s.kind, s.sensor_id)
+        if s.valid:
+            assert np.all(np.isfinite(s.value))
+            if s.kind is SensorKind.SUN:
+                assert abs(np.linalg.norm(s.value) - 1) < 1e-9
+            else:
+                assert np.max(np.abs(np.asarray(cfg.R_BS).T @ s.value)) <= cfg.range_si * 1.0001
+        else:
+            assert np.all(np.isnan(s.value))
+    h = rx.sensor_health.values()
+    judged = sum(x.samples + x.out_of_range + x.time_jumps + x.stale for x in h)
+    assert judged + rx.bus_health.unknown_sensor == readings
+    assert len(got) == sum(x.samples for x in h)
+    assert readings >= len(pairs) - len(drop)
+    rx.close()
+    tx.shutdown()
+
+
+@settings(max_examples=150, deadline=None)
+@given(chunks=st.lists(st.binary(max_size=300), max_size=10))
+def test_serial_reader_never_raises_on_random_bytes(chunks):
+    import serial
+
+    from drivers.serial import SerialSensorBus
+
+    port = serial.serial_for_url("loop://", timeout=0)
+    rx = SerialSensorBus(port)
+    for c in chunks:
+        port.write(c)
+        rx.poll(0.0)
+    bh = rx.bus_health
+    assert bh.bytes_in == bh.bytes_framed + bh.bytes_discarded + rx.deframer.pending
+    port.close()
