@@ -290,7 +290,7 @@ def update(P, n, H, Rd, y, dx, gate):
     return d2
 
 def update_vector(q, P, n, b, r, sigma, dx, gate):
-    """Unit-vector measurement (4)/(5): y = b - C_bi r, H = [skew(C_bi r), 0]."""
+    """Unit-vector measurement (4)/(5): y = (I - p p^T)(b - p), p = C_bi r, H = [skew(p), 0]."""
     w, x, yq, zq = q[0], q[1], q[2], q[3]
     # C_bi = R(q)^T: pred = R^T r
     R00 = 1.0 - 2.0 * (yq * yq + zq * zq)
@@ -312,10 +312,13 @@ def update_vector(q, P, n, b, r, sigma, dx, gate):
     H[1, 2] = -px
     H[2, 0] = -py
     H[2, 1] = px
+    # equations.vector_residual: (I - p p^T)(b - p)
+    ex, ey, ez = b[0] - px, b[1] - py, b[2] - pz
+    a = ex * px + ey * py + ez * pz
     yv = np.empty(3)
-    yv[0] = b[0] - px
-    yv[1] = b[1] - py
-    yv[2] = b[2] - pz
+    yv[0] = ex - a * px
+    yv[1] = ey - a * py
+    yv[2] = ez - a * pz
     Rd = np.empty(3)
     Rd[:] = sigma * sigma
     return update(P, n, H, Rd, yv, dx, gate)

@@ -62,7 +62,7 @@ __all__ = [
     "so3_coefficients", "phi_att", "right_jacobian_dt",
     "propagate_quat", "transition_conventional", "transition_dynamics",
     "process_noise_conventional", "process_noise_dynamics",
-    "vector_predict", "vector_jacobian", "H_GYRO_DYN", "H_BIAS_ONLY",
+    "vector_predict", "vector_residual", "vector_jacobian", "H_GYRO_DYN", "H_BIAS_ONLY",
     "kalman_gain", "nis", "joseph", "symmetrize", "reset_attitude",
     "augment_dynamics", "marginalize_dynamics",
 ]
@@ -236,6 +236,19 @@ def vector_predict(q_ib: np.ndarray, ref_I: np.ndarray) -> np.ndarray:
     """Predicted body unit vector ``C_bi r / |r|`` of a reference ``ref_I`` (ECI), eq. (4)/(5)."""
     r = np.asarray(ref_I, dtype=float)
     return rotate_inverse(q_ib, r / np.linalg.norm(r, axis=-1, keepdims=True))
+
+
+def vector_residual(meas_B: np.ndarray, pred_B: np.ndarray) -> np.ndarray:
+    """Innovation of a unit-vector measurement, projected perpendicular to the prediction.
+
+    ``y = (I - p p^T)(b - p)``. The component along ``p`` is ``b.p - 1``, second order in the
+    attitude error (0.13 at 30 deg) and carries no attitude information: ``H^T p = 0`` so
+    ``K p = 0`` and it never moves the state, but with ``R = sigma^2 I`` it would dominate the
+    NIS and make the gate reject a large but correctable error. The projected innovation's NIS
+    is chi-square with 2 dof.
+    """
+    y = np.asarray(meas_B, dtype=float) - pred_B
+    return y - np.sum(y * pred_B, axis=-1, keepdims=True) * pred_B
 
 
 def vector_jacobian(pred_B: np.ndarray, n_states: int) -> np.ndarray:

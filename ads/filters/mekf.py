@@ -36,7 +36,8 @@ Robustness (issue item 6), per sensor and counted in :attr:`AttitudeFilter.count
 
 * NaN/inf samples are skipped (``nan_skipped``); a sample older than the filter time is skipped
   (``time_skipped``).
-* Chi-square innovation gate on every measurement (3 dof, probability ``gate_prob``): a gated
+* Chi-square innovation gate on every measurement (2 dof for a unit vector, see
+  :func:`ads.filters.equations.vector_residual`; 1-3 for the gyro rows; probability ``gate_prob``): a gated
   sample is counted in ``rejected[sensor]`` and not fused.
 * A sun vector flagged valid but inconsistent with the magnetometer (the angle between the
   body vectors differs from the angle between their references by more than
@@ -54,6 +55,9 @@ Robustness (issue item 6), per sensor and counted in :attr:`AttitudeFilter.count
   covariance is re-inflated to ``reinit_att_sigma_rad`` (cross-covariances cleared) so that the
   magnetometer is accepted again ("mag-only keep"), and the attitude is re-initialised by TRIAD
   from the next consistent sun + mag pair.
+* Large corrections (start-up from a poor attitude, after a divergence reset): an iterated
+  update (:meth:`AttitudeFilter._iterate_vector`) when a vector update's correction exceeds
+  ``iekf_threshold_rad`` (``iterated_updates``).
 * Long runs: every covariance update is Joseph form and symmetrised; the quaternion is
   renormalised after every propagation and reset.
 """
@@ -91,7 +95,8 @@ class AttitudeFilter:
     def __init__(self, tuning: FilterTuning, spacecraft: SpacecraftSpec = SNUSAT1, fast: bool = True):
         self.tuning = tuning
         self.J_diag = np.asarray(spacecraft.J_kg_m2, dtype=float)
-        self.gate3 = chi2_quantile(tuning.gate_prob, 3)
+        # unit vectors: the projected innovation (equations.vector_residual) has 2 dof
+        self.gate_vec = chi2_quantile(tuning.gate_prob, 2)
         self._gate_by_dof = {m: chi2_quantile(tuning.gate_prob, m) for m in (1, 2, 3)}
         self._arw2 = tuning.gyro_arw_rad_sqrt_s ** 2
         self._rrw2 = tuning.gyro_rrw_rad_s_sqrt_s ** 2
@@ -113,6 +118,8 @@ class AttitudeFilter:
         self.P = np.zeros((9, 9))
         self.n = 6
         self._dx = np.zeros(9)
+        self._P_prior = np.zeros((9, 9))
+        self._iekf_threshold2 = tuning.iekf_threshold_rad ** 2
         self.initialized = False
         self.forced_mode: str | None = None
         # Sensor bookkeeping
@@ -123,7 +130,7 @@ class AttitudeFilter:
         self._sun_flag = False
         self._t_sun_ok = -math.inf
         self._last_sun = None   # (t, sun_B unit, sun_I unit)
-        self._last_mag = None   # (t, mag_B unit, mag_I unit)
+        self._last_mag = None   # (t, mag_B unit, mag_I unit, mag_B carried to ECI by q_est)
         self._omega_aid: np.ndarray | None = None
         self._consec_rej = 0
         self._pending_reinit = False
@@ -131,7 +138,7 @@ class AttitudeFilter:
         # Counters (cumulative) and per-step outputs
         self.counters = {
             "steps": 0, "fused": 0, "resets": 0, "stuck_events": 0, "sun_inconsistent": 0,
-            "time_skipped": 0, "mode_switches": 0,
+            "time_skipped": 0, "mode_switches": 0, "iterated_updates": 0,
             "rejected": {"sun": 0, "mag": 0, "gyro": 0},
             "nan_skipped": {"sun": 0, "mag": 0, "gyro": 0},
         }
@@ -231,7 +238,8 @@ class AttitudeFilter:
             w_mid = 0.5 * (g_prev + g) - self.bias_B
             self._prop_conv(dt, w_mid)
             self.omega_B[:] = g - self.bias_B
-            if self._bias_aid and self.sun_invalid(t_s):
+            # the aid starts at an eclipse *entry*: only after the sun has been valid once
+            if self._bias_aid and self._t_sun_ok > -math.inf and self.sun_invalid(t_s):
                 if self._omega_aid is None:
                     self._omega_aid = self.omega_B.copy()   # rate estimate at eclipse entry
                 else:
@@ -262,8 +270,17 @@ class AttitudeFilter:
         if b is None:
             return False
         m = self._last_mag
-        if m is not None and abs(t_s - m[0]) <= self.tuning.pair_window_s:
-            ang_b = math.acos(max(-1.0, min(1.0, float(b @ m[1]))))
+        mb = None
+        if m is not None:
+            if abs(t_s - m[0]) <= self.tuning.pair_window_s:
+                mb = m[1]
+            elif self.initialized and m[3] is not None and t_s - m[0] <= self.tuning.consistency_window_s:
+                # the field sample carried to now by the filter's own attitude change (the
+                # absolute attitude error cancels: only the relative rotation, from the gyro or
+                # the dynamics over <= a few seconds, enters)
+                mb = _rotate_inv(self.q_ib, m[3])
+        if mb is not None:
+            ang_b = math.acos(max(-1.0, min(1.0, float(b @ mb))))
             ang_r = math.acos(max(-1.0, min(1.0, float(r @ m[2]))))
             if abs(ang_b - ang_r) > self.tuning.sun_mag_angle_tol_rad:
                 self.counters["rejected"]["sun"] += 1
@@ -284,7 +301,7 @@ class AttitudeFilter:
         b, r, nb = self._unit_pair(mag_B, mag_I, "mag")
         if b is None:
             return False
-        self._last_mag = (t_s, b, r)
+        self._last_mag = (t_s, b, r, _rotate(self.q_ib, b) if self.initialized else None)
         if not self.initialized or self._pending_reinit:
             if self._try_pair_init(t_s):
                 return True
@@ -497,19 +514,21 @@ class AttitudeFilter:
     def _fuse_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, kind: str, t_s: float) -> bool:
         """Unit-vector measurement (4)/(5) with H of (12)/(13) in body form; ``R = sigma^2 I3``."""
         n = self.n
+        np.copyto(self._P_prior, self.P)
         k = self._kernels
         if k is not None:
-            d2 = k.update_vector(self.q_ib, self.P, n, b, r, sigma, self._dx, self.gate3)
+            d2 = k.update_vector(self.q_ib, self.P, n, b, r, sigma, self._dx, self.gate_vec)
         else:
             pred = eq.vector_predict(self.q_ib, r)
+            y = eq.vector_residual(b, pred)
             H = eq.vector_jacobian(pred, n)
             R = sigma * sigma * _I3
             K, S = eq.kalman_gain(self.P[:n, :n], H, R)
-            d2 = float(eq.nis(b - pred, S))
-            if d2 <= self.gate3:
-                self._dx[:n] = K @ (b - pred)
+            d2 = float(eq.nis(y, S))
+            if d2 <= self.gate_vec:
+                self._dx[:n] = K @ y
                 self.P[:n, :n] = eq.joseph(self.P[:n, :n], K, H, R)
-        if not d2 <= self.gate3:
+        if not d2 <= self.gate_vec:
             self.counters["rejected"][kind] += 1
             self._step_rejected += 1
             self._consec_rej += 1
@@ -517,7 +536,10 @@ class AttitudeFilter:
                 self._declare_divergence()
             return False
         self._consec_rej = 0
-        self._apply(d2, 3)
+        dth = self._dx
+        if dth[0] * dth[0] + dth[1] * dth[1] + dth[2] * dth[2] > self._iekf_threshold2:
+            self._iterate_vector(b, r, sigma, n)
+        self._apply(d2, 2)
         if kind == "sun":
             self._sun_ok(t_s)
             if self.n == 9 and not self._wants_dynamics(t_s):
@@ -525,6 +547,33 @@ class AttitudeFilter:
                 # 6-state update on the marginal, so update-then-marginalise is exact.
                 self._leave_dynamics()
         return True
+
+    def _iterate_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, n: int) -> None:
+        """Iterated EKF (Gauss-Newton) for a large vector correction, from the prior in ``_P_prior``.
+
+        A single linearised update from a large error (tens of degrees, at start-up or after a
+        divergence reset) leaves degrees of linearisation error and a covariance collapsed
+        about the wrong attitude; the next vector is then gated out for ever. When the first
+        correction exceeds ``iekf_threshold_rad`` the update is relinearised about the updated
+        attitude, ``delta <- K_i (y_i + H_i delta)``, up to ``iekf_max_iter`` times (the rare
+        path: numpy equations; the normal update is one iteration).
+        """
+        P0 = self._P_prior[:n, :n]
+        R = sigma * sigma * _I3
+        delta = self._dx[:n].copy()
+        for _ in range(self.tuning.iekf_max_iter):
+            qi = eq.reset_attitude(self.q_ib, delta[ATT])
+            pred = eq.vector_predict(qi, r)
+            H = eq.vector_jacobian(pred, n)
+            K, _S = eq.kalman_gain(P0, H, R)
+            new = K @ (eq.vector_residual(b, pred) + H[:, ATT] @ delta[ATT])
+            step = float(np.max(np.abs(new - delta)))
+            delta = new
+            if step < 1e-7:
+                break
+        self._dx[:n] = delta
+        self.P[:n, :n] = eq.joseph(P0, K, H, R)
+        self.counters["iterated_updates"] += 1
 
     def _apply(self, d2: float, dof: int) -> None:
         """Error-state reset after a fused measurement (multiplicative attitude, additive rest)."""
@@ -549,6 +598,22 @@ class AttitudeFilter:
 
 
 _ZERO3 = np.zeros(3)
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R(q) v`` for one vector with scalar arithmetic (cheaper than numpy calls at this size)."""
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    a, b, c = float(v[0]), float(v[1]), float(v[2])
+    return np.array([
+        (1.0 - 2.0 * (y * y + z * z)) * a + 2.0 * (x * y - w * z) * b + 2.0 * (x * z + w * y) * c,
+        2.0 * (x * y + w * z) * a + (1.0 - 2.0 * (x * x + z * z)) * b + 2.0 * (y * z - w * x) * c,
+        2.0 * (x * z - w * y) * a + 2.0 * (y * z + w * x) * b + (1.0 - 2.0 * (x * x + y * y)) * c,
+    ])
+
+
+def _rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R(q)^T v``: ``R(q*) v``."""
+    return _rotate(np.array([q[0], -q[1], -q[2], -q[3]]), v)
 
 
 class ConventionalMEKF(AttitudeFilter):

@@ -43,11 +43,14 @@ class FilterTuning:
         ``p0_att_rad``, ``p0_bias_rad_s``, ``p0_domega_rad_s`` (1-sigma per axis; ``p0_domega``
         applies when the rate is given, not derived from the gyro).
     Robustness
-        ``gate_prob``: chi-square gate probability of the innovation test (3 dof per vector).
+        ``gate_prob``: chi-square gate probability of the innovation test (2 dof per unit vector,
+        1-3 for the gyro-minus-dynamics rows).
         ``sun_timeout_s``: sun judged invalid after this long without a valid sun sample.
         ``pair_window_s``: sun and mag samples closer than this form a TRIAD pair.
         ``sun_mag_angle_tol_rad``: a valid-flagged sun vector whose angle to the magnetic field
         differs by more than this from the reference angle is rejected (attitude-independent).
+        ``consistency_window_s``: the magnetometer sample used for that check may be this old
+        (carried to the sun sample's time by the filter's attitude change).
         ``stuck_window_s``: an axis whose raw output is bit-identical this long while another
         axis moves is flagged stuck. ``stuck_rate_sigma_rad_s``: 1-sigma rate error assumed on a
         stuck axis when it must still be used (gyro-driven mode).
@@ -55,6 +58,8 @@ class FilterTuning:
         in between) declares divergence; ``sigma_att_limit_rad``: so does a 1-sigma attitude
         above this. ``reinit_att_sigma_rad``: the attitude sigma restored on divergence.
         ``max_substep_s``: the dynamics model is integrated in steps no longer than this.
+        ``iekf_threshold_rad``: a vector update whose attitude correction exceeds this is
+        iterated (relinearised, up to ``iekf_max_iter`` times; see ``AttitudeFilter``).
     """
 
     gyro_arw_rad_sqrt_s: float
@@ -70,12 +75,15 @@ class FilterTuning:
     sun_timeout_s: float = 2.0
     pair_window_s: float = 0.2
     sun_mag_angle_tol_rad: float = 3.0 * DEG
+    consistency_window_s: float = 2.0
     stuck_window_s: float = 2.0
     stuck_rate_sigma_rad_s: float = 1.0 * DEG
     diverge_consecutive: int = 50
     sigma_att_limit_rad: float = 50.0 * DEG
     reinit_att_sigma_rad: float = 30.0 * DEG
     max_substep_s: float = 0.25
+    iekf_threshold_rad: float = 1.0 * DEG
+    iekf_max_iter: int = 6
 
     def __post_init__(self):
         for name in ("gyro_arw_rad_sqrt_s", "gyro_dyn_sigma_rad_s", "sun_sigma_rad", "mag_sigma_T",

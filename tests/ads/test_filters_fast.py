@@ -81,8 +81,8 @@ def test_kernels_match_equations(k, seed):
         pred = eq.vector_predict(q, ref)
         H = eq.vector_jacobian(pred, n)
         K, S = eq.kalman_gain(Pn[:n, :n], H, 4e-6 * np.eye(3))
-        assert d2 == pytest.approx(float(eq.nis(b - pred, S)), rel=1e-10)
-        np.testing.assert_allclose(dx5[:n], K @ (b - pred), rtol=1e-9, atol=1e-18)
+        assert d2 == pytest.approx(float(eq.nis(eq.vector_residual(b, pred), S)), rel=1e-10)
+        np.testing.assert_allclose(dx5[:n], K @ eq.vector_residual(b, pred), rtol=1e-9, atol=1e-18)
         np.testing.assert_allclose(P5[:n, :n], eq.joseph(Pn[:n, :n], K, H, 4e-6 * np.eye(3)),
                                    rtol=1e-9, atol=1e-18)
     # reset
