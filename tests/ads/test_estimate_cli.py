@@ -1,0 +1,168 @@
+"""``ads estimate``: runs over logs in the CSV contract, statistics, estimate CSV, bad input."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ads.cli import main
+
+
+@pytest.fixture(scope="module")
+def log_path(tmp_path_factory):
+    p = tmp_path_factory.mktemp("est") / "log.csv"
+    assert main(["simulate", "--scenario", "paper-1000s", "--tau", "5e-7", "--seed", "2",
+                 "--duration", "400", "--out", str(p), "--quiet"]) == 0
+    return p
+
+
+def run_json(capsys, *args):
+    assert main(["estimate", *map(str, args), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def rewrite(src, dst, edit):
+    """Copy a log, letting ``edit(header, rows)`` change the parsed lines (comments kept)."""
+    lines = src.read_text().splitlines()
+    comments = [ln for ln in lines if ln.startswith("#")]
+    data = [ln for ln in lines if not ln.startswith("#")]
+    header, rows = data[0].split(","), [ln.split(",") for ln in data[1:]]
+    header, rows = edit(header, rows)
+    dst.write_text("\n".join(comments + [",".join(header)] + [",".join(r) for r in rows]) + "\n")
+    return len(comments) + 1   # line number of the header
+
+
+@pytest.mark.parametrize("name", ["conventional", "bias-aided", "dynamics", "hybrid"])
+def test_json_statistics_for_every_filter(capsys, log_path, name):
+    res = run_json(capsys, log_path, "--filter", name)
+    for k in ("max_deg", "rms_deg", "max_deg_sun_invalid", "rms_deg_sun_invalid", "rejected", "steps"):
+        assert k in res
+    assert res["steps"] == 3999
+    assert 0 < res["rms_deg"] <= res["max_deg"] < 10
+    assert res["rms_deg_sun_invalid"] <= res["max_deg_sun_invalid"]
+    assert isinstance(res["rejected"], int)
+
+
+def test_estimate_csv_has_the_design_columns(capsys, tmp_path, log_path):
+    out = tmp_path / "est.csv"
+    assert main(["estimate", str(log_path), "--filter", "hybrid", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "sun invalid" in text and "wrote" in text
+    rows = list(csv.reader(ln for ln in out.read_text().splitlines() if not ln.startswith("#")))
+    assert rows[0] == ["t", "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z", "bias_x", "bias_y",
+                       "bias_z", "dw_x", "dw_y", "dw_z", "sigma_att_x", "sigma_att_y",
+                       "sigma_att_z", "mode", "nis", "rejected"]
+    body = rows[1:]
+    assert len(body) == 4000
+    modes = {r[17] for r in body}
+    assert modes == {"sun", "eclipse"}
+    for r in body:
+        q = np.array(r[1:5], float)
+        assert abs(np.linalg.norm(q) - 1) < 1e-9
+        # dw_* is filled exactly in the 9-state (eclipse) mode of the hybrid
+        assert (r[11] == "") == (r[17] == "sun")
+
+
+def test_without_reference_columns_the_onboard_models_are_used(capsys, tmp_path, log_path):
+    ref = run_json(capsys, log_path, "--filter", "conventional")
+    bare = tmp_path / "bare.csv"
+
+    def drop_refs(header, rows):
+        keep = [i for i, c in enumerate(header) if not c.startswith(("sun_ref", "mag_ref"))]
+        return [header[i] for i in keep], [[r[i] for i in keep] for r in rows]
+
+    rewrite(log_path, bare, drop_refs)
+    res = run_json(capsys, bare, "--filter", "conventional")
+    assert res["max_deg"] == pytest.approx(ref["max_deg"], abs=0.05)
+    # no '# epoch' line and no --epoch: a clear error
+    noepoch = tmp_path / "noepoch.csv"
+    noepoch.write_text("\n".join(ln for ln in bare.read_text().splitlines()
+                                 if not ln.startswith("# epoch")) + "\n")
+    assert main(["estimate", str(noepoch)]) == 2
+    assert "--epoch" in capsys.readouterr().out
+    res2 = run_json(capsys, noepoch, "--filter", "conventional", "--epoch", "2025-03-20T12:00:00Z")
+    assert res2["max_deg"] == pytest.approx(res["max_deg"], abs=1e-9)
+
+
+def test_nan_measurements_are_skipped_and_counted(capsys, tmp_path, log_path):
+    bad = tmp_path / "nan.csv"
+
+    def poison(header, rows):
+        gy, mx = header.index("gyro_y"), header.index("mag_x")
+        for r in rows[1000:1005]:
+            r[gy] = "nan"
+        n = 0
+        for r in rows[1200:]:
+            if r[mx] != "" and n < 3:
+                r[mx] = "nan"
+                n += 1
+        return header, rows
+
+    rewrite(log_path, bad, poison)
+    res = run_json(capsys, bad, "--filter", "hybrid")
+    assert res["nan_skipped"]["gyro"] == 5
+    assert res["nan_skipped"]["mag"] == 3
+    assert res["steps"] == 3999 - 5
+    assert res["max_deg"] < 10
+
+
+def one_line_error(capsys, path):
+    assert main(["estimate", str(path)]) == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1, out
+    return out
+
+
+def test_missing_column_names_the_header_line(capsys, tmp_path, log_path):
+    bad = tmp_path / "missing.csv"
+
+    def drop(header, rows):
+        i = header.index("mag_y")
+        return header[:i] + header[i + 1:], [r[:i] + r[i + 1:] for r in rows]
+
+    hline = rewrite(log_path, bad, drop)
+    out = one_line_error(capsys, bad)
+    assert f"{bad}:{hline}" in out and "mag_y" in out
+
+
+def test_non_numeric_cell_names_its_line(capsys, tmp_path, log_path):
+    bad = tmp_path / "text.csv"
+
+    def poke(header, rows):
+        rows[41][header.index("gyro_z")] = "abc"
+        return header, rows
+
+    hline = rewrite(log_path, bad, poke)
+    out = one_line_error(capsys, bad)
+    assert f"{bad}:{hline + 42}" in out and "gyro_z" in out and "abc" in out
+
+
+def test_time_going_backwards_names_its_line(capsys, tmp_path, log_path):
+    bad = tmp_path / "back.csv"
+
+    def swap(header, rows):
+        rows[100][0] = "5.0"
+        return header, rows
+
+    hline = rewrite(log_path, bad, swap)
+    out = one_line_error(capsys, bad)
+    assert f"{bad}:{hline + 101}" in out and "backwards" in out
+
+
+def test_console_script_runs_in_a_fresh_process(log_path):
+    p = subprocess.run([sys.executable, "-m", "ads", "estimate", str(log_path), "--filter",
+                        "dynamics", "--q-dy", "1e-6", "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert res["q_dy"] == 1e-6 and res["filter"] == "dynamics"
+
+
+def test_help_states_q_dy_units(capsys):
+    with pytest.raises(SystemExit):
+        main(["estimate", "--help"])
+    out = capsys.readouterr().out
+    assert "rad^2/s^3" in out and "PSD" in out
