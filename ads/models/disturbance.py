@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ads.config import MU_EARTH
+
 __all__ = [
     "DisturbanceParams",
     "TABLE2",
@@ -161,16 +163,25 @@ def table3(p: DisturbanceParams = TABLE2) -> list[dict]:
 
 
 # --- physical, state-dependent models (body frame) -------------------------------------------
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis with broadcasting; 10x cheaper than np.cross on small arrays."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
 def gravity_gradient_B(r_hat_B: np.ndarray, R_m, J_diag: np.ndarray,
-                       mu: float = 3.986004418e14) -> np.ndarray:
+                       mu: float = MU_EARTH) -> np.ndarray:
     """``3 mu / R^3 (r_hat_B x J r_hat_B)`` (N m); ``r_hat_B`` (..., 3) unit, J diagonal (3,)."""
     Jr = r_hat_B * J_diag
-    return (3.0 * mu / np.asarray(R_m, dtype=float) ** 3)[..., None] * np.cross(r_hat_B, Jr)
+    return (3.0 * mu / np.asarray(R_m, dtype=float) ** 3)[..., None] * _cross(r_hat_B, Jr)
 
 
 def magnetic_B(m_B: np.ndarray, B_B: np.ndarray) -> np.ndarray:
     """Residual dipole torque ``m_B x B_B`` (N m); ``m_B`` in A m^2, ``B_B`` in T."""
-    return np.cross(m_B, B_B)
+    return _cross(m_B, B_B)
 
 
 def aerodynamic_B(v_hat_B: np.ndarray, p: DisturbanceParams = TABLE2, speed_m_s=None,
@@ -179,7 +190,7 @@ def aerodynamic_B(v_hat_B: np.ndarray, p: DisturbanceParams = TABLE2, speed_m_s=
     V = p.V_m_s if speed_m_s is None else np.asarray(speed_m_s, dtype=float)[..., None]
     r_cp = np.array([p.cp_cg_m, 0.0, 0.0]) if r_cp_B is None else r_cp_B
     F = -0.5 * p.rho_kg_m3 * p.Cd * p.A_m2 * V ** 2 * v_hat_B
-    return np.cross(r_cp, F)
+    return _cross(r_cp, F)
 
 
 def solar_pressure_B(s_hat_B: np.ndarray, lit, p: DisturbanceParams = TABLE2,
@@ -187,7 +198,7 @@ def solar_pressure_B(s_hat_B: np.ndarray, lit, p: DisturbanceParams = TABLE2,
     """SRP torque ``r_cp x (-(Fs/c) As (1+q) s_hat_B) * lit`` (N m); ``lit`` 0..1."""
     r_cp = np.array([p.cp_cg_m, 0.0, 0.0]) if r_cp_B is None else r_cp_B
     F = -(p.Fs_W_m2 / p.c_m_s) * p.As_m2 * (1 + p.q_reflect) * s_hat_B
-    return np.cross(r_cp, F) * np.asarray(lit, dtype=float)[..., None]
+    return _cross(r_cp, F) * np.asarray(lit, dtype=float)[..., None]
 
 
 def physical_torque_B(r_hat_B, R_m, v_hat_B, speed_m_s, s_hat_B, lit, B_B, m_B, J_diag,

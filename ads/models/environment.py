@@ -79,12 +79,16 @@ __all__ = [
     "dipole_field",
     "tilted_dipole_field",
     "igrf_field",
+    "igrf_field_ecef",
     "field_model",
     "eclipse_cylindrical",
     "lit_fraction_conical",
     "Environment",
     "EnvState",
     "OnboardReference",
+    "parse_epoch",
+    "parse_orbit",
+    "format_orbit",
     "FIELD_MODELS",
     "ECLIPSE_MODELS",
 ]
@@ -312,7 +316,7 @@ def tilted_dipole_field(r_I: np.ndarray, epoch: _dt.datetime, t_s=0.0) -> np.nda
     return ecef_to_eci(_dipole(r_E, m_hat, B0 * _IGRF_REF_RADIUS_M ** 3), gm)
 
 
-def igrf_field_ecef(r_E: np.ndarray, date: _dt.datetime) -> np.ndarray:
+def igrf_field_ecef(r_E: np.ndarray, date: _dt.datetime, max_degree: int = 13) -> np.ndarray:
     """IGRF (ppigrf, degree 13) at Earth-fixed positions ``r_E`` (m): T, Earth-fixed.
 
     Geocentric spherical inputs (radius, colatitude, longitude) go straight to
@@ -325,7 +329,8 @@ def igrf_field_ecef(r_E: np.ndarray, date: _dt.datetime) -> np.ndarray:
     theta = np.arccos(np.clip(r_E[:, 2] / rr, -1.0, 1.0))
     phi = np.arctan2(r_E[:, 1], r_E[:, 0])
     naive = _as_utc(date).replace(tzinfo=None)
-    Br, Bt, Bp = ppigrf.igrf_gc(rr / 1e3, np.rad2deg(theta), np.rad2deg(phi), naive)
+    Br, Bt, Bp = ppigrf.igrf_gc(rr / 1e3, np.rad2deg(theta), np.rad2deg(phi), naive,
+                                max_degree=max_degree)
     Br, Bt, Bp = (np.asarray(b).reshape(-1) * 1e-9 for b in (Br, Bt, Bp))
     st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
     Bx = Br * st * cp + Bt * ct * cp - Bp * sp

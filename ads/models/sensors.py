@@ -25,7 +25,8 @@ Models
   is lit (not in eclipse); the reading is the true body sun vector turned by a small random
   rotation of ``noise_rad`` 1-sigma per axis (perpendicular to the line of sight), renormalised.
   A direction no head sees is a blind zone: with the default five faces (no -X head) and a
-  60 deg half angle, a 30 deg cone around -X (6.7 % of the sky).
+  60 deg half angle, a square-ish region around -X reaching 30 deg from -X toward the side
+  faces and 45 deg toward their edges: 8.8 % of the sky (tests/ads/test_models_sensors.py).
 """
 
 from __future__ import annotations

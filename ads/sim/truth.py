@@ -22,10 +22,13 @@ Disturbance
   100-run ensemble average over them instead of favouring one axis (the inertia is not
   isotropic, so a fixed axis would change the result).
 * ``physical``: gravity gradient, a residual dipole of strength D (Table 2) in a random body
-  direction per run, drag and solar pressure (:mod:`ads.models.disturbance`). The environment
-  (position, velocity, sun, field, lit fraction) is held over one base step (<= 0.05 s: the
-  orbit moves 0.003 deg); the attitude-dependent rotation into the body is evaluated at every RK4
-  stage.
+  direction per run, drag and solar pressure (:mod:`ads.models.disturbance`), evaluated at the
+  start of each base step from the state and the environment there, and held over the step
+  (zero-order hold, <= 0.05 s). The recorded ``tau_B`` is exactly the torque that acted. The
+  hold changes the torque history by ~|tau| omega dt / 2 ~ 1e-10 N m (0.1 % of it), far inside
+  the physical models' own uncertainty (constant density, flat-plate areas); evaluating it at
+  every RK4 stage cost 20x more time for nothing measurable.
+* ``none``: torque-free (tests: angular momentum and energy are conserved).
 
 Randomness
 ----------
@@ -58,7 +61,7 @@ from ads.config import SNUSAT1, suite
 from ads.models.disturbance import TABLE2, physical_torque_B
 from ads.models.environment import Environment
 from ads.models.sensors import GyroModel, MagModel, SunHeads, combine_sun_heads
-from ads.rotations import random_quat
+from ads.rotations import random_quat, rotate_inverse
 from ads.samples import Sample, SensorKind, TruthSample
 from ads.sim.scenarios import SUN_FACES_ALL, Scenario, get_scenario
 
@@ -116,18 +119,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _to_body(q0, q1, q2, q3, v):
-    """``C_bi v = R(q)^T v`` for rows of q (each (N,)) and v (3,) or (3, N): returns 3 rows."""
-    vx, vy, vz = v[0], v[1], v[2]
-    bx = ((1 - 2 * (q2 * q2 + q3 * q3)) * vx + 2 * (q1 * q2 + q0 * q3) * vy
-          + 2 * (q1 * q3 - q0 * q2) * vz)
-    by = (2 * (q1 * q2 - q0 * q3) * vx + (1 - 2 * (q1 * q1 + q3 * q3)) * vy
-          + 2 * (q2 * q3 + q0 * q1) * vz)
-    bz = (2 * (q1 * q3 + q0 * q2) * vx + 2 * (q2 * q3 - q0 * q1) * vy
-          + (1 - 2 * (q1 * q1 + q2 * q2)) * vz)
-    return bx, by, bz
-
-
 class _Engine:
     """State and generators of N runs; :meth:`chunk` advances all of them by K base steps."""
 
@@ -174,24 +165,24 @@ class _Engine:
         self.k = 0
 
     # -- dynamics ---------------------------------------------------------------------------
-    def _torque(self, t: float, y: np.ndarray, hold) -> np.ndarray:
+    def _sinusoid(self, t: float) -> np.ndarray:
         scn = self.scn
-        if scn.disturbance == "sinusoid":
-            return (scn.tau_Nm * np.sin(2.0 * math.pi * scn.dist_freq_hz * t + self.phase)) * self.u
-        if scn.disturbance == "none":
-            return np.zeros((3, self.N))
-        r_hat, R, v_hat, V, s_hat, lit, B_I = hold
-        q0, q1, q2, q3 = y[0], y[1], y[2], y[3]
-        rb = np.stack(_to_body(q0, q1, q2, q3, r_hat), axis=-1)
-        vb = np.stack(_to_body(q0, q1, q2, q3, v_hat), axis=-1)
-        sb = np.stack(_to_body(q0, q1, q2, q3, s_hat), axis=-1)
-        Bb = np.stack(_to_body(q0, q1, q2, q3, B_I), axis=-1)
-        tau = physical_torque_B(rb, R, vb, V, sb, lit, Bb, self.m_dip.T, self.J)
-        return tau.T
+        return (scn.tau_Nm * np.sin(2.0 * math.pi * scn.dist_freq_hz * t + self.phase)) * self.u
 
-    def _deriv(self, t: float, y: np.ndarray, hold) -> np.ndarray:
+    def _physical(self, y: np.ndarray, env, j: int) -> np.ndarray:
+        """The four physical torques (3, N) at the state ``y`` and environment row ``j``."""
+        q = y[:4].T                                                    # (N, 4)
+        R = float(np.linalg.norm(env.r_I[j]))
+        V = float(np.linalg.norm(env.v_I[j]))
+        vecs = np.stack([env.r_I[j] / R, env.v_I[j] / V, env.sun_I[j], env.mag_I[j]])  # (4, 3)
+        body = rotate_inverse(q[:, None, :], vecs[None, :, :])          # (N, 4, 3)
+        tau = physical_torque_B(body[:, 0], R, body[:, 1], V, body[:, 2], env.lit[j],
+                                body[:, 3], self.m_dip.T, self.J)
+        return np.ascontiguousarray(tau.T)
+
+    def _deriv(self, t: float, y: np.ndarray, tau_hold) -> np.ndarray:
         Jx, Jy, Jz = self.J
-        tau = self._torque(t, y, hold) + self.control
+        tau = (self._sinusoid(t) if tau_hold is None else tau_hold) + self.control
         q0, q1, q2, q3, wx, wy, wz = y
         d = np.empty_like(y)
         d[0] = -0.5 * (q1 * wx + q2 * wy + q3 * wz)
@@ -203,11 +194,11 @@ class _Engine:
         d[6] = ((Jx - Jy) * wx * wy + tau[2]) / Jz
         return d
 
-    def _rk4(self, t: float, y: np.ndarray, h: float, hold) -> np.ndarray:
-        k1 = self._deriv(t, y, hold)
-        k2 = self._deriv(t + 0.5 * h, y + (0.5 * h) * k1, hold)
-        k3 = self._deriv(t + 0.5 * h, y + (0.5 * h) * k2, hold)
-        k4 = self._deriv(t + h, y + h * k3, hold)
+    def _rk4(self, t: float, y: np.ndarray, h: float, tau_hold) -> np.ndarray:
+        k1 = self._deriv(t, y, tau_hold)
+        k2 = self._deriv(t + 0.5 * h, y + (0.5 * h) * k1, tau_hold)
+        k3 = self._deriv(t + 0.5 * h, y + (0.5 * h) * k2, tau_hold)
+        k4 = self._deriv(t + h, y + h * k3, tau_hold)
         y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         y[:4] /= np.sqrt(y[0] ** 2 + y[1] ** 2 + y[2] ** 2 + y[3] ** 2)
         return y
@@ -227,20 +218,22 @@ class _Engine:
 
         states = np.empty((K, 7, self.N))
         taus = np.empty((K, 3, self.N))
-        physical = scn.disturbance == "physical"
-        R_all = np.linalg.norm(env.r_I, axis=-1)
-        V_all = np.linalg.norm(env.v_I, axis=-1)
+        mode = scn.disturbance
+        zero = np.zeros((3, self.N))
         y = self.y
         for j in range(K):
-            hold = None
-            if physical:
-                hold = (env.r_I[j] / R_all[j], R_all[j], env.v_I[j] / V_all[j], V_all[j],
-                        env.sun_I[j], env.lit[j], env.mag_I[j])
-            states[j] = y
-            taus[j] = self._torque(float(t[j]), y, hold)
             tj = float(t[j])
+            states[j] = y
+            if mode == "physical":
+                tau_hold = self._physical(y, env, j)     # held over the base step (module doc)
+                taus[j] = tau_hold
+            elif mode == "none":
+                tau_hold = taus[j] = zero
+            else:
+                tau_hold = None                          # the sinusoid at every RK4 stage
+                taus[j] = self._sinusoid(tj)
             for m in range(self.n_sub):
-                y = self._rk4(tj + m * self.h, y, self.h, hold)
+                y = self._rk4(tj + m * self.h, y, self.h, tau_hold)
         self.y = y
         self.k += K
 
@@ -260,13 +253,17 @@ class _Engine:
             zm = np.stack([self.mag.draw(r[2], mi.size) for r in self.rngs])
             mag_B[:, mi] = self.mag.measure(env.mag_I[mi], q_ib[:, mi], self.mag_bias, zm)
         H = self.sun.n_heads
-        heads = np.full((self.N, K, H, 3), np.nan)
-        valid = np.zeros((self.N, K, H), dtype=bool)
+        sun_B = np.full((self.N, K, 3), np.nan)
+        heads = valid = None
+        if self.keep_heads:
+            heads = np.full((self.N, K, H, 3), np.nan)
+            valid = np.zeros((self.N, K, H), dtype=bool)
         if si.size:
             zs = np.stack([self.sun.draw(r[3], si.size) for r in self.rngs])
-            heads[:, si], valid[:, si] = self.sun.measure(env.sun_I[si], q_ib[:, si],
-                                                          sensor_lit[si], zs)
-        sun_B = combine_sun_heads(heads, valid)
+            h_rows, v_rows = self.sun.measure(env.sun_I[si], q_ib[:, si], sensor_lit[si], zs)
+            sun_B[:, si] = combine_sun_heads(h_rows, v_rows)
+            if self.keep_heads:
+                heads[:, si], valid[:, si] = h_rows, v_rows
         return dict(t=t, gyro_B=gyro_B, mag_B=mag_B, sun_B=sun_B, sun_heads_B=heads,
                     sun_valid=valid, sun_I=env.sun_I, mag_I=env.mag_I, q_ib=q_ib,
                     omega_B=omega_B, eclipse=eclipse, bias_B=bias_B, tau_B=tau_B,
@@ -287,8 +284,9 @@ def iter_chunks(scenario, seeds: Sequence, chunk_s: float = 100.0,
                 keep_heads: bool = False) -> Iterator[dict]:
     """Chunks of the simulation of runs ``seeds`` as dicts of arrays (run axis first).
 
-    Keys as :class:`SimResult` fields plus ``sun_valid`` (``(N, K, H)``); ``sun_heads_B`` is
-    included always. Memory is bounded by one chunk of ``chunk_s`` seconds.
+    Keys as :class:`SimResult` fields plus ``sun_valid`` (``(N, K, H)``); ``sun_heads_B`` and
+    ``sun_valid`` are None unless ``keep_heads``. Memory is bounded by one chunk of ``chunk_s``
+    seconds.
     """
     eng = _Engine(_resolve(scenario), seeds, keep_heads)
     rows = max(1, int(round(chunk_s * eng.scn.gyro_hz)))
@@ -354,7 +352,7 @@ def sample_stream(scenario, seed=0, chunk_s: float = 10.0,
     """
     seq_g = seq_m = 0
     seq_s: list[int] | None = None
-    for c in iter_chunks(scenario, [seed], chunk_s=chunk_s):
+    for c in iter_chunks(scenario, [seed], chunk_s=chunk_s, keep_heads=True):
         K = c["t"].shape[0]
         if seq_s is None:
             seq_s = [0] * c["sun_heads_B"].shape[2]
