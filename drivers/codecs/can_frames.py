@@ -10,8 +10,8 @@ Layout (``drivers/sensors.dbc``, little-endian bit numbering)::
 Why two frames: a 3-axis sample needs 3 x 24 bits for quantisation well below the noise over
 the full range (docs/drivers.md gives the numbers), and a sensor time and a sequence counter
 must travel with it; that is 13+ bytes, so classic CAN takes two frames, paired by SEQ. Every
-frame carries its own SEQ and an end-to-end CRC-8 over its ID and data (AUTOSAR E2E profile 1
-style): the bus CRC protects the wire, the E2E CRC catches corruption in adapters, gateways and
+frame carries its own SEQ and an end-to-end CRC-8 over its ID and data (AUTOSAR E2E style,
+the ID as data ID): the bus CRC protects the wire, the E2E CRC catches corruption in adapters, gateways and
 software, and the ID in it catches a frame sent under the wrong ID.
 """
 
@@ -23,9 +23,12 @@ from ads.samples import SensorKind
 from drivers.base import BusHealth, RawReading, SensorHealth
 from drivers.codecs import dbc_message_name, load_dbc
 
-#: CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF; check "123456789" -> 0x4B). crcmod's
-#: initCrc is the register start XOR xorout, hence 0x00.
-crc8_j1850 = crcmod.mkCrcFun(0x11D, initCrc=0x00, rev=False, xorOut=0xFF)
+#: CRC-8/AUTOSAR "8H2F" (poly 0x2F, init 0xFF, xorout 0xFF; check "123456789" -> 0xDF), the
+#: CRC of AUTOSAR E2E profile 2. Chosen over SAE J1850 (0x1D) because over this frame's 80 bits
+#: (ID + 7 data bytes + CRC) 0x2F detects every error of up to 3 bits and 0x1D does not (362 of
+#: the 82160 3-bit errors pass it): tests/drivers/test_codecs.py checks both exhaustively.
+#: crcmod's initCrc is the register start XOR xorout, hence 0x00.
+crc8_autosar = crcmod.mkCrcFun(0x12F, initCrc=0x00, rev=False, xorOut=0xFF)
 
 INT24_MIN, INT24_MAX = -(1 << 23), (1 << 23) - 1
 SEQ_MOD = 256
@@ -36,7 +39,7 @@ CLASSIC_DLC = 8
 
 def e2e_crc(frame_id: int, data7: bytes) -> int:
     """CRC-8 over the 11-bit ID (2 bytes, little-endian) then data bytes 0..6."""
-    return crc8_j1850(frame_id.to_bytes(2, "little") + bytes(data7))
+    return crc8_autosar(frame_id.to_bytes(2, "little") + bytes(data7))
 
 
 class CanFrameCodec:

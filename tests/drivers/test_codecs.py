@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -30,8 +31,29 @@ def _raw_ser(kind, sid, seq, t_s, v, valid=True):
                       sf.TICK_S, tuple(v), valid, False)
 
 
-def test_crc8_is_sae_j1850():
-    assert cf.crc8_j1850(b"123456789") == 0x4B       # the catalogue check value
+def test_crc8_is_autosar_8h2f():
+    assert cf.crc8_autosar(b"123456789") == 0xDF     # the catalogue check value
+
+
+def _undetected_3bit_errors(poly: int) -> int:
+    """Errors of 1-3 bits over ID (16) + data (56) + CRC (8) bits that a CRC misses."""
+    import crcmod
+
+    lin = crcmod.mkCrcFun(poly, initCrc=0, rev=False, xorOut=0)   # the linear part
+    syn = [lin((1 << b).to_bytes(9, "big")) for b in range(72)] + [1 << b for b in range(8)]
+    n = 0
+    for k in (1, 2, 3):
+        for combo in itertools.combinations(range(80), k):
+            s = 0
+            for b in combo:
+                s ^= syn[b]
+            n += s == 0
+    return n
+
+
+def test_e2e_crc_detects_every_error_of_up_to_three_bits():
+    assert _undetected_3bit_errors(0x12F) == 0       # CRC-8/AUTOSAR, the one used
+    assert _undetected_3bit_errors(0x11D) == 362     # SAE J1850 would miss some (why not it)
 
 
 def test_dbc_declares_every_sensor_twice_with_distinct_ids():
@@ -192,8 +214,6 @@ def _reader_pair():
     tx = can.Bus(interface="virtual", channel=name)
     return tx, CanSensorBus(can.Bus(interface="virtual", channel=name), max_skew_s=1e9)
 
-
-import itertools  # noqa: E402
 
 _fuzz_chan = itertools.count()
 
