@@ -1,0 +1,73 @@
+"""The batched (vectorised over runs) filters against the single-run filters, seed by seed.
+
+Every filter of the study runs in ONE mixed batch (conventional, bias-aided, dynamics-aided at
+two Q_dy, hybrid) over the same simulated runs; each run is then replayed through the single-run
+filter of :mod:`ads.filters` (compiled kernels, as ``ads estimate`` runs it) and the estimates
+must agree to 1e-9 at every step. The scenario is ``paper-1000s`` shortened to 400 s, so each
+run covers the TRIAD start, 300 s of sun and 100 s after the sun loss (every mode switch).
+"""
+
+import numpy as np
+import pytest
+
+from ads.rotations import attitude_error_angle
+from ads.sim.truth import simulate, simulate_batch
+from ads.study import batched as B
+from ads.study.campaign import RunSeed
+
+SCN = {"name": "paper-1000s", "tau_Nm": 5e-7, "duration_s": 400.0}
+ROOT = 11
+RUNS = (0, 1, 2)
+SPECS = (("conventional", (None,)), ("bias-aided", (None,)), ("dynamics", (1e-9, 1e-3)),
+         ("hybrid", (1e-5,)))
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_batch(B.make_scenario(SCN), [RunSeed(ROOT, i).sequence() for i in RUNS])
+
+
+@pytest.fixture(scope="module")
+def batch(sim):
+    return B.evaluate(SCN, ROOT, RUNS, SPECS, record=True, sim=sim)
+
+
+def test_batch_simulation_is_the_single_run_simulation(sim):
+    one = simulate(B.make_scenario(SCN), RunSeed(ROOT, 1).sequence())
+    for field in ("gyro_B", "mag_B", "sun_B", "q_ib", "omega_B"):
+        np.testing.assert_array_equal(getattr(sim, field)[1], getattr(one, field), err_msg=field)
+
+
+@pytest.mark.parametrize("name, q_dy", [(n, q) for n, qs in SPECS for q in qs])
+def test_batched_equals_single_run(sim, batch, name, q_dy):
+    tuning = B.tuning_for(SCN) if q_dy is None else B.tuning_for(SCN, q_dy_rad2_s3=q_dy)
+    j = dict(SPECS)[name].index(q_dy)
+    res = batch[name]
+    for r in range(len(RUNS)):
+        q1, w1, _, _, f = B.run_single(name, tuning, sim, r)
+        qb, wb = res["q_ib"][j, r], res["omega_B"][j, r]
+        ok = np.isfinite(q1[:, 0])
+        assert ok.sum() > 3900 and np.array_equal(ok, np.isfinite(qb[:, 0]))
+        # q and -q are one attitude; compare the rotation between them and the components.
+        assert np.max(attitude_error_angle(q1[ok], qb[ok])) < 1e-9
+        np.testing.assert_allclose(qb[ok], q1[ok], atol=1e-9, rtol=0)
+        np.testing.assert_allclose(wb[ok], w1[ok], atol=1e-9, rtol=0)
+        e1 = np.degrees(attitude_error_angle(sim.q_ib[r], q1[ok]))
+        assert np.max(e1[sim.eclipse[r][ok]]) == pytest.approx(res["max_deg"][j, r], abs=1e-9)
+        assert f.counters["resets"] == res["resets"][j, r]
+        assert sum(f.counters["rejected"].values()) == res["rejected"][j, r]
+
+
+def test_filters_differ_so_the_comparison_means_something(batch):
+    m = {n: batch[n]["max_deg"] for n, _ in SPECS}
+    assert not np.allclose(m["conventional"][0], m["bias-aided"][0])
+    assert not np.allclose(m["dynamics"][0], m["dynamics"][1])   # Q_dy matters
+    assert batch["bias-aided"]["rejected"].sum() > 0              # its eq.-(6) aid gets gated
+
+
+def test_unknown_filter_and_bad_q_dy_raise():
+    tu = B.tuning_for(SCN)
+    with pytest.raises(ValueError, match="no batched form"):
+        B.BatchedFilter("kalman", tu, 2)
+    with pytest.raises(ValueError, match="q_dy"):
+        B.BatchedFilter("dynamics", tu, 2, q_dy=[-1.0, 1.0])
