@@ -26,7 +26,9 @@ import enum
 import hashlib
 import logging
 import select
+import struct
 import time
+import types
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -36,23 +38,57 @@ log = logging.getLogger("ground.receiver")
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
+_SIGN_TS = struct.Struct("<IH")   # 48-bit signing timestamp, little-endian
 
 
-def _attach(conn, key: bytes | None) -> None:
+def _check_signature(mav, msgbuf, src_system: int, src_component: int) -> bool:
+    """MAVLink 2 signature check with the hash verified *before* the stream's timestamp is kept.
+
+    pymavlink 2.4.50's ``check_signature`` records a stream's timestamp before it compares the
+    hash, so one forged packet with a later timestamp on a genuine stream's (link id, system,
+    component) makes every genuine packet after it look replayed (ads/flight/link.py notes the
+    same). The ground replaces it on its own parser with this one; otherwise the same rules:
+    a timestamp must grow per stream, and a new stream may be at most one minute behind ours.
+    """
+    sig = mav.signing
+    digest = hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if digest != bytes(msgbuf[-6:]):
+        return False
+    tlow, thigh = _SIGN_TS.unpack(bytes(msgbuf[-12:-6]))
+    timestamp = tlow + (thigh << 32)
+    stream = (msgbuf[-13], src_system, src_component)
+    prev = sig.stream_timestamps.get(stream)
+    if prev is not None and timestamp <= prev:
+        return False                      # replayed or reordered
+    if prev is None and timestamp + 6000 * 1000 < sig.timestamp:
+        return False                      # a new stream more than a minute in the past
+    sig.stream_timestamps[stream] = timestamp
+    sig.timestamp = max(sig.timestamp, timestamp)
+    return True
+
+
+def _attach(conn, key: bytes | None, *, live: bool = True) -> None:
     """Parse ``conn`` with the project's dialect (``ads.telemetry.codec.attach``: it includes
-    MAVLink's common set) with robust parsing, and verify signatures when a key is given."""
+    MAVLink's common set) with robust parsing, and verify signatures when a key is given.
+
+    ``live``: a new signed stream must be at most a minute behind the wall clock (replay
+    protection); reading a recording (``live=False``) accepts any first timestamp and still
+    requires them to grow.
+    """
     from ads.telemetry import codec
 
     codec.attach(conn, 255, 190)      # a GCS's usual system id, a ground-station component id
     conn.mav.robust_parsing = True
     if key is not None:
+        if len(key) != 32:
+            raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
         sig = conn.mav.signing
         sig.secret_key = key
         sig.sign_outgoing = False
         sig.allow_unsigned_callback = None   # reject every unsigned packet
-        # A new stream is accepted if its signing timestamp is at most a minute behind ours
-        # (pymavlink); start ours at now (units of 10 us since 2015-01-01).
-        sig.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 1e5)
+        # Signing time counts 10 us units since 2015-01-01 00:00 UTC.
+        sig.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 1e5) if live else 0
+        conn.mav.check_signature = types.MethodType(_check_signature, conn.mav)
 
 
 @enum.unique
@@ -198,6 +234,7 @@ class Receiver:
         self.link_timeout_s = float(link_timeout_s)
         self.clock = clock
         self.conn = None
+        self._stream = False
         self.lost = False
         self.reconnects = 0
         self._last_rx_s = clock()
@@ -210,16 +247,29 @@ class Receiver:
         from pymavlink import mavutil
 
         try:
+            # retries=0: one connection attempt; this loop does the retrying, with back-off.
             conn = mavutil.mavlink_connection(self.link, baud=self.baud, dialect="common",
-                                              autoreconnect=False)
+                                              autoreconnect=False, retries=0)
         except Exception as exc:  # pymavlink raises bare OSError/serial exceptions
             if first:
                 raise LinkError(f"cannot open link {self.link!r}: {exc}") from exc
             raise
         _attach(conn, self.key)
         self.conn = conn
+        self._stream = isinstance(conn, mavutil.mavtcp)
         if not first:
             log.info("link %s reopened", self.link)
+
+    def _recv_stream(self) -> bytes:
+        """Read a TCP link's socket directly: mavutil's ``mavtcp.recv`` prints and returns
+        nothing on end of file, which would look like a quiet link; here EOF is a link error."""
+        try:
+            data = self.conn.port.recv(65535)
+        except BlockingIOError:
+            return b""
+        if not data:
+            raise EOFError("connection closed by the peer")
+        return data
 
     def close(self) -> None:
         if self.conn is not None:
@@ -255,10 +305,13 @@ class Receiver:
                 ready, _, _ = select.select([fd], [], [], timeout_s)
                 if not ready:
                     return packets, self._check_silence(events)
-            chunks = [self.conn.recv(65535)]
-            # UDP: one datagram per recv; drain what is queued without blocking.
-            while chunks[-1] and fd is not None and len(chunks) < 256:
-                chunks.append(self.conn.recv(65535))
+            if self._stream:
+                chunks = [self._recv_stream()]
+            else:
+                chunks = [self.conn.recv(65535)]
+                # UDP: one datagram per recv; drain what is queued without blocking.
+                while chunks[-1] and fd is not None and len(chunks) < 256:
+                    chunks.append(self.conn.recv(65535))
         except Exception as exc:  # noqa: BLE001 - any link failure (socket, serial, pymavlink's
             # own reconnect errors) is reported and the link reopened; never fatal.
             now = self.clock()
@@ -306,7 +359,7 @@ def packets_from_tlog(path: str | Path, *, key: bytes | None = None) -> Iterator
     # mavlogfile is mavutil's plain tlog reader (mavlink_connection(path) picks the same class,
     # or its memory-mapped variant that indexes with the global dialect).
     conn = mavutil.mavlogfile(str(path), robust_parsing=True)
-    _attach(conn, key)
+    _attach(conn, key, live=False)
     try:
         while True:
             m = conn.recv_msg()
