@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import abc
 import math
+import select
 import time
 from dataclasses import dataclass, fields
 from typing import Callable, Iterable, Mapping
@@ -519,6 +520,7 @@ class SensorGroup:
         self.channel_info = " + ".join(b.channel_info for b in self.buses)
 
     def poll(self, timeout_s: float | None = 0.0) -> list[Sample]:
+        """As :meth:`SensorBus.poll`, over every member."""
         deadline = None if timeout_s is None else self._clock() + max(timeout_s, 0.0)
         while True:
             out: list[Sample] = []
@@ -529,10 +531,14 @@ class SensorGroup:
             remaining = None if deadline is None else deadline - self._clock()
             if remaining is not None and remaining <= 0:
                 return out
-            step = 0.002 if remaining is None else min(0.002, remaining)
-            out.extend(self.buses[0].poll(step))
-            if out:
-                return out
+            try:
+                # every member has a descriptor (socketcan, slcan, serial): sleep in select
+                select.select([b.fileno() for b in self.buses], [], [], remaining)
+            except Exception:   # no descriptor (virtual, loop://) or a port just closed
+                step = 0.002 if remaining is None else min(0.002, remaining)
+                out.extend(self.buses[0].poll(step))
+                if out:
+                    return out
 
     def health(self) -> dict[str, dict]:
         """Bus counters as ``bus0``, ``bus1``...; a sensor's counters summed over the buses."""

@@ -58,8 +58,7 @@ class CanSensorBus(SensorBus):
         except (can.CanError, OSError, ValueError):
             # a failing adapter or a line python-can could not parse: count, wait, go on
             self.bus_health.io_errors += 1
-            if timeout_s:
-                time.sleep(min(timeout_s, 0.05))
+            time.sleep(0.05 if timeout_s is None else min(timeout_s, 0.05))
         return out
 
     def fileno(self) -> int:

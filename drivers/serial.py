@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import select
 import time
 
 import serial
@@ -34,6 +35,12 @@ class SerialSensorBus(SensorBus):
             self._port, self._owned = open_serial_port(spec, timeout_s=0.0), True
             self.channel_info = spec.text
         self._timeout = self._port.timeout
+        try:
+            self._fd = self._port.fileno()
+            self._port.timeout = self._timeout = 0
+        except (AttributeError, NotImplementedError, OSError, ValueError,
+                serial.SerialException):
+            self._fd = None
         self.deframer = Deframer(self.sensor_health, self.bus_health)
 
     def _recv_raw(self, timeout_s):
@@ -41,21 +48,28 @@ class SerialSensorBus(SensorBus):
         try:
             if not port.is_open:
                 port.open()                      # reconnect after an I/O error
-            if timeout_s != self._timeout:
-                port.timeout = self._timeout = timeout_s
-            data = port.read(1)
-            if data:
+            if self._fd is not None:
+                # wait in select() with the port left non-blocking: changing pyserial's timeout
+                # would reprogram the tty (tcsetattr) on every poll
+                if not port.in_waiting and timeout_s != 0:
+                    select.select([self._fd], [], [], timeout_s)
                 waiting = port.in_waiting
-                if waiting:
-                    data += port.read(min(waiting, READ_CHUNK))
-        except (serial.SerialException, OSError):
+                data = port.read(min(waiting, READ_CHUNK)) if waiting else b""
+            else:                                # URL handlers without a descriptor (loop://)
+                if timeout_s != self._timeout:
+                    port.timeout = self._timeout = timeout_s
+                data = port.read(1)
+                if data:
+                    waiting = port.in_waiting
+                    if waiting:
+                        data += port.read(min(waiting, READ_CHUNK))
+        except (serial.SerialException, OSError, ValueError):
             self.bus_health.io_errors += 1
             try:
                 port.close()
             except (serial.SerialException, OSError):
                 pass
-            if timeout_s:
-                time.sleep(min(timeout_s, 0.05))
+            time.sleep(0.05 if timeout_s is None else min(timeout_s, 0.05))
             return []
         return self.deframer.feed(data) if data else []
 
