@@ -336,8 +336,78 @@ def apply_reset(q, bias, wdy, dsum, dx, n):
             dsum[i] += dx[6 + i]
 
 
+def dyn_step(x, P, dx, g, tau, c, info):
+    """One dynamics-mode gyro sample, fused: ``nsub`` x :func:`prop_dyn` over ``h`` each, then
+    the eq.-(7) update ``y = g - b - w`` on the rows in use (stuck axes dropped), gated, and the
+    reset if accepted.
+
+    ``x`` (13,): q [0:4], bias [4:7], omega_dy [7:10], domega sum [10:13] (in place).
+    ``c`` (17,): h, nsub, J (3), rrw2, q_dy, R diag (3), rows in use (3, 1/0), gate by m (4).
+    ``info`` <- [nis (-1 if no row), 1.0 if fused, max P_att diagonal, -].
+    """
+    q = x[0:4]
+    b = x[4:7]
+    w = x[7:10]
+    dsum = x[10:13]
+    h = c[0]
+    nsub = int(c[1])
+    J = c[2:5]
+    for _ in range(nsub):
+        prop_dyn(q, w, P, h, J, tau, c[5], c[6])
+    m = 0
+    for i in range(3):
+        if c[10 + i] != 0.0:
+            m += 1
+    info[1] = 0.0
+    if m == 0:
+        info[0] = -1.0
+    else:
+        H = np.zeros((m, 9))
+        y = np.empty(m)
+        R = np.empty(m)
+        j = 0
+        for i in range(3):
+            if c[10 + i] != 0.0:
+                H[j, 3 + i] = 1.0
+                H[j, 6 + i] = -1.0
+                y[j] = g[i] - b[i] - w[i]
+                R[j] = c[7 + i]
+                j += 1
+        gate = c[13 + m]
+        d2 = update(P, 9, H, R, y, dx, gate)
+        info[0] = d2
+        if d2 <= gate:
+            apply_reset(q, b, w, dsum, dx, 9)
+            info[1] = 1.0
+    info[2] = max(P[0, 0], max(P[1, 1], P[2, 2]))
+
+
+def vec_step(x, P, Pprior, dx, meas, ref, c, info):
+    """A unit-vector update, fused: keep the prior in ``Pprior``, :func:`update_vector`, and the
+    reset when accepted and the attitude correction is at most ``sqrt(thr2)`` (a larger one is
+    left to the filter's iterated update). ``x`` as in :func:`dyn_step`; ``c`` = [n, sigma,
+    gate, thr2]. ``info[0]`` <- nis, ``info[1]`` <- 1 fused, 2 accepted but to iterate, 0
+    rejected."""
+    n = int(c[0])
+    gate = c[2]
+    for i in range(n):
+        for j in range(n):
+            Pprior[i, j] = P[i, j]
+    d2 = update_vector(x[0:4], P, n, meas, ref, c[1], dx, gate)
+    info[0] = d2
+    if d2 <= gate:
+        if dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] > c[3]:
+            info[1] = 2.0
+        else:
+            apply_reset(x[0:4], x[4:7], x[7:10], x[10:13], dx, n)
+            info[1] = 1.0
+    else:
+        info[1] = 0.0
+
+
 _ORDER = ["so3", "quat_mul_right", "quat_step", "phi_blocks", "sandwich", "prop_conv",
-          "euler_rhs", "rk4", "prop_dyn", "update", "update_vector", "apply_reset"]
+          "euler_rhs", "rk4", "prop_dyn", "update", "update_vector", "apply_reset",
+          "dyn_step", "vec_step"]
 
 
 class Kernels:

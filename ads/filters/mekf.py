@@ -110,11 +110,15 @@ class AttitudeFilter:
             self._kernels = _kernels.load()
         # Nominal state
         self.t_s = math.nan
-        self.q_ib = np.array([1.0, 0.0, 0.0, 0.0])
-        self.bias_B = np.zeros(3)
-        self.omega_dy_B = np.zeros(3)
+        # one contiguous nominal-state array (the kernels take it whole); the named attributes
+        # are views into it: q_ib [0:4], bias_B [4:7], omega_dy_B [7:10], domega_sum_B [10:13]
+        self._x = np.zeros(13)
+        self._x[0] = 1.0
+        self.q_ib = self._x[0:4]
+        self.bias_B = self._x[4:7]
+        self.omega_dy_B = self._x[7:10]
         self.omega_B = np.zeros(3)          # best rate estimate (gyro - bias, or omega_dy)
-        self.domega_sum_B = np.zeros(3)     # running sum of omega_dy corrections (see module doc)
+        self.domega_sum_B = self._x[10:13]  # running sum of omega_dy corrections (see module doc)
         self.P = np.zeros((9, 9))
         self.n = 6
         self._dx = np.zeros(9)
@@ -127,6 +131,20 @@ class AttitudeFilter:
         self._g_last: np.ndarray | None = None
         self._same = [0, 0, 0]
         self.stuck_axes = [False, False, False]
+        self._n_stuck = 0
+        self._gates = np.array([0.0] + [chi2_quantile(tuning.gate_prob, m) for m in (1, 2, 3)])
+        self._info = np.zeros(4)
+        self._sigma_limit2 = tuning.sigma_att_limit_rad ** 2
+        # constants of the fused kernels (_kernels.dyn_step / vec_step), packed to keep the
+        # compiled call's argument unboxing cheap
+        self._c9 = np.zeros(17)
+        self._c9[2:5] = self.J_diag
+        self._c9[5] = self._rrw2
+        self._c9[6] = tuning.q_dy_rad2_s3
+        self._c9[7:10] = self._r_gyro
+        self._c9[10:13] = 1.0                # rows in use (0: stuck axis)
+        self._c9[13:17] = self._gates
+        self._cv = np.array([6.0, 0.0, self.gate_vec, tuning.iekf_threshold_rad ** 2])
         self._sun_flag = False
         self._t_sun_ok = -math.inf
         self._last_sun = None   # (t, sun_B unit, sun_I unit)
@@ -247,15 +265,31 @@ class AttitudeFilter:
                     self._fuse_gyro(g - self.bias_B - self._omega_aid, with_domega=False)
             else:
                 self._omega_aid = None
+        elif self._kernels is not None:
+            # fused kernel: propagation, eq.-(7) update and reset in one call
+            nsub = max(1, int(math.ceil(dt / self.tuning.max_substep_s)))
+            info = self._info
+            c9 = self._c9
+            c9[0] = dt / nsub
+            c9[1] = nsub
+            self._kernels.dyn_step(self._x, self.P, self._dx, g, _ZERO3 if tau is None else tau,
+                                   c9, info)
+            d2 = info[0]
+            if d2 >= 0.0:
+                if info[1] > 0.0:
+                    self._count_fused(d2, 3 - self._n_stuck)
+                else:
+                    c["rejected"]["gyro"] += 1
+                    self._step_rejected += 1
+            self.omega_B[:] = self.omega_dy_B
         else:
             self._prop_dyn(dt, tau)
             self._fuse_gyro(g - self.bias_B - self.omega_dy_B, with_domega=True)
             self.omega_B[:] = self.omega_dy_B
-        self._g_prev = g.copy()
-        self._g_last = self._g_prev
-        self.t_s = float(t_s)
-        if self.initialized and math.sqrt(max(self.P[0, 0], self.P[1, 1], self.P[2, 2])) \
-                > self.tuning.sigma_att_limit_rad:
+        self._g_prev = self._g_last = g.copy()
+        self.t_s = t_s
+        P = self.P
+        if max(P[0, 0], P[1, 1], P[2, 2]) > self._sigma_limit2:
             self._declare_divergence()
 
     def update_sun(self, t_s: float, sun_B, sun_I, valid: bool = True) -> bool:
@@ -393,22 +427,32 @@ class AttitudeFilter:
     # ------------------------------------------------------------------ robustness
 
     def _check_stuck(self, g: np.ndarray) -> None:
+        """Count bit-identical consecutive samples per axis; flag an axis stuck (module doc)."""
         p = self._g_prev
         if p is None:
             return
         same = self._same
-        for i in range(3):
-            same[i] = same[i] + 1 if g[i] == p[i] else 0
+        gx, gy, gz = g[0], g[1], g[2]
+        same[0] = same[0] + 1 if gx == p[0] else 0
+        same[1] = same[1] + 1 if gy == p[1] else 0
+        same[2] = same[2] + 1 if gz == p[2] else 0
         n = self._stuck_n
+        if same[0] < n and same[1] < n and same[2] < n:
+            if self._n_stuck:
+                self._set_stuck([False, False, False])
+            return
+        flags = [same[i] >= n and any(same[j] < n for j in range(3) if j != i) for i in range(3)]
+        if flags != self.stuck_axes:
+            self._set_stuck(flags)
+
+    def _set_stuck(self, flags) -> None:
         for i in range(3):
-            moving_other = any(same[j] < n for j in range(3) if j != i)
-            stuck = same[i] >= n and moving_other
-            if stuck and not self.stuck_axes[i]:
+            if flags[i] and not self.stuck_axes[i]:
                 self.counters["stuck_events"] += 1
-            if not stuck and same[i] < n:
-                self.stuck_axes[i] = False
-            elif stuck:
-                self.stuck_axes[i] = True
+        self.stuck_axes = list(flags)
+        self._n_stuck = sum(flags)
+        for i in range(3):
+            self._c9[10 + i] = 0.0 if flags[i] else 1.0
 
     def _declare_divergence(self) -> None:
         self.counters["resets"] += 1
@@ -514,11 +558,21 @@ class AttitudeFilter:
     def _fuse_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, kind: str, t_s: float) -> bool:
         """Unit-vector measurement (4)/(5) with H of (12)/(13) in body form; ``R = sigma^2 I3``."""
         n = self.n
-        np.copyto(self._P_prior, self.P)
         k = self._kernels
         if k is not None:
-            d2 = k.update_vector(self.q_ib, self.P, n, b, r, sigma, self._dx, self.gate_vec)
+            info = self._info
+            cv = self._cv
+            cv[0] = n
+            cv[1] = sigma
+            k.vec_step(self._x, self.P, self._P_prior, self._dx, b, r, cv, info)
+            d2 = info[0]
+            if info[1] == 1.0:       # fused and reset inside the kernel
+                self._consec_rej = 0
+                self._after_reset(d2, 2)
+                self._after_vector(kind, t_s)
+                return True
         else:
+            np.copyto(self._P_prior, self.P)
             pred = eq.vector_predict(self.q_ib, r)
             y = eq.vector_residual(b, pred)
             H = eq.vector_jacobian(pred, n)
@@ -540,13 +594,16 @@ class AttitudeFilter:
         if dth[0] * dth[0] + dth[1] * dth[1] + dth[2] * dth[2] > self._iekf_threshold2:
             self._iterate_vector(b, r, sigma, n)
         self._apply(d2, 2)
+        self._after_vector(kind, t_s)
+        return True
+
+    def _after_vector(self, kind: str, t_s: float) -> None:
         if kind == "sun":
             self._sun_ok(t_s)
             if self.n == 9 and not self._wants_dynamics(t_s):
                 # The first 6 rows of a 9-state update whose H has no DOMEGA column equal the
                 # 6-state update on the marginal, so update-then-marginalise is exact.
                 self._leave_dynamics()
-        return True
 
     def _iterate_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, n: int) -> None:
         """Iterated EKF (Gauss-Newton) for a large vector correction, from the prior in ``_P_prior``.
@@ -587,10 +644,16 @@ class AttitudeFilter:
             if self.n == 9:
                 self.omega_dy_B -= dx[DOMEGA]
                 self.domega_sum_B += dx[DOMEGA]
+        self._after_reset(d2, dof)
+
+    def _after_reset(self, d2: float, dof: int) -> None:
         if self.n == 9:
             self.omega_B[:] = self.omega_dy_B
         elif self._g_last is not None:
             self.omega_B[:] = self._g_last - self.bias_B
+        self._count_fused(d2, dof)
+
+    def _count_fused(self, d2: float, dof: int) -> None:
         self._step_fused += 1
         self.counters["fused"] += 1
         self._step_nis = d2
