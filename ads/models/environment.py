@@ -56,7 +56,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -157,6 +157,19 @@ class KeplerOrbit:
     @property
     def period_s(self) -> float:
         return 2.0 * math.pi / self.n_rad_s
+
+    def advanced(self, dt_s: float) -> OrbitSpec:
+        """The same orbit with its elements at mission time ``dt_s`` (two-body: only nu moves)."""
+        e = self.spec.e
+        M = self.M0 + self.n_rad_s * dt_s
+        E = M
+        for _ in range(50):
+            dE = (E - e * math.sin(E) - M) / (1.0 - e * math.cos(E))
+            E -= dE
+            if abs(dE) < 1e-14:
+                break
+        nu = 2.0 * math.atan2(math.sqrt(1 + e) * math.sin(E / 2), math.sqrt(1 - e) * math.cos(E / 2))
+        return replace(self.spec, nu0_rad=math.remainder(nu, 2.0 * math.pi))
 
     def rv(self, t_s) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t_s, dtype=float)

@@ -128,7 +128,10 @@ class Scenario:
             shift = entry - self.lead_s
             if shift < 0:
                 shift += period
-            return replace(self, epoch=self.epoch + _dt.timedelta(seconds=shift),
+            # The Keplerian elements are those of mission t = 0: move them along with the epoch
+            # (a TLE is absolute in time and needs nothing).
+            orbit = self.orbit if self.tle else env.orbit.advanced(shift)
+            return replace(self, epoch=self.epoch + _dt.timedelta(seconds=shift), orbit=orbit,
                            epoch_shift_s=shift)
         return self
 

@@ -137,6 +137,9 @@ class _Engine:
         self.env = Environment(scn.epoch, scn.tle or scn.orbit, field=scn.field,
                                eclipse=scn.eclipse_model)
         self.J = np.asarray(SNUSAT1.J_kg_m2, dtype=float)
+        Jx, Jy, Jz = self.J
+        self._euler_c = np.array([(Jy - Jz) / Jx, (Jz - Jx) / Jy, (Jx - Jy) / Jz])[:, None]
+        self._J_inv = (1.0 / self.J)[:, None]
         self.keep_heads = keep_heads
         self.K_total = int(round(scn.duration_s * scn.gyro_hz))
         self.dt = 1.0 / scn.gyro_hz
@@ -180,27 +183,34 @@ class _Engine:
                                 body[:, 3], self.m_dip.T, self.J)
         return np.ascontiguousarray(tau.T)
 
-    def _deriv(self, t: float, y: np.ndarray, tau_hold) -> np.ndarray:
-        Jx, Jy, Jz = self.J
-        tau = (self._sinusoid(t) if tau_hold is None else tau_hold) + self.control
-        q0, q1, q2, q3, wx, wy, wz = y
+    # q_dot = 1/2 Xi(q) omega, Xi(q) = [[-q1,-q2,-q3],[q0,-q3,q2],[q3,q0,-q1],[-q2,q1,q0]]
+    # (the matrix form of 1/2 q (x) [0, omega]), built by one gather: fewer numpy calls per step.
+    _XI_IDX = np.array([[1, 2, 3], [0, 3, 2], [3, 0, 1], [2, 1, 0]])
+    _XI_SGN = 0.5 * np.array([[-1, -1, -1], [1, -1, 1], [1, 1, -1], [-1, 1, 1.0]])[:, :, None]
+
+    def _deriv(self, y: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """d/dt of the (7, N) state under the (3, N) total torque (eq. 8 + kinematics)."""
+        w = y[4:]
         d = np.empty_like(y)
-        d[0] = -0.5 * (q1 * wx + q2 * wy + q3 * wz)
-        d[1] = 0.5 * (q0 * wx + q2 * wz - q3 * wy)
-        d[2] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
-        d[3] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
-        d[4] = ((Jy - Jz) * wy * wz + tau[0]) / Jx
-        d[5] = ((Jz - Jx) * wz * wx + tau[1]) / Jy
-        d[6] = ((Jx - Jy) * wx * wy + tau[2]) / Jz
+        d[:4] = np.einsum("ijn,jn->in", self._XI_SGN * y[:4][self._XI_IDX], w)
+        # Euler, J diagonal: w_dot_x = ((Jy - Jz) w_y w_z + tau_x) / Jx, and cyclic.
+        d[4:] = self._euler_c * w[[1, 2, 0]] * w[[2, 0, 1]] + self._J_inv * tau
         return d
 
     def _rk4(self, t: float, y: np.ndarray, h: float, tau_hold) -> np.ndarray:
-        k1 = self._deriv(t, y, tau_hold)
-        k2 = self._deriv(t + 0.5 * h, y + (0.5 * h) * k1, tau_hold)
-        k3 = self._deriv(t + 0.5 * h, y + (0.5 * h) * k2, tau_hold)
-        k4 = self._deriv(t + h, y + h * k3, tau_hold)
+        if tau_hold is None:
+            t0, t1, t2 = self._sinusoid(t), self._sinusoid(t + 0.5 * h), self._sinusoid(t + h)
+            t0 += self.control
+            t1 += self.control
+            t2 += self.control
+        else:
+            t0 = t1 = t2 = tau_hold + self.control
+        k1 = self._deriv(y, t0)
+        k2 = self._deriv(y + (0.5 * h) * k1, t1)
+        k3 = self._deriv(y + (0.5 * h) * k2, t1)
+        k4 = self._deriv(y + h * k3, t2)
         y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        y[:4] /= np.sqrt(y[0] ** 2 + y[1] ** 2 + y[2] ** 2 + y[3] ** 2)
+        y[:4] /= np.sqrt(np.sum(y[:4] * y[:4], axis=0))
         return y
 
     # -- one chunk --------------------------------------------------------------------------
