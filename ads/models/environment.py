@@ -568,9 +568,9 @@ def parse_epoch(text: str) -> _dt.datetime:
 
 def format_orbit(spec: OrbitSpec) -> str:
     """``a_m=... e=... inc_deg=...`` (the form :func:`parse_orbit` reads)."""
-    return (f"a_m={spec.a_m:.6f} e={spec.e:.9g} inc_deg={math.degrees(spec.inc_rad):.9g} "
-            f"raan_deg={math.degrees(spec.raan_rad):.9g} argp_deg={math.degrees(spec.argp_rad):.9g} "
-            f"nu0_deg={math.degrees(spec.nu0_rad):.9g}")
+    return (f"a_m={spec.a_m:.6f} e={spec.e!r} inc_deg={math.degrees(spec.inc_rad)!r} "
+            f"raan_deg={math.degrees(spec.raan_rad)!r} argp_deg={math.degrees(spec.argp_rad)!r} "
+            f"nu0_deg={math.degrees(spec.nu0_rad)!r}")
 
 
 def parse_orbit(text: str) -> OrbitSpec:

@@ -1,0 +1,59 @@
+"""``ads simulate``: the log it writes follows the contract and says how it was made."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+
+from ads.models.environment import OnboardReference
+from ads.sensorlog import read_log
+from ads.sim.scenarios import get_scenario
+from ads.sim.truth import simulate
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "ads", "simulate", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_simulate_writes_contract_log_with_truth_references_and_config(tmp_path):
+    out = tmp_path / "p.csv"
+    p = _run("--scenario", "paper-1000s", "--tau", "1e-6", "--seed", "3", "--duration", "400",
+             "--grade", "low-cost", "--out", str(out))
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "4000 rows" in p.stdout
+    log = read_log(out)
+    assert len(log) == 4000 and log.has_truth and log.has_reference
+    assert log.meta["seed"] == "3" and log.meta["grade"] == "low-cost"
+    assert log.meta["tau_Nm"] == "1e-06" and log.meta["scenario"] == "paper-1000s"
+    assert "epoch" in log.meta and "orbit" in log.meta
+    assert log.tau_B is None                          # no control torque in this scenario
+    assert {"bias_x", "tau_d_x"} <= set(log.extra)
+    # the same numbers as the API (12 significant digits in the file)
+    r = simulate(get_scenario("paper-1000s", tau_Nm=1e-6, duration_s=400, grade="low-cost"), 3)
+    np.testing.assert_allclose(log.q_ib, r.q_ib, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(log.gyro_B, r.gyro_B, rtol=1e-11, atol=1e-16)
+    np.testing.assert_allclose(log.mag_B, r.mag_B, rtol=1e-11, equal_nan=True)
+    np.testing.assert_array_equal(log.eclipse, r.eclipse.astype(float))
+    assert np.isnan(log.sun_B[log.t >= 300]).all() and (log.eclipse[log.t >= 300] == 1).all()
+    # a filter without the reference columns can rebuild them from the header
+    ref = OnboardReference.from_meta(log.meta)
+    sun_I, mag_I, _ = ref.at(log.t[::97])
+    np.testing.assert_allclose(sun_I, log.sun_I[::97], atol=1e-10)
+    np.testing.assert_allclose(mag_I, log.mag_I[::97], rtol=1e-9, atol=1e-15)
+
+
+def test_simulate_orbit_pass_header_and_bad_arguments(tmp_path):
+    out = tmp_path / "pass.csv"
+    p = _run("--scenario", "pass", "--duration", "30", "--out", str(out), "--quiet")
+    assert p.returncode == 0 and p.stdout == ""
+    log = read_log(out)
+    assert len(log) == 600 and log.meta["field"] == "igrf" and float(log.meta["epoch_shift_s"]) > 0
+    ref = OnboardReference.from_meta(log.meta)
+    sun_I, mag_I, ecl = ref.at(log.t[::50])
+    np.testing.assert_allclose(mag_I, log.mag_I[::50], rtol=1e-9)
+    np.testing.assert_array_equal(ecl.astype(float), log.eclipse[::50])
+    p = _run("--scenario", "nowhere", "--out", str(tmp_path / "x.csv"))
+    assert p.returncode == 2 and "unknown scenario 'nowhere'" in p.stdout
