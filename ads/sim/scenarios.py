@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, fields, replace
 from ads.config import GRADES, ORBIT_TABLE1, OrbitSpec
 from ads.models.environment import ECLIPSE_MODELS, FIELD_MODELS, format_orbit
 
-__all__ = ["Scenario", "SCENARIOS", "get_scenario", "EPOCH_DEFAULT", "DISTURBANCES"]
+__all__ = ["Scenario", "SCENARIOS", "get_scenario", "EPOCH_DEFAULT", "DISTURBANCES", "SUN_FACES_ALL"]
 
 EPOCH_DEFAULT = _dt.datetime(2025, 3, 20, 12, 0, 0, tzinfo=_dt.timezone.utc)
 DISTURBANCES = ("sinusoid", "physical", "none")
