@@ -162,6 +162,23 @@ def _port_open(host: str, port: int, timeout_s: float = 0.2) -> bool:
         return False
 
 
+def rerun_executable() -> str:
+    """The viewer binary itself. The ``rerun`` on PATH is a Python wrapper that runs it as a
+    child: terminating the wrapper would leave the server running, so start the binary."""
+    try:
+        import rerun_cli
+    except ImportError:
+        rerun_cli = None
+    if rerun_cli is not None:
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    exe = shutil.which("rerun")
+    if exe is None:
+        raise RuntimeError("--serve needs the rerun CLI (it comes with rerun-sdk)")
+    return exe
+
+
 def parse_addr(addr: str | None) -> tuple[str, int]:
     """``HOST:PORT`` (or ``PORT``) -> (host, port); host defaults to loopback."""
     addr = addr or DEFAULT_SERVE
@@ -213,9 +230,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
         sinks.append(rr.FileSink(str(rrd)))
     if serve is not None:
         host, port = parse_addr(serve)
-        exe = shutil.which("rerun")
-        if exe is None:
-            raise RuntimeError("--serve needs the rerun CLI (it comes with rerun-sdk) on PATH")
+        exe = rerun_executable()
         server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port)],
                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL)

@@ -237,7 +237,7 @@ class Receiver:
         self._stream = False
         self.lost = False
         self.reconnects = 0
-        self._last_rx_s = clock()
+        self._last_rx_s: float | None = None   # set at the first poll: silence counts from then
         self._retry_at_s = 0.0
         self._backoff_s = 0.5
         self._open(first=True)
@@ -284,6 +284,8 @@ class Receiver:
         """Wait up to ``timeout_s`` for bytes; return the packets they completed and link events."""
         events: list[LinkEvent] = []
         now = self.clock()
+        if self._last_rx_s is None:
+            self._last_rx_s = now
         if self.conn is None:
             if now < self._retry_at_s:
                 time.sleep(min(timeout_s, self._retry_at_s - now))

@@ -27,7 +27,7 @@ world/sat                      Transform  q_ib (body -> ECI) per estimate
 world/sat/box                  Boxes3D    static CubeSat, 20 x 10 x 10 cm along body x, y, z
 world/sat/axes                 Arrows3D   static body axes x_B, y_B, z_B
 world/sat/mag_B                Arrows3D   measured magnetic field direction (body), HIGHRES_IMU
-world/sat/sun_B                Arrows3D   measured sun direction (body), when telemetry has it
+world/sat/sun_B                Arrows3D   measured sun direction (body), from log_vectors()
 attitude/q                     Scalars    q_ib w, x, y, z
 attitude/euler_deg             Scalars    roll, pitch, yaw (deg, z-y-x, display only)
 rates/omega_dps                Scalars    estimated body rate (deg/s)
@@ -422,6 +422,16 @@ class TelemetryView:
         n = float(np.linalg.norm(v_B))
         if t_on is not None and math.isfinite(n) and n > 0.0:
             self._add(path, "arrow", t_on, t_rx, np.asarray(v_B) * (length_m / n))
+
+    def log_vectors(self, onboard_s: float, recv_time_s: float, *, sun_B=None, mag_B=None) -> None:
+        """Measured sun direction and magnetic field (body frame, any scale) as unit arrows on
+        the CubeSat. For callers that have the measurements (replay of raw sensor logs); the
+        telemetry dialect does not carry them."""
+        if sun_B is not None:
+            self._vector("world/sat/sun_B", sun_B, onboard_s, recv_time_s)
+        if mag_B is not None:
+            self._vector("world/sat/mag_B", mag_B, onboard_s, recv_time_s)
+        self._maybe_flush()
 
     def _on_statustext(self, m, t_on, t_rx) -> None:
         self.log_event("statustext", m.text, SEVERITY_LEVEL.get(m.severity, "INFO"), t_rx, t_on)

@@ -116,3 +116,4 @@ def test_served_stream_listens_on_loopback_only():
     finally:
         sinks.close()
     assert sinks.server.poll() is not None
+    assert _listen_addresses(port) == set()      # the server itself is gone, not just a wrapper

@@ -182,3 +182,20 @@ def test_export_csv_one_row_per_estimate(live_pass):
         assert col in rows[0], col
     assert [r["mode"] for r in rows[::40]] == ["sun", "eclipse", "sun"]
     assert float(rows[-1]["t"]) == pytest.approx(11.9)
+
+
+def test_log_vectors_draws_unit_arrows_on_the_body(tmp_path):
+    rec = rr.RecordingStream("cubesat-ads-test")
+    rrd = tmp_path / "v.rrd"
+    rec.save(str(rrd))
+    view = TelemetryView(rec)
+    for k in range(5):
+        view.log_vectors(0.1 * k, 1e9 + 0.1 * k, sun_B=[2.0, 0.0, 0.0], mag_B=[0.0, 3e-5, 0.0])
+    view.log_vectors(0.6, 1e9, sun_B=[np.nan, 0, 0])          # no valid sun: nothing drawn
+    view.close()
+    rec.flush()
+    rec.disconnect()
+    rows, _, batches = read_rrd(rrd)
+    assert rows["/world/sat/sun_B"] == 5 and rows["/world/sat/mag_B"] == 5
+    v = batches["/world/sat/sun_B"][0].column("Arrows3D:vectors").to_pylist()[0][0]
+    np.testing.assert_allclose(v, [0.3, 0.0, 0.0], rtol=1e-6)
