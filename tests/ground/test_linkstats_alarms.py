@@ -60,7 +60,7 @@ def test_windowed_rate_and_loss():
 
 
 def test_nis_bounds_against_scipy():
-    stats = pytest.importorskip("scipy.stats")
+    from scipy import stats          # dev extra (through filterpy)
     for k in (1, 3, 6, 9, 12):
         lo, hi = nis_bounds(k)
         assert lo == pytest.approx(stats.chi2.ppf(0.025, k), rel=1e-5)
