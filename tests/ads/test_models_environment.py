@@ -118,7 +118,7 @@ def test_kepler_orbit_circular_and_eccentric():
     np.testing.assert_allclose(r[-1], r[0], atol=1e-3)
     h = np.cross(r, v)
     assert np.allclose(h[:, 2] / np.linalg.norm(h, axis=1), math.cos(98.6 * DEG))
-    assert orb.period_s == pytest.approx(5493.0, abs=1.0)
+    assert orb.period_s == pytest.approx(5492.3, abs=0.1)
     ecc = env.KeplerOrbit(OrbitSpec(a_m=7000e3, e=0.1, inc_rad=0.3, raan_rad=0.2, argp_rad=1.0, nu0_rad=0.5))
     r, v = ecc.rv(np.linspace(0, 6000, 40))
     energy = 0.5 * np.sum(v * v, 1) - 3.986004418e14 / np.linalg.norm(r, axis=1)
