@@ -29,10 +29,23 @@ def add_arguments(p) -> None:
     p.add_argument("--mag-hz", type=float, default=None, help="magnetometer rate, Hz")
     p.add_argument("--sun-hz", type=float, default=None, help="sun sensor rate, Hz")
     p.add_argument("--epoch", default=None, help="UTC epoch, ISO 8601 (e.g. 2025-03-20T12:00:00Z)")
+    p.add_argument("--tle", default=None, metavar="FILE",
+                   help="propagate this two-line element set with SGP4 instead of the Keplerian "
+                        "orbit (the file's lines starting '1 ' and '2 '; give --epoch near its epoch)")
     p.add_argument("--field", default=None, help="igrf | tilted-dipole | dipole")
     p.add_argument("--disturbance", default=None, help="sinusoid | physical | none")
     p.add_argument("--out", required=True, help="output CSV path")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
+
+
+def _read_tle(path: str) -> tuple[str, str]:
+    with open(path, encoding="utf-8") as f:
+        lines = [ln.rstrip() for ln in f]
+    l1 = [ln for ln in lines if ln.startswith("1 ")]
+    l2 = [ln for ln in lines if ln.startswith("2 ")]
+    if not l1 or not l2:
+        raise ValueError(f"{path}: no two-line element set (lines starting '1 ' and '2 ')")
+    return l1[0], l2[0]
 
 
 def run(args) -> int:
@@ -44,11 +57,12 @@ def run(args) -> int:
     from ads.sim.truth import iter_chunks
 
     try:
-        scn = get_scenario(args.scenario, tau_Nm=args.tau, duration_s=args.duration,
+        tle = _read_tle(args.tle) if args.tle else None
+        scn = get_scenario(args.scenario, tau_Nm=args.tau, duration_s=args.duration, tle=tle,
                            grade=args.grade, gyro_hz=args.gyro_hz, mag_hz=args.mag_hz,
                            sun_hz=args.sun_hz, field=args.field, disturbance=args.disturbance,
                            epoch=parse_epoch(args.epoch) if args.epoch else None)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         print(f"ads simulate: {exc}")
         return 2
     control = any(c != 0.0 for c in scn.control_Nm)

@@ -28,7 +28,8 @@ Accuracy of each model
   coefficients of the epoch's date (secular variation over a day is ~0.01 %). The IGRF is
   evaluated on a 1 s grid and interpolated linearly: the interpolation error is below 0.1 nT
   in LEO (field curvature along the orbit), the model itself is ~100 nT from the real field.
-* Tilted dipole: IGRF-14's degree-1 terms (2025.0 and 2030.0 coefficients, linear in time);
+* Tilted dipole: IGRF-14's degree-1 terms (2025.0 and 2030.0 coefficients, linear in time,
+  extrapolated outside: ~50 nT off by 2000);
   it differs from the full IGRF by up to ~10 uT in LEO (the non-dipole field), so use it for
   speed and tests, not to score a filter against IGRF truth. ``"dipole"`` is the paper's
   aligned dipole with M = 7.96e15 T m^3 (Table 2).
@@ -57,7 +58,6 @@ import datetime as _dt
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import Sequence
 
 import numpy as np
 

@@ -15,6 +15,8 @@ Models
       gyro_B[k] = clip(omega_B[k] + bias_B[k] + sigma_w * n_w[k], +-range)
       bias_B[k+1] = bias_B[k] + K sqrt(dt) * n_b[k]
 
+  ``omega_B[k]`` is the true rate at the sample instant (the sensor's own low-pass filter is not
+  modelled: at 2 deg/s it changes the reading by far less than the noise).
   ``sigma_w = ARW sqrt(rate)`` (white noise of one sample at the sample rate), ``K`` the rate
   random walk (from the bias instability, :mod:`ads.config`), turn-on bias ``N(0, sigma_b0^2)``
   drawn by the caller once per run.

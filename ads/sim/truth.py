@@ -78,6 +78,7 @@ class SimResult:
     :func:`simulate_batch`; ``t`` is always ``(K,)``. Environment arrays shared by the runs
     (``sun_I``, ``mag_I``, ``eclipse``, ``r_I``, ``v_I``) are broadcast views in the batch.
 
+    The grid is ``t_k = k / gyro_hz`` for ``k = 0 .. round(duration_s * gyro_hz) - 1``.
     Fields: ``t`` (s); ``gyro_B`` (rad/s); ``mag_B`` (T, NaN on rows without a magnetometer
     sample); ``sun_B`` (unit, :func:`combine_sun_heads`, NaN without a valid sun sample);
     ``sun_heads_B`` (per head, ``(..., K, H, 3)``, only when requested); ``sun_I`` (unit, ECI);
@@ -217,7 +218,7 @@ class _Engine:
     def chunk(self, K: int) -> dict:
         K = min(K, self.K_total - self.k)
         if K <= 0:
-            raise StopIteration
+            raise ValueError("the simulation is complete: no rows left")
         scn = self.scn
         idx = self.k + np.arange(K)
         t = idx / scn.gyro_hz

@@ -9,7 +9,7 @@ import pytest
 
 from ads.config import GYRO_DEFAULT, MAG_DEFAULT, SUN_DEFAULT
 from ads.models.sensors import GyroModel, MagModel, SunHeads, combine_sun_heads
-from ads.rotations import quat_from_rotvec, random_quat, rotate_inverse
+from ads.rotations import random_quat, rotate_inverse
 
 DEG = math.pi / 180
 

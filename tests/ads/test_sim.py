@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import itertools
-import math
 import time
 
 import numpy as np
 import pytest
 
 from ads.config import GRADES
-from ads.rotations import quat_from_rotvec, quat_mul, rotate, rotate_inverse, rotmat
+from ads.rotations import quat_from_rotvec, quat_mul, rotate, rotate_inverse
 from ads.samples import Sample, SensorKind, TruthSample
 from ads.sim.scenarios import SCENARIOS, get_scenario
-from ads.sim.truth import iter_chunks, sample_stream, simulate, simulate_batch
+from ads.sim.truth import sample_stream, simulate, simulate_batch
 
 FIELDS = ("gyro_B", "mag_B", "sun_B", "q_ib", "omega_B", "bias_B", "tau_B")
 SHORT = get_scenario("paper-1000s", duration_s=120.0, sun_lost_after_s=60.0)

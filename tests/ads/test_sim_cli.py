@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from ads.models.environment import OnboardReference
 from ads.sensorlog import read_log
@@ -57,3 +58,25 @@ def test_simulate_orbit_pass_header_and_bad_arguments(tmp_path):
     np.testing.assert_array_equal(ecl.astype(float), log.eclipse[::50])
     p = _run("--scenario", "nowhere", "--out", str(tmp_path / "x.csv"))
     assert p.returncode == 2 and "unknown scenario 'nowhere'" in p.stdout
+
+
+def test_simulate_with_a_tle(tmp_path):
+    tle = tmp_path / "v.tle"
+    tle.write_text("VANGUARD 1\n"
+                   "1 00005U 58002B   00179.78495062  .00000023  00000-0  28098-4 0  4753\n"
+                   "2 00005  34.2682 348.7242 1859667 331.7664  19.3264 10.82419157413667\n")
+    out = tmp_path / "t.csv"
+    p = _run("--scenario", "orbit", "--duration", "10", "--tle", str(tle),
+             "--epoch", "2000-06-27T18:50:19.734Z", "--out", str(out), "--quiet")
+    assert p.returncode == 0, p.stdout + p.stderr
+    log = read_log(out)
+    assert log.meta["orbit"] == "tle" and log.meta["tle1"].startswith("1 00005U")
+    ref = OnboardReference.from_meta(log.meta)
+    # at the TLE's own epoch the spacecraft is at SGP4-VER's tsince = 0 position, 7160.7 km out
+    r, _ = ref.env.orbit.rv(0.0)
+    assert np.linalg.norm(r) == pytest.approx(7160.674e3, rel=1e-6)
+    np.testing.assert_allclose(ref.at(log.t)[1], log.mag_I, rtol=1e-9)
+    bad = tmp_path / "bad.tle"
+    bad.write_text("nothing here\n")
+    p = _run("--scenario", "orbit", "--tle", str(bad), "--out", str(tmp_path / "b.csv"))
+    assert p.returncode == 2 and "no two-line element set" in p.stdout
