@@ -61,10 +61,16 @@ def check_filter_name(name: str) -> None:
 
 
 def _all_or_index(mask: np.ndarray):
-    """``slice(None)`` if every entry is True (no copy), else the indices of the True entries."""
-    if mask.all():
-        return slice(None)
-    return np.flatnonzero(mask)
+    """The runs where ``mask`` is True as a slice when they are contiguous (views, no copies:
+    the configurations of a batch are laid out in contiguous blocks), else as indices."""
+    return _contiguous(np.flatnonzero(mask))
+
+
+def _contiguous(idx: np.ndarray):
+    """``idx`` (sorted run indices) as a slice if it is a contiguous range, else unchanged."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 class BatchedFilter:
@@ -88,14 +94,20 @@ class BatchedFilter:
         if len(names) != N:
             raise ValueError(f"{len(names)} filter names for {N} runs")
         for nm in set(names):
-            if nm not in FILTERS:
-                raise ValueError(f"no batched form of filter {nm!r}; known: {', '.join(FILTERS)}")
+            if nm not in FILTERS and nm != "fused":
+                raise ValueError(f"no batched form of filter {nm!r}; known: "
+                                 f"{', '.join(FILTERS)}, fused")
         # The mode flags of each run's single-run class (so one batch may mix filters).
         self.names = np.asarray(names)
         self.name = names[0] if len(set(names)) == 1 else "mixed"
-        self._dyn_in_sun = np.array([bool(FILTERS[nm]._dyn_in_sun) for nm in names])
-        self._dyn_in_eclipse = np.array([bool(FILTERS[nm]._dyn_in_eclipse) for nm in names])
-        self._bias_aid_runs = np.array([bool(FILTERS[nm]._bias_aid) for nm in names])
+        # "fused" (ads.study.fused): always 9 states, gyro-propagated attitude (see _prop_fused).
+        self._fused = self.names == "fused"
+        flags = {nm: (True, True, False) if nm == "fused" else
+                 (FILTERS[nm]._dyn_in_sun, FILTERS[nm]._dyn_in_eclipse, FILTERS[nm]._bias_aid)
+                 for nm in set(names)}
+        self._dyn_in_sun = np.array([bool(flags[nm][0]) for nm in names])
+        self._dyn_in_eclipse = np.array([bool(flags[nm][1]) for nm in names])
+        self._bias_aid_runs = np.array([bool(flags[nm][2]) for nm in names])
         self._bias_aid = bool(self._bias_aid_runs.any())
         self._hybrid = self.names == "hybrid"
         N = int(n_runs)
@@ -280,7 +292,8 @@ class BatchedFilter:
         if leave.any():
             self._leave_dynamics(np.flatnonzero(leave))
         conv = act & ~self.n9
-        dyn = act & self.n9
+        dyn = act & self.n9 & ~self._fused
+        fus = act & self.n9 & self._fused
         if conv.any():
             c = _all_or_index(conv)
             w_mid = 0.5 * (self.g_prev[c] + g[c]) - self.bias_B[c]
@@ -304,6 +317,13 @@ class BatchedFilter:
             di = np.arange(self.N)[d]
             self._fuse_gyro(di, g[d] - self.bias_B[d] - self.omega_dy_B[d], True)
             self.omega_B[d] = self.omega_dy_B[d]
+        if fus.any():
+            u = _all_or_index(fus)
+            w_mid = 0.5 * (self.g_prev[u] + g[u]) - self.bias_B[u]
+            self._prop_fused(u, dt[u], w_mid)
+            self.omega_B[u] = g[u] - self.bias_B[u]
+            ui = np.arange(self.N)[u]
+            self._fuse_gyro(ui, g[u] - self.bias_B[u] - self.omega_dy_B[u], True)
         self.g_prev[act] = g[act]
         self.g_last[act] = g[act]
         self.t_s[act] = t_s
@@ -378,6 +398,25 @@ class BatchedFilter:
                 P = np.where(live[:, None, None], P_new, P)
         self.q_ib[d], self.omega_dy_B[d], self.P[d] = q, w0, P
 
+    def _prop_fused(self, u, dt: np.ndarray, w_mid: np.ndarray) -> None:
+        """The study's fused variant (:mod:`ads.study.fused`): attitude and bias propagated with
+        the gyro exactly as the conventional filter (eq. 3), and beside them the Euler rate
+        ``omega_dy`` (RK4 of eq. 8) with its error ``domega`` (F33 of eq. 11-6, PSD ``q_dy``),
+        not coupled into the attitude. ``Phi = diag(Phi_conv, Phi_33)``,
+        ``Qd = diag(Qd_conv, q_dy dt I)``; the gyro then enters a second time through eq. (7).
+        """
+        self.q_ib[u] = eq.propagate_quat(self.q_ib[u], w_mid, dt)
+        w0 = self.omega_dy_B[u]
+        w1 = self._rk4_sub(w0, dt)
+        Phi = np.zeros(w_mid.shape[:-1] + (9, 9))
+        Phi[:, :6, :6] = eq.transition_conventional(w_mid, dt)
+        Phi[:, DOMEGA, DOMEGA] = eq.transition_dynamics(0.5 * (w0 + w1), dt, self.J_diag)[:, DOMEGA, DOMEGA]
+        Q = np.zeros_like(Phi)
+        Q[:, :6, :6] = self._process_noise("conv", dt, u)
+        Q[:, DOMEGA, DOMEGA] = self._process_noise("dyn", dt, u)[:, DOMEGA, DOMEGA]
+        self.P[u] = eq.symmetrize(Phi @ self.P[u] @ np.swapaxes(Phi, -1, -2) + Q)
+        self.omega_dy_B[u] = w1
+
     # ------------------------------------------------------------------ updates
     def _update(self, idx: np.ndarray, n: int, H, R, y, gate: float, iterate=None):
         """Gain, NIS and Joseph update of runs ``idx`` (all with ``n`` states); applies the
@@ -386,7 +425,7 @@ class BatchedFilter:
         ``iterate = (b, r, sigma)`` (vector measurements): an accepted update whose attitude
         correction exceeds ``iekf_threshold_rad`` is relinearised (:meth:`_iterate_vector`).
         """
-        sl = slice(None) if idx.size == self.N else idx
+        sl = _contiguous(idx)
         P = self.P[sl, :n, :n] if isinstance(sl, slice) else self.P[sl][:, :n, :n]
         K, S = eq.kalman_gain(P, H, R)
         d2 = eq.nis(y, S)
@@ -406,7 +445,7 @@ class BatchedFilter:
             else:
                 acc, P_acc, dx_acc = idx[ok], P_new[ok], dx[ok]
             if isinstance(sl, slice) and ok.all():
-                self.P[:, :n, :n] = P_acc
+                self.P[sl, :n, :n] = P_acc
             else:
                 Pf = self.P[acc]
                 Pf[:, :n, :n] = P_acc
@@ -436,13 +475,14 @@ class BatchedFilter:
 
     def _apply(self, idx: np.ndarray, dx: np.ndarray, n: int) -> None:
         """Error-state reset: multiplicative attitude, additive bias (and ``omega_dy``)."""
-        sl = slice(None) if idx.size == self.N else idx
+        sl = _contiguous(idx)
         self.q_ib[sl] = eq.reset_attitude(self.q_ib[sl], dx[:, ATT])
         self.bias_B[sl] += dx[:, BIAS]
         if n == 9:
             self.omega_dy_B[sl] -= dx[:, DOMEGA]
             self.domega_sum_B[sl] += dx[:, DOMEGA]
-            self.omega_B[sl] = self.omega_dy_B[sl]
+            self.omega_B[sl] = np.where(self._fused[sl, None], self.g_last[sl] - self.bias_B[sl],
+                                        self.omega_dy_B[sl])
         else:
             self.omega_B[sl] = np.where(self.has_g[sl, None], self.g_last[sl] - self.bias_B[sl],
                                         self.omega_B[sl])
@@ -662,11 +702,7 @@ def _run_group(configs, base: FilterTuning, sim, window, n_win, progress, record
     N = n * reps
     names = np.repeat([c[0] for c in configs], n)
     q_dy = np.repeat([base.q_dy_rad2_s3 if c[1] is None else float(c[1]) for c in configs], n)
-    if configs[0][0] == "fused":
-        from ads.study.fused import BatchedFused
-        f = BatchedFused(base, N, q_dy=q_dy)
-    else:
-        f = BatchedFilter(list(names), base, N, q_dy=q_dy)
+    f = BatchedFilter(list(names), base, N, q_dy=q_dy)
     mx = np.zeros(N)
     ss = np.zeros(N)
     win = np.tile(window, (reps, 1))
@@ -739,19 +775,13 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
     window = np.asarray(sim.eclipse, dtype=bool)            # (n, K)
     n_win = np.maximum(window.sum(axis=1), 1)
     out: dict = {}
-    # Every configuration of the core filters goes into one batch (per-run mode flags), so the
-    # per-step interpreter overhead is paid once; the study's own variant is a second batch.
+    # Every configuration goes into one batch (per-run mode flags), so the per-step interpreter
+    # overhead is paid once.
     configs = [(name, q) for name, q_values in specs for q in tuple(q_values)]
-    groups = [[c for c in configs if c[0] != "fused"], [c for c in configs if c[0] == "fused"]]
-    for group in groups:
-        if not group:
-            continue
-        res = _run_group(group, base, sim, window, n_win, progress, record)
-        for name, q_values in specs:
-            if (name == "fused") != (group[0][0] == "fused"):
-                continue
-            rows = [group.index((name, q)) for q in tuple(q_values)]
-            out[name] = {key: val[rows] for key, val in res.items()}
+    res = _run_group(configs, base, sim, window, n_win, progress, record)
+    for name, q_values in specs:
+        rows = [configs.index((name, q)) for q in tuple(q_values)]
+        out[name] = {key: val[rows] for key, val in res.items()}
     if record:
         out["_t"] = np.asarray(sim.t)
         out["_eclipse"] = window

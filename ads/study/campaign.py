@@ -110,8 +110,16 @@ class Task:
     label: str = ""
 
 
-def _call(task: Task) -> Any:
+def _call(task: Task, index: int = -1) -> Any:
+    """Run a task in a worker; in a process pool its progress goes back through a queue."""
+    q = _WORKER_QUEUE.get("q")
+    if q is not None and _accepts_progress(task.fn):
+        return task.fn(**task.kwargs, progress=lambda n: q.put((index, n)))
     return task.fn(**task.kwargs)
+
+
+# The progress queue of a pool worker process (set by the pool initialiser; empty elsewhere).
+_WORKER_QUEUE: dict = {}
 
 
 def _accepts_progress(fn: Callable) -> bool:
@@ -123,7 +131,7 @@ def _accepts_progress(fn: Callable) -> bool:
         return False
 
 
-def _worker_init() -> None:
+def _worker_init(queue=None) -> None:
     """Process-pool initialiser: one BLAS/OpenMP thread per worker.
 
     The variables are also set in the environment the workers are spawned with (see
@@ -132,6 +140,8 @@ def _worker_init() -> None:
     """
     for var in BLAS_THREAD_VARS:
         os.environ[var] = "1"
+    if queue is not None:
+        _WORKER_QUEUE["q"] = queue
 
 
 @contextlib.contextmanager
@@ -229,17 +239,37 @@ def _run_here(tasks: list[Task], bar: _Progress) -> list[Any]:
 
 def _run_pool(tasks: list[Task], workers: int, bar: _Progress) -> list[Any]:
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import queue as queue_mod
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     results: list[Any] = [None] * len(tasks)
+    reported = [0] * len(tasks)
     ctx = multiprocessing.get_context("spawn")
+    progress_q = ctx.Queue()
+
+    def drain() -> None:
+        while True:
+            try:
+                i, n = progress_q.get_nowait()
+            except queue_mod.Empty:
+                return
+            reported[i] += n
+            bar.update(n)
+
     with _single_thread_env(), ProcessPoolExecutor(
-            max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_worker_init) as pool:
-        futures = {pool.submit(_call, task): i for i, task in enumerate(tasks)}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            results[i] = fut.result()
-            bar.update(tasks[i].cost)
+            max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_worker_init,
+            initargs=(progress_q,)) as pool:
+        futures = {pool.submit(_call, task, i): i for i, task in enumerate(tasks)}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            drain()
+            for fut in done:
+                i = futures[fut]
+                results[i] = fut.result()
+        drain()
+    for i, task in enumerate(tasks):
+        bar.update(task.cost - reported[i])
     return results
 
 

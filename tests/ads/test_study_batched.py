@@ -35,7 +35,9 @@ def batch(sim):
 def test_batch_simulation_is_the_single_run_simulation(sim):
     one = simulate(B.make_scenario(SCN), RunSeed(ROOT, 1).sequence())
     for field in ("gyro_B", "mag_B", "sun_B", "q_ib", "omega_B"):
-        np.testing.assert_array_equal(getattr(sim, field)[1], getattr(one, field), err_msg=field)
+        # Same numbers up to floating-point reassociation inside the vectorised simulator.
+        np.testing.assert_allclose(getattr(sim, field)[1], getattr(one, field), rtol=1e-9,
+                                   atol=1e-14, err_msg=field)
 
 
 @pytest.mark.parametrize("name, q_dy", [(n, q) for n, qs in SPECS for q in qs])
