@@ -102,7 +102,8 @@ class PassExporter:
                     self.rows.clear()    # a custom-dialect sender: its estimates are the rows
                 self._primary = name
             if name == self._primary:
-                row = {"t": onboard_s, "recv_time": recv_time_s}
+                row = {"t": None if onboard_s is None else round(onboard_s, 6),
+                       "recv_time": round(recv_time_s, 6)}
                 row.update(_estimate_row(d))
                 row.update(self._latest)
                 self.rows.append(row)

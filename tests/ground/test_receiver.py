@@ -143,3 +143,30 @@ def test_tcp_link_reconnects_after_the_peer_goes_away():
     assert [p.raw for p in got] == data[:20]
     kinds = [e.kind for e in events]
     assert "error" in kinds and "reopened" in kinds
+
+
+def test_serial_link_over_a_pty_pair():
+    """A serial telemetry radio looks like a tty: a pseudo-terminal pair is the real transport."""
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    data = [p.data for p in synth_stream(2.0)]
+    rx = Receiver(name, baud=57600)
+    try:
+        os.write(master, b"".join(data[:50]))
+        os.write(master, b"\x00\xff\x13 line noise \x00")       # a glitch between frames
+        os.write(master, b"".join(data[50:100]))
+        got = []
+        deadline = time.monotonic() + 5.0
+        while sum(p.kind is PacketKind.OK for p in got) < 100 and time.monotonic() < deadline:
+            got += rx.poll(0.05)[0]
+    finally:
+        rx.close()
+        os.close(master)
+        os.close(slave)
+    ok = [p.raw for p in got if p.kind is PacketKind.OK]
+    assert ok == data[:100]
+    assert any(p.kind is PacketKind.JUNK for p in got)
