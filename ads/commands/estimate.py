@@ -138,29 +138,31 @@ def run_filter(log, filt, sun_I, mag_I):
 
 
 def write_estimates(path: str, t, rows, header_meta: dict) -> None:
-    """The estimate CSV of DESIGN.md (NaN written as an empty cell)."""
+    """The estimate CSV of DESIGN.md (NaN written as an empty cell).
+
+    Formatting is the cost here (a 24-hour 10 Hz log has 864,000 rows): one ``%`` format per row
+    from ``tolist()`` and one ``str.replace`` per block to blank the NaNs, about 3 us a row.
+    """
     import numpy as np
 
     from ads.filters import MODE_CODES
 
-    names = {v: k for k, v in MODE_CODES.items()}
+    names = {float(v): k for k, v in MODE_CODES.items()}
+    fmt = "%.9f," + "%.10g," * 16 + "%s,%.6g,%d"
     with open(path, "w", encoding="utf-8", newline="") as f:
         for k, v in header_meta.items():
             f.write(f"# {k}: {v}\n")
         f.write(",".join(ESTIMATE_COLUMNS) + "\n")
         K = len(t)
-        block = 20000
+        block = 50000
         for a in range(0, K, block):
             b = min(K, a + block)
-            num = np.column_stack([t[a:b], rows[a:b, :17]])
-            txt = np.char.mod("%.10g", num)
-            txt[~np.isfinite(num)] = ""
-            nis = np.char.mod("%.6g", rows[a:b, 16])
-            nis[~np.isfinite(rows[a:b, 16])] = ""
-            rej = rows[a:b, 17].astype(int).astype(str)
-            mode = np.array([names[int(c)] for c in rows[a:b, 18]])
-            lines = [",".join(r) for r in np.column_stack([txt[:, :17], mode, nis, rej]).tolist()]
-            f.write("\n".join(lines) + "\n")
+            num = np.column_stack([t[a:b], rows[a:b, :16]]).tolist()
+            mode = [names[c] for c in rows[a:b, 18].tolist()]
+            nis = rows[a:b, 16].tolist()
+            rej = rows[a:b, 17].astype(np.int64).tolist()
+            text = "\n".join([fmt % (*r, m, e, j) for r, m, e, j in zip(num, mode, nis, rej)])
+            f.write(text.replace("nan", "") + "\n")
 
 
 def error_stats(log, rows):

@@ -382,6 +382,17 @@ def dyn_step(x, P, dx, g, tau, c, info):
     info[2] = max(P[0, 0], max(P[1, 1], P[2, 2]))
 
 
+def conv_step(x, P, g, g_prev, omega_out, dt, c):
+    """One gyro-driven step, fused (no stuck axis): ``w_mid = (g_prev + g)/2 - b``,
+    :func:`prop_conv`, ``omega_out <- g - b``. ``x`` as in :func:`dyn_step`; ``c`` = [arw2, rrw2]."""
+    w = np.empty(3)
+    for i in range(3):
+        w[i] = 0.5 * (g_prev[i] + g[i]) - x[4 + i]
+    prop_conv(x[0:4], P, w, dt, c[0], c[1], np.zeros(3))
+    for i in range(3):
+        omega_out[i] = g[i] - x[4 + i]
+
+
 def vec_step(x, P, Pprior, dx, meas, ref, c, info):
     """A unit-vector update, fused: keep the prior in ``Pprior``, :func:`update_vector`, and the
     reset when accepted and the attitude correction is at most ``sqrt(thr2)`` (a larger one is
@@ -407,7 +418,7 @@ def vec_step(x, P, Pprior, dx, meas, ref, c, info):
 
 _ORDER = ["so3", "quat_mul_right", "quat_step", "phi_blocks", "sandwich", "prop_conv",
           "euler_rhs", "rk4", "prop_dyn", "update", "update_vector", "apply_reset",
-          "dyn_step", "vec_step"]
+          "dyn_step", "conv_step", "vec_step"]
 
 
 class Kernels:

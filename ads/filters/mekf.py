@@ -144,6 +144,7 @@ class AttitudeFilter:
         self._c9[7:10] = self._r_gyro
         self._c9[10:13] = 1.0                # rows in use (0: stuck axis)
         self._c9[13:17] = self._gates
+        self._c6 = np.array([self._arw2, self._rrw2])
         self._cv = np.array([6.0, 0.0, self.gate_vec, tuning.iekf_threshold_rad ** 2])
         self._sun_flag = False
         self._t_sun_ok = -math.inf
@@ -253,9 +254,12 @@ class AttitudeFilter:
             tau = None
         if self.n == 6:
             g_prev = self._g_prev if self._g_prev is not None else g
-            w_mid = 0.5 * (g_prev + g) - self.bias_B
-            self._prop_conv(dt, w_mid)
-            self.omega_B[:] = g - self.bias_B
+            if self._kernels is not None and not self._n_stuck:
+                self._kernels.conv_step(self._x, self.P, g, g_prev, self.omega_B, dt, self._c6)
+            else:
+                w_mid = 0.5 * (g_prev + g) - self.bias_B
+                self._prop_conv(dt, w_mid)
+                self.omega_B[:] = g - self.bias_B
             # the aid starts at an eclipse *entry*: only after the sun has been valid once
             if self._bias_aid and self._t_sun_ok > -math.inf and self.sun_invalid(t_s):
                 if self._omega_aid is None:
