@@ -118,6 +118,8 @@ def onboard_reference(cfg: FlightConfig):
 def can_spec(cfg: FlightConfig) -> str:
     """The drivers' transport string for the configured CAN bus."""
     c = cfg.can
+    if c.spec:
+        return c.spec if c.spec.startswith("can:") else "can:" + c.spec
     opts = f"?bitrate={c.bitrate}" if c.interface not in ("virtual", "socketcan") else ""
     return f"can:{c.interface}:{c.channel}{opts}"
 
@@ -153,12 +155,18 @@ def open_reader(cfg: FlightConfig, rawlog=None, t0_s: float = 0.0):
 
 
 def _close_bus(bus) -> None:
-    try:
-        bus.close()
-    finally:
-        t = getattr(bus, "_tapped", None)
-        if t is not None:
-            (t.shutdown if hasattr(t, "shutdown") else t.close)()
+    """Close a bus and its transport; a transport whose peer is gone (a pty hung up, an adapter
+    unplugged) raises on close in python-can/pyserial: that is logged, never raised."""
+    import logging
+
+    t = getattr(bus, "_tapped", None)
+    for close in (bus.close, None if t is None else (t.shutdown if hasattr(t, "shutdown") else t.close)):
+        if close is None:
+            continue
+        try:
+            close()
+        except Exception as exc:  # noqa: BLE001 - closing must not fail the shutdown
+            logging.getLogger("ads.flight").info("closing %r: %s", bus, exc)
 
 
 class _Reader:

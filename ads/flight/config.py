@@ -115,6 +115,9 @@ class CanConfig:
     """A python-can bus: any interface string (socketcan on the board, slcan for a USB adapter)."""
 
     interface: str = _f("socketcan")
+    # A full drivers transport string (``can:slcan:/dev/pts/5?sleep_after_open=0``) used as is
+    # instead of interface/channel/bitrate when not empty (what ``ads sim`` prints for a pty).
+    spec: str = _f("")
     channel: str = _f("can0")
     bitrate: int = _f(1_000_000, "bit/s", gt=0)
 
@@ -185,13 +188,18 @@ class MissionConfig:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Sample handling. Samples are held up to ``reorder_window_s`` of sensor time so that ones
-    arriving out of order can be put back in order; one older than the newest processed time is
-    late and dropped (counted). ``wall_watchdog_s``: with no sample at all for this long (wall
-    time), every sensor is declared silent, since sensor time itself has stopped."""
+    """Sample handling. The CAN bus and the serial port deliver each sensor in time order, but
+    not in step with each other; samples wait in a buffer and are processed in time order up to
+    the *watermark*, the oldest newest-time over the sensors that are live (seen and not silent;
+    a configured sensor not yet seen holds too). A sample is also let go after waiting
+    ``reorder_hold_wall_s`` of wall time, so a sensor that stalls holds the others at most that
+    long (and not at all once its watchdog declares it silent). A sample older than the newest
+    time already processed is late: dropped and counted. With no sample at all for
+    ``wall_watchdog_s`` (wall time), every sensor is declared silent, since sensor time itself
+    has stopped."""
 
-    reorder_window_s: float = _f(0.1, "s", ge=0, le=5)
-    max_buffered: int = _f(256, "", ge=8)
+    reorder_hold_wall_s: float = _f(0.25, "s", ge=0, le=5)
+    max_buffered: int = _f(4096, "", ge=8)
     wall_watchdog_s: float = _f(2.0, "s", gt=0)
     read_timeout_s: float = _f(0.05, "s", gt=0)
 

@@ -3,12 +3,17 @@
 What it does with each batch the drivers return (PX4 ``EKF2.cpp`` is the model: the filter
 library has no I/O; this loop feeds it samples, owns time and reports its own health):
 
-1. **Ingest** (sensor time, not wall time). A sample older than the newest time already
-   processed is *late*: dropped and counted. One older than the newest time seen, but not yet
-   processed, is *out of order*: counted and put back in order. Samples wait in a small heap
-   until the newest sensor time is ``reorder_window_s`` past them, so arrivals that cross
-   between the CAN and serial transports are processed in time order; at equal times the gyro
-   comes first (the filter propagates to ``t`` and then fuses the vectors at ``t``).
+1. **Ingest** (sensor time, not wall time). Each transport delivers its sensors in time order,
+   but the CAN bus and the serial port are not in step (a burst on one, a read of the other a
+   few ms later; at 10x speed-up a few ms of wall time are tenths of a second of sensor time).
+   Samples wait in a heap and are processed in time order up to the *watermark*: the oldest
+   newest-time over the live sensors (seen and not silent; a configured sensor not seen yet
+   holds too). A sample also goes after waiting ``loop.reorder_hold_wall_s`` of wall time, so a
+   stalled sensor delays the others at most that long, and not at all once its watchdog has
+   declared it silent. A sample that arrives after the newest time already processed is *late*:
+   dropped and counted; one that arrives older than the newest seen but still in time is *out of
+   order*: counted and put back in order. At equal times the gyro comes first (the filter
+   propagates to ``t`` and then fuses the vectors at ``t``).
 2. **Process** in time order: a gyro sample propagates the filter (``propagate``), a
    magnetometer sample is fused with the onboard field model (``update_mag``), a sun sample with
    the onboard sun ephemeris (``update_sun``). Sun validity is judged over *all* heads: a head
@@ -67,13 +72,14 @@ SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 class SensorTrack:
     """Per-head bookkeeping: the telemetry status record plus watchdog state."""
 
-    __slots__ = ("status", "watchdog_s", "period_s", "last_t", "silent", "name")
+    __slots__ = ("status", "watchdog_s", "period_s", "last_t", "newest_t", "silent", "name")
 
     def __init__(self, kind: SensorKind, sensor_id: int, rate_hz: float, watchdog_s: float):
         self.status = codec.SensorStatus(kind=kind, sensor_id=sensor_id)
         self.watchdog_s = watchdog_s
         self.period_s = 1.0 / rate_hz
-        self.last_t = math.nan
+        self.last_t = math.nan       # newest processed sample time
+        self.newest_t = -math.inf    # newest arrived sample time (the watermark's input)
         self.silent = False
         self.name = f"{kind.value}{sensor_id}"
 
@@ -132,7 +138,7 @@ class FlightLoop:
         # reorder buffer
         self._heap: list = []
         self._arrivals = 0
-        self._window = cfg.loop.reorder_window_s
+        self._hold_wall = cfg.loop.reorder_hold_wall_s
         self._max_buffered = cfg.loop.max_buffered
         self.t_newest = -math.inf       # newest sensor time seen
         self.t_done = -math.inf         # newest sensor time processed
@@ -168,6 +174,7 @@ class FlightLoop:
         self._rep_t = math.nan
         self._lat_max = 0.0
         self.stop_requested = False
+        self._silence_changed = False
         self.last_estimate = None
         self._last_nis = (math.nan, 0)
 
@@ -192,6 +199,7 @@ class FlightLoop:
                         self._text("sensor data flowing again", SEV_NOTICE)
                     self.ingest(samples, now)
                 elif self._last_rx_wall == self._last_rx_wall:  # not NaN: data was seen
+                    self.release(now)
                     idle = now - self._last_rx_wall
                     if idle > wall_watchdog:
                         self._on_stall(now, idle)
@@ -232,6 +240,8 @@ class FlightLoop:
                 self.lstatus.out_of_order += 1
             else:
                 self.t_newest = t
+            if t > tr.newest_t:
+                tr.newest_t = t
             if self.t_first != self.t_first:
                 self.t_first = t
             self._arrivals += 1
@@ -240,10 +250,29 @@ class FlightLoop:
                 self.lstatus.overruns += 1
                 item = heapq.heappop(heap)
                 self._process(item[3], item[4])
-        release = self.t_newest - self._window
-        while heap and heap[0][0] <= release:
+        self.release(now_wall)
+
+    def watermark(self) -> float:
+        """Sensor time up to which every live sensor has delivered (see the module docstring)."""
+        w = math.inf
+        for tr in self._track_list:
+            if not tr.silent and tr.newest_t < w:
+                w = tr.newest_t
+        return w
+
+    def release(self, now_wall: float) -> None:
+        """Process the buffered samples that the watermark or the wall-time hold lets go."""
+        heap = self._heap
+        if not heap:
+            return
+        w = self.watermark()
+        oldest_ok = now_wall - self._hold_wall
+        while heap and (heap[0][0] <= w or heap[0][4] <= oldest_ok):
             item = heapq.heappop(heap)
             self._process(item[3], item[4])
+            if self._silence_changed:
+                self._silence_changed = False
+                w = self.watermark()
 
     # ========================================================================== process
     def _process(self, s: Sample, arrived_wall: float) -> None:
@@ -259,6 +288,7 @@ class FlightLoop:
         tr.last_t = t
         if tr.silent:
             tr.silent = False
+            self._silence_changed = True
             self._text(f"{tr.name} back after silence", SEV_NOTICE)
             self._update_silent_flags()
         st.health = "ok" if s.valid else "invalid"
@@ -344,6 +374,7 @@ class FlightLoop:
 
     def _declare_silent(self, tr: SensorTrack, for_s: float) -> None:
         tr.silent = True
+        self._silence_changed = True
         tr.status.health = "silent"
         tr.status.silent_events += 1
         sev = SEV_CRITICAL if tr.status.kind is not SensorKind.SUN else SEV_WARNING

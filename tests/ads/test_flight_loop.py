@@ -33,6 +33,7 @@ class StreamReader:
         self._held: list[tuple[int, Sample]] = []
         self._n = 0
         self.polls = 0
+        self.now = 0.0   # a wall clock that runs with sensor time (1x real time)
 
     def poll(self, timeout_s=0.0):
         self.polls += 1
@@ -44,6 +45,7 @@ class StreamReader:
             if self.drop is not None and self.drop(item):
                 continue
             self._n += 1
+            self.now = max(self.now, item.t_s)
             lag = self.delay(item) if self.delay is not None else 0
             if lag:
                 self._held.append((self._n + lag, item))
@@ -90,12 +92,13 @@ class Capture:
         return [m.text for m in self.of("STATUSTEXT")]
 
 
-def make_loop(reader, scn, link=None, overrides=()):
+def make_loop(reader, scn, link=None, overrides=(), wall=None):
     cfg = fc.load(overrides=[f'mission.epoch_utc="{scn.epoch.isoformat()}"', "log.enabled=false",
                              "loop.wall_watchdog_s=1000", *overrides])
     tuning = filter_tuning(cfg)
+    kw = {"wall": wall} if wall is not None else {}
     return FlightLoop(cfg, reader, link, lambda: make_filter(cfg.filter.name, tuning),
-                      onboard_reference(cfg))
+                      onboard_reference(cfg), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -111,8 +114,10 @@ def samples(scn):
 def _run(samples, scn, **kw):
     overrides = kw.pop("overrides", ())
     link = kw.pop("link", None)
+    speed = kw.pop("speed", None)   # run the wall clock at 1/speed of sensor time
     reader = StreamReader(samples, **kw)
-    loop = make_loop(reader, scn, link=link, overrides=overrides)
+    loop = make_loop(reader, scn, link=link, overrides=overrides,
+                     wall=(lambda: reader.now / speed) if speed else None)
     loop.run(idle_exit_s=None, duration_s=DURATION_S - 1.0)
     return loop, reader
 
@@ -156,12 +161,23 @@ def test_reordered_samples_give_the_same_estimates_and_are_counted(samples, scn)
         assert a[t].pack(la.mav)[10:-2] == b[t].pack(la.mav)[10:-2]
 
 
-def test_samples_later_than_the_window_are_dropped_and_counted(samples, scn):
-    # the magnetometer's samples arrive ~40 samples (~0.3 s of sensor time) late
-    loop, _ = _run(samples, scn, delay=lambda s: 40 if s.kind is SensorKind.MAG else 0)
+def test_samples_later_than_the_hold_are_dropped_and_counted(samples, scn):
+    # at 1x real time the magnetometer's samples arrive ~80 samples (~0.5 s) late, longer than
+    # the 0.25 s wall-time hold: the others go on without them, and they are dropped as late
+    loop, _ = _run(samples, scn, speed=1.0,
+                   delay=lambda s: 80 if s.kind is SensorKind.MAG else 0)
     mag = loop.tracks[(SensorKind.MAG, 0)].status
     assert mag.late > 0.8 * mag.samples and loop.lstatus.late == mag.late
     assert loop.tracks[(SensorKind.GYRO, 0)].status.late == 0
+
+
+def test_a_burst_on_one_transport_is_merged_in_time_order(samples, scn):
+    # at 10x, the serial port's sun heads lag the CAN bus by 100 samples (~1.25 s of sensor
+    # time, 0.125 s of wall time): the watermark holds the others until they come; none is late
+    loop, _ = _run(samples, scn, speed=10.0,
+                   delay=lambda s: 100 if s.kind is SensorKind.SUN else 0)
+    assert loop.lstatus.late == 0 and loop.lstatus.out_of_order > 0.9 * 5 * 10 * DURATION_S
+    assert all(t.status.silent_events == 0 for t in loop._track_list)
 
 
 def test_gyro_gap_counts_missed_samples_and_time_slip(samples, scn):
