@@ -162,6 +162,17 @@ def _port_open(host: str, port: int, timeout_s: float = 0.2) -> bool:
         return False
 
 
+def _die_with_parent() -> None:
+    """In the server child (Linux): SIGTERM when the ground process dies, even by SIGKILL, so a
+    crashed station leaves no server holding the port. Elsewhere: nothing."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def rerun_executable() -> str:
     """The viewer binary itself. The ``rerun`` on PATH is a Python wrapper that runs it as a
     child: terminating the wrapper would leave the server running, so start the binary."""
@@ -233,7 +244,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
         exe = rerun_executable()
         server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port)],
                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL)
+                                  stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
         connect_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         deadline = time.monotonic() + 10.0
         while not _port_open(connect_host, port) and time.monotonic() < deadline:

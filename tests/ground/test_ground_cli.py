@@ -116,3 +116,25 @@ def test_cli_records_views_exports_and_alarms(tmp_path):
     assert table.num_rows == 600 and "q_w" in table.column_names
     assert sum(1 for _ in packets_from_tlog(tlog)) == n
     assert rrd.stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_served_stream_on_loopback_and_gone_after_sigkill(tmp_path):
+    from .test_recorder_sinks import _dead_port, _listen_addresses
+
+    port, grpc = free_udp_port(), _dead_port()
+    proc, log = _start_ground(["--link", f"udpin:127.0.0.1:{port}", "--serve", f"127.0.0.1:{grpc}"],
+                              tmp_path)
+    try:
+        _wait_listening(tmp_path, proc)
+        assert _listen_addresses(grpc) == {"127.0.0.1"}
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
+    deadline = time.monotonic() + 5.0
+    while _listen_addresses(grpc) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _listen_addresses(grpc) == set()     # the server died with the station
