@@ -107,7 +107,8 @@ class Pipeline:
         first = self.stats.counts[p.kind] == 1
         self._bad_since_report[k] = self._bad_since_report.get(k, 0) + 1
         if first:
-            text = f"first {k} packet ({len(p.raw)} bytes): {getattr(p.msg, 'reason', '')}"
+            what = p.msg.get_type() if p.kind is PacketKind.UNKNOWN else getattr(p.msg, "reason", "")
+            text = f"first {k} packet ({len(p.raw)} bytes, from {p.sysid}/{p.compid}): {what}"
             log.warning(text)
             if self.view is not None:
                 self.view.log_event("link", text, "WARN", p.recv_time_s)
