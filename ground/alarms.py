@@ -217,7 +217,7 @@ class AlarmTable:
                 st = self._state.setdefault((rule.name, sig), _State())
                 if not st.active:
                     if rule.violated(v):
-                        if st.since is None:
+                        if st.since is None or t_s < st.since:   # (a restart sets time back)
                             st.since = t_s
                         if t_s - st.since >= rule.for_s:
                             st.active = True

@@ -146,6 +146,10 @@ class Pipeline:
         level = "INFO" if ev.kind in ("restored", "reopened") else "WARN"
         if self.view is not None:
             self.view.log_event("link", ev.text, level, ev.recv_time_s)
+        if ev.kind == "lost":
+            # Show the rate falling while nothing arrives (reports are otherwise driven by
+            # packets; a replay shows the silence as the gap before the next report).
+            self.report_link(ev.recv_time_s)
 
     def close(self) -> None:
         if self.view is not None:

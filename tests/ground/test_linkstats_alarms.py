@@ -145,3 +145,12 @@ def test_replay_raises_the_same_alarms_as_live():
     live, replay = run(1.7e9), run(1.9e9)
     assert live == replay and ("attitude_3sigma", "raise", pytest.approx(live[0][2])) in live
     assert np.isfinite(live[0][2])
+
+
+def test_persistence_restarts_when_onboard_time_goes_back():
+    """A flight-loop restart sets mission time back to 0: persistence is measured afresh."""
+    table = AlarmTable(rules_from_dicts([{"name": "a", "signal": "x", "above": 1.0, "for_s": 5.0}]))
+    assert table.evaluate({"x": 2.0}, 100.0, 0.0) == []      # limit first exceeded at t = 100
+    assert table.evaluate({"x": 2.0}, 1.0, 1.0) == []        # restart: now t = 1
+    assert table.evaluate({"x": 2.0}, 5.0, 5.0) == []
+    assert [e.kind for e in table.evaluate({"x": 2.0}, 6.0, 6.0)] == ["raise"]

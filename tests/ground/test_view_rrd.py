@@ -199,3 +199,28 @@ def test_log_vectors_draws_unit_arrows_on_the_body(tmp_path):
     assert rows["/world/sat/sun_B"] == 5 and rows["/world/sat/mag_B"] == 5
     v = batches["/world/sat/sun_B"][0].column("Arrows3D:vectors").to_pylist()[0][0]
     np.testing.assert_allclose(v, [0.3, 0.0, 0.0], rtol=1e-6)
+
+
+def test_packet_loss_over_udp_raises_the_loss_alarm():
+    """Every 8th packet dropped by the sender (12.5 % loss): measured from sequence numbers over
+    real UDP, and the shipped table's packet_loss alarm (above 5 %) is raised."""
+    from pathlib import Path
+
+    from ground.alarms import AlarmTable
+
+    port = free_udp_port()
+    packets = [p.data for p in synth_stream(8.0, seed=4)]
+    sent = [d for i, d in enumerate(packets) if i % 8 != 7]
+    receiver = Receiver(f"udpin:127.0.0.1:{port}")
+    table = AlarmTable.from_file(Path(__file__).resolve().parents[2] / "ground" / "alarms.toml")
+    pipe = Pipeline(alarms=table, link_report_s=0.05)
+    sender = UdpSender(port, sent, rate_hz=1500.0)
+    sender.start()
+    run_receiver(receiver, pipe, until=lambda: pipe.stats.received >= len(sent))
+    sender.join()
+    receiver.close()
+    s = pipe.stats.snapshot(pipe.stats.last_recv_s)
+    assert s.lost == len(packets) - len(sent)
+    assert s.loss_pct_total == pytest.approx(12.5, abs=0.1)
+    raised = [e for e in pipe.alarm_events if e.kind == "raise"]
+    assert "packet_loss" in {e.rule for e in raised}
