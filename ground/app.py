@@ -262,9 +262,14 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     if spawn:
         port = 9876
         if not _port_open("127.0.0.1", port):
+            # As rr.spawn does (a detached viewer that outlives the station), but with the
+            # viewer's own gRPC server bound to loopback: rr.spawn leaves it on 0.0.0.0.
             try:
-                rr.spawn(port=port, connect=False, recording=rec)
-            except Exception as exc:  # noqa: BLE001 - no viewer is not fatal
+                subprocess.Popen([rerun_executable(), "--port", str(port), "--bind", "127.0.0.1",
+                                  "--hide-welcome-screen"], stdin=subprocess.DEVNULL,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                 start_new_session=True)
+            except (OSError, RuntimeError) as exc:     # no viewer is not fatal
                 log.warning("could not spawn a Rerun viewer (%s); still recording", exc)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
         sinks.append(rr.GrpcSink(url))
