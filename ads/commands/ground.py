@@ -41,10 +41,11 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     import logging
+    import sys
 
     from ground.alarms import AlarmTable
     from ground.app import GroundStation, Pipeline, open_recording
-    from ground.receiver import Receiver, read_key
+    from ground.receiver import LinkError, Receiver, read_key
     from ground.recorder import TlogWriter
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -52,9 +53,13 @@ def run(args) -> int:
     logger = logging.getLogger("ground")
     if not (args.tlog or args.rrd or args.spawn or args.serve or args.export):
         logger.warning("no --tlog, --rrd, --spawn, --serve or --export: packets are counted, not kept")
-    alarms = AlarmTable.from_file(args.alarms) if args.alarms else None
-    key = read_key(args.key) if args.key else None
-    receiver = Receiver(args.link, key=key, baud=args.baud, link_timeout_s=args.link_timeout)
+    try:
+        alarms = AlarmTable.from_file(args.alarms) if args.alarms else None
+        key = read_key(args.key) if args.key else None
+        receiver = Receiver(args.link, key=key, baud=args.baud, link_timeout_s=args.link_timeout)
+    except (LinkError, ValueError, OSError) as exc:     # bad configuration: say what, exit 2
+        print(f"ads ground: {exc}", file=sys.stderr)
+        return 2
     recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
     sinks = open_recording(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
     view = None
