@@ -149,7 +149,7 @@ class AttitudeFilter:
         self._sun_flag = False
         self._t_sun_ok = -math.inf
         self._last_sun = None   # (t, sun_B unit, sun_I unit)
-        self._last_mag = None   # (t, mag_B unit, mag_I unit, mag_B carried to ECI by q_est)
+        self._last_mag = None   # (t, mag_B unit, mag_I unit, q_est at that time)
         self._omega_aid: np.ndarray | None = None
         self._consec_rej = 0
         self._pending_reinit = False
@@ -316,7 +316,7 @@ class AttitudeFilter:
                 # the field sample carried to now by the filter's own attitude change (the
                 # absolute attitude error cancels: only the relative rotation, from the gyro or
                 # the dynamics over <= a few seconds, enters)
-                mb = _rotate_inv(self.q_ib, m[3])
+                mb = _rotate_inv(self.q_ib, _rotate(m[3], m[1]))
         if mb is not None:
             ang_b = math.acos(max(-1.0, min(1.0, float(b @ mb))))
             ang_r = math.acos(max(-1.0, min(1.0, float(r @ m[2]))))
@@ -339,7 +339,7 @@ class AttitudeFilter:
         b, r, nb = self._unit_pair(mag_B, mag_I, "mag")
         if b is None:
             return False
-        self._last_mag = (t_s, b, r, _rotate(self.q_ib, b) if self.initialized else None)
+        self._last_mag = (t_s, b, r, self.q_ib.copy() if self.initialized else None)
         if not self.initialized or self._pending_reinit:
             if self._try_pair_init(t_s):
                 return True
@@ -349,18 +349,19 @@ class AttitudeFilter:
 
     def _unit_pair(self, body, ref, kind: str):
         """Unit body and reference vectors and the body norm; (None, None, 0) counted if unusable."""
-        b = np.asarray(body, dtype=float)
-        r = np.asarray(ref, dtype=float)
-        nb = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-        nr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        bx, by, bz = body.tolist() if isinstance(body, np.ndarray) else (float(v) for v in body)
+        rx, ry, rz = ref.tolist() if isinstance(ref, np.ndarray) else (float(v) for v in ref)
+        nb = math.sqrt(bx * bx + by * by + bz * bz)
+        nr = math.sqrt(rx * rx + ry * ry + rz * rz)
         if not (math.isfinite(nb) and math.isfinite(nr)) or nb == 0.0 or nr == 0.0:
             self.counters["nan_skipped"][kind] += 1
             return None, None, 0.0
-        return b / nb, r / nr, nb
+        return np.array((bx / nb, by / nb, bz / nb)), np.array((rx / nr, ry / nr, rz / nr)), nb
 
     def estimate(self) -> Estimate:
         """The current estimate (copies; allocation here is fine, it is not the hot path)."""
         n = self.n
+        self._refresh_omega()
         return Estimate(
             t_s=self.t_s, q_ib=self.q_ib.copy(), omega_B=self.omega_B.copy(),
             bias_B=self.bias_B.copy(),
@@ -374,6 +375,7 @@ class AttitudeFilter:
         Layout: ``q_w..q_z (4), w (3), bias (3), dw (3, NaN if none), sigma_att (3), nis,
         rejected, mode code`` (:data:`MODE_CODES`): 19 values.
         """
+        self._refresh_omega()
         out[0:4] = self.q_ib
         out[4:7] = self.omega_B
         out[7:10] = self.bias_B
@@ -651,11 +653,14 @@ class AttitudeFilter:
         self._after_reset(d2, dof)
 
     def _after_reset(self, d2: float, dof: int) -> None:
+        # omega_B (gyro - bias, or omega_dy) is refreshed when read: estimate(), write_row()
+        self._count_fused(d2, dof)
+
+    def _refresh_omega(self) -> None:
         if self.n == 9:
             self.omega_B[:] = self.omega_dy_B
-        elif self._g_last is not None:
+        elif self._g_last is not None and self.initialized:
             self.omega_B[:] = self._g_last - self.bias_B
-        self._count_fused(d2, dof)
 
     def _count_fused(self, d2: float, dof: int) -> None:
         self._step_fused += 1
