@@ -88,7 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _add_campaign(p)
 
     p = sub.add_parser("regime", help="map of the best filter by gyro grade, disturbance, eclipse")
-    p.add_argument("--runs", type=int, default=8, help="Monte Carlo runs per cell (default 8)")
+    p.add_argument("--runs", type=int, default=8,
+                   help="Monte Carlo runs per cell (default 8: Q_dy chosen on 4, errors from 4)")
     p.add_argument("--quick", action="store_true", help="a 2x2x2 map for a smoke test")
     _add_campaign(p)
 

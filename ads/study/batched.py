@@ -694,18 +694,19 @@ def _check_no_stuck_axis(gyro_B: np.ndarray, window: int) -> None:
                                "model stuck-axis handling: run these seeds single-run")
 
 
-def _run_group(configs, base: FilterTuning, sim, window, n_win, progress, record) -> dict:
+def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record) -> dict:
     """Run the configurations ``[(filter, q_dy or None), ...]`` over every run of ``sim`` in one
-    batch (run ``c * n + r`` is configuration ``c`` on simulated run ``r``); metrics per config."""
-    n, K = window.shape
+    batch (run ``c * n + r`` is configuration ``c`` on simulated run ``r``); metrics per config
+    and per window (``windows``: name -> (n, K) bool mask of the rows the metric covers)."""
+    n, K = sim.gyro_B.shape[:2]
     reps = len(configs)
     N = n * reps
     names = np.repeat([c[0] for c in configs], n)
     q_dy = np.repeat([base.q_dy_rad2_s3 if c[1] is None else float(c[1]) for c in configs], n)
     f = BatchedFilter(list(names), base, N, q_dy=q_dy)
-    mx = np.zeros(N)
-    ss = np.zeros(N)
-    win = np.tile(window, (reps, 1))
+    wins = {w: np.tile(np.asarray(m, dtype=bool), (reps, 1)) for w, m in windows.items()}
+    mx = {w: np.zeros(N) for w in wins}
+    ss = {w: np.zeros(N) for w in wins}
     if record:
         err_ts = np.full((N, K), np.nan)
         werr_ts = np.full((N, K), np.nan)
@@ -716,10 +717,11 @@ def _run_group(configs, base: FilterTuning, sim, window, n_win, progress, record
         _feed(f, sim, k, reps)
         q_true = sim.q_ib[:, k] if reps == 1 else np.tile(sim.q_ib[:, k], (reps, 1))
         e = np.where(f.initialized, attitude_error_angle(q_true, f.q_ib), math.pi) / DEG
-        wk = win[:, k]
-        if wk.any():
-            mx = np.where(wk, np.maximum(mx, e), mx)
-            ss = ss + np.where(wk, e * e, 0.0)
+        for w, win in wins.items():
+            wk = win[:, k]
+            if wk.any():
+                mx[w] = np.where(wk, np.maximum(mx[w], e), mx[w])
+                ss[w] = ss[w] + np.where(wk, e * e, 0.0)
         if record:
             err_ts[:, k] = e
             w_true = sim.omega_B[:, k] if reps == 1 else np.tile(sim.omega_B[:, k], (reps, 1))
@@ -730,8 +732,11 @@ def _run_group(configs, base: FilterTuning, sim, window, n_win, progress, record
             progress(N * every)
     if progress is not None:
         progress(N * (K % every))
-    res = {"max_deg": mx.reshape(reps, n), "rms_deg": np.sqrt(ss / np.tile(n_win, reps)).reshape(reps, n),
-           "rejected": sum(f.rejected.values()).reshape(reps, n), "resets": f.resets.reshape(reps, n)}
+    res = {"rejected": sum(f.rejected.values()).reshape(reps, n), "resets": f.resets.reshape(reps, n)}
+    for w, win in wins.items():
+        tag = "" if w == "eclipse" else f"@{w}"
+        res["max_deg" + tag] = mx[w].reshape(reps, n)
+        res["rms_deg" + tag] = np.sqrt(ss[w] / np.maximum(win.sum(axis=1), 1)).reshape(reps, n)
     if record:
         res["err_deg"] = err_ts.reshape(reps, n, K)
         res["werr_deg_s"] = werr_ts.reshape(reps, n, K)
@@ -742,7 +747,7 @@ def _run_group(configs, base: FilterTuning, sim, window, n_win, progress, record
 
 def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: Sequence,
              progress: Callable[[int], None] | None = None, record: bool = False,
-             tuning_overrides: dict | None = None, sim=None) -> dict:
+             tuning_overrides: dict | None = None, sim=None, windows: dict | None = None) -> dict:
     """Simulate runs ``run_indices`` of the campaign ``seed_root`` once and run every filter spec.
 
     Parameters
@@ -753,6 +758,9 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
         filter without Q_dy. All values of one filter run side by side in one batch.
     record : also return the time series of the attitude error (deg) and the rate error (deg/s).
     tuning_overrides : fields of :class:`FilterTuning` to override (e.g. a gyro grade's noise).
+    sim : an already simulated batch (``SimResult`` with the run axis first) to use instead.
+    windows : extra metric windows, name -> ``(t_start_s, t_end_s)``: rows of the sun-lost mask
+        inside ``[t_start, t_end)``; their metrics come as ``"max_deg@name"``/``"rms_deg@name"``.
 
     Returns
     -------
@@ -773,12 +781,15 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
     base = tuning_for(scenario, **(tuning_overrides or {}))
     _check_no_stuck_axis(sim.gyro_B, max(2, int(round(base.stuck_window_s * sim.scenario.gyro_hz))))
     window = np.asarray(sim.eclipse, dtype=bool)            # (n, K)
-    n_win = np.maximum(window.sum(axis=1), 1)
+    masks = {"eclipse": window}
+    t = np.asarray(sim.t)
+    for w, (a, b) in (windows or {}).items():
+        masks[w] = window & ((t >= a) & (t < b))[None, :]
     out: dict = {}
     # Every configuration goes into one batch (per-run mode flags), so the per-step interpreter
     # overhead is paid once.
     configs = [(name, q) for name, q_values in specs for q in tuple(q_values)]
-    res = _run_group(configs, base, sim, window, n_win, progress, record)
+    res = _run_group(configs, base, sim, masks, progress, record)
     for name, q_values in specs:
         rows = [configs.index((name, q)) for q in tuple(q_values)]
         out[name] = {key: val[rows] for key, val in res.items()}

@@ -177,8 +177,11 @@ class _Progress:
             except ImportError:  # the [study] extra is not installed: run without a bar
                 tqdm = None
             if tqdm is not None:
+                # A terminal gets a live bar; a log file a line every 15 s, not a flood.
+                tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
                 self.bar = tqdm(total=total, desc=desc, unit="step", unit_scale=True,
-                                file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+                                file=sys.stderr, dynamic_ncols=True, smoothing=0.1,
+                                mininterval=0.5 if tty else 15.0)
 
     def update(self, n: int) -> None:
         if self.bar is not None and n > 0:

@@ -130,16 +130,24 @@ def fig7_max_error_vs_tau(path: Path, q_dy: Sequence[float], tau_Nm: Sequence[fl
 
 def orbit_error_figure(path: Path, t_s: np.ndarray, errors: Mapping[str, np.ndarray],
                        eclipse: np.ndarray, ylabel: str, title: str,
-                       log: bool = True) -> Path:
+                       log: bool = True, rms_window: int = 1) -> Path:
     """Figs. 8 and 9: an error time series per filter over one orbit, eclipse shaded.
 
     Parameters
     ----------
     t_s : (n,) time, s.  errors : name -> (n,) error in the unit of ``ylabel``.
     eclipse : (n,) bool, True in Earth's shadow.
+    rms_window : if > 1, plot the RMS over consecutive blocks of this many samples (for noisy
+        series such as the rate error at the gyro rate), at the blocks' mid times.
     """
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.2, 4.0))
+    if rms_window > 1:
+        m = (len(t_s) // rms_window) * rms_window
+        blk = lambda a: np.asarray(a)[:m].reshape(-1, rms_window)   # noqa: E731
+        t_s = blk(t_s).mean(axis=1)
+        eclipse = blk(eclipse).mean(axis=1) > 0.5
+        errors = {k: np.sqrt(np.nanmean(blk(v) ** 2, axis=1)) for k, v in errors.items()}
     t_min = np.asarray(t_s) / 60.0
     ecl = np.asarray(eclipse, dtype=bool)
     # Shade each eclipse interval.
@@ -149,8 +157,14 @@ def orbit_error_figure(path: Path, t_s: np.ndarray, errors: Mapping[str, np.ndar
                    label="eclipse" if a == edges[0] else None)
     colors = {"conventional": "tab:blue", "dynamics": "tab:orange", "hybrid": "tab:green",
               "bias-aided": "tab:purple", "fused": "tab:red"}
+    # Distinct widths and dashes: where the filters agree the curves lie on top of each other,
+    # and the reader must still see that all of them are there.
+    styles = {"conventional": dict(lw=2.4, alpha=0.55, ls="-"), "dynamics": dict(lw=1.1, ls="--"),
+              "hybrid": dict(lw=1.1, ls=":"), "bias-aided": dict(lw=1.0, ls="-."),
+              "fused": dict(lw=1.0, ls="-.")}
     for name, err in errors.items():
-        ax.plot(t_min, err, lw=1.0, color=colors.get(name), label=FILTER_LABEL.get(name, name))
+        ax.plot(t_min, err, color=colors.get(name), label=FILTER_LABEL.get(name, name),
+                **styles.get(name, dict(lw=1.0)))
     if log:
         ax.set_yscale("log")
     ax.set_xlabel("time (min)")
@@ -164,13 +178,15 @@ def orbit_error_figure(path: Path, t_s: np.ndarray, errors: Mapping[str, np.ndar
 def regime_heatmap(path: Path, winners: np.ndarray, row_labels: Sequence[str],
                    col_labels: Sequence[str], panel_labels: Sequence[str],
                    filter_names: Sequence[str], values_deg: np.ndarray | None = None,
-                   xlabel: str = "", ylabel: str = "", title: str = "") -> Path:
+                   xlabel: str = "", ylabel: str = "", title: str = "",
+                   ties: np.ndarray | None = None) -> Path:
     """The regime map: which filter has the lowest eclipse error, one panel per third axis.
 
     Parameters
     ----------
     winners : (n_panel, n_row, n_col) int index into ``filter_names``.
     values_deg : same shape, the winner's error (deg), written in each cell.
+    ties : same shape, bool: the win is not resolved by the Monte Carlo (cell text prefixed ``~``).
     """
     plt = _plt()
     from matplotlib.colors import ListedColormap
@@ -194,8 +210,9 @@ def regime_heatmap(path: Path, winners: np.ndarray, row_labels: Sequence[str],
             for i in range(winners.shape[1]):
                 for j in range(winners.shape[2]):
                     v = values_deg[p, i, j]
-                    ax.text(j, i, f"{v:.2g}", ha="center", va="center", fontsize=7,
-                            color="white")
+                    mark = "~" if ties is not None and ties[p, i, j] else ""
+                    ax.text(j, i, f"{mark}{v:.2g}", ha="center", va="center", fontsize=8,
+                            color="white", fontweight="bold")
     handles = [Patch(color=palette[k], label=FILTER_LABEL.get(n, n))
                for k, n in enumerate(filter_names)]
     fig.legend(handles=handles, loc="lower center", ncol=len(filter_names), fontsize=8,
