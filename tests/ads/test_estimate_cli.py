@@ -166,3 +166,34 @@ def test_help_states_q_dy_units(capsys):
         main(["estimate", "--help"])
     out = capsys.readouterr().out
     assert "rad^2/s^3" in out and "PSD" in out
+
+
+def test_sun_invalid_rows_from_the_sun_gap_without_an_eclipse_column(capsys, tmp_path, log_path):
+    with_col = run_json(capsys, log_path, "--filter", "conventional")
+    bare = tmp_path / "noecl.csv"
+
+    def drop(header, rows):
+        i = header.index("eclipse")
+        return header[:i] + header[i + 1:], [r[:i] + r[i + 1:] for r in rows]
+
+    rewrite(log_path, bare, drop)
+    res = run_json(capsys, bare, "--filter", "conventional")
+    # the sun is lost at 300 s: rows more than 2 s after the last sun sample are the same set
+    # less the first ~2 s after the loss, so the statistics agree closely
+    assert res["max_deg"] == with_col["max_deg"]
+    assert res["max_deg_sun_invalid"] == pytest.approx(with_col["max_deg_sun_invalid"], abs=0.05)
+
+
+def test_without_truth_columns_no_statistics(capsys, tmp_path, log_path):
+    bare = tmp_path / "notruth.csv"
+
+    def drop(header, rows):
+        keep = [i for i, c in enumerate(header) if c not in ("q_w", "q_x", "q_y", "q_z")]
+        return [header[i] for i in keep], [[r[i] for i in keep] for r in rows]
+
+    rewrite(log_path, bare, drop)
+    res = run_json(capsys, bare, "--filter", "hybrid")
+    assert res["max_deg"] is None and res["rms_deg_sun_invalid"] is None
+    assert res["steps"] == 3999
+    assert main(["estimate", str(bare)]) == 0
+    assert "no truth columns" in capsys.readouterr().out
