@@ -329,9 +329,22 @@ def tlog_estimates(path: str | os.PathLike) -> TlogEstimates:
 _CHUNK_RE = re.compile(r"^Chunk\(.*\) - (/\S*) - data columns: \[(.*)\]\s*$")
 
 
+# ``rerun rrd print`` does not say which store a chunk belongs to. The blueprint's entities are
+# the viewer's own roots (random view/container ids, the panels); the telemetry view logs none.
+_BLUEPRINT_ROOTS = ("view", "container", "viewport", "blueprint_panel", "selection_panel",
+                    "time_panel")
+
+
+def _is_blueprint(entity: str, components) -> bool:
+    root = entity.strip("/").split("/", 1)[0]
+    return root in _BLUEPRINT_ROOTS or all(
+        c.split(":", 1)[0].endswith("Blueprint") or c.startswith("ViewContents:")
+        for c in components)
+
+
 def rrd_entities(path: str | os.PathLike) -> dict[str, set[str]]:
-    """``{entity path: {component, ...}}`` of the recording store of a ``.rrd`` (no blueprint,
-    no ``/__properties``)."""
+    """``{entity path: {component, ...}}`` of a ``.rrd``'s recording (not its blueprint, not
+    ``/__properties``); components as ``Archetype:field``."""
     from ground.app import rerun_executable
 
     res = subprocess.run([rerun_executable(), "rrd", "print", str(path)], capture_output=True,
@@ -339,24 +352,14 @@ def rrd_entities(path: str | os.PathLike) -> dict[str, set[str]]:
     if res.returncode != 0:
         raise RuntimeError(f"rerun rrd print {path}: {res.stderr.strip()[-500:]}")
     out: dict[str, set[str]] = {}
-    store = None
-    expect_kind = False
     for line in res.stdout.splitlines():
-        s = line.strip()
-        if s.startswith("store_id: StoreId("):
-            expect_kind = True
+        m = _CHUNK_RE.match(line.strip())
+        if not m or m.group(1).startswith("/__properties"):
             continue
-        if expect_kind:
-            store = s.rstrip(",")
-            expect_kind = False
+        comps = {c for c in m.group(2).split() if c}
+        if _is_blueprint(m.group(1), comps):
             continue
-        m = _CHUNK_RE.match(s)
-        if m and store == "Recording":
-            ent = m.group(1)
-            if ent.startswith("/__properties"):
-                continue
-            comps = {c.strip() for c in m.group(2).split(",") if c.strip()}
-            out.setdefault(ent, set()).update(comps)
+        out.setdefault(m.group(1), set()).update(comps)
     return out
 
 

@@ -1,0 +1,73 @@
+"""The whole chain on simulated sensors, in separate processes over real transports, then replay.
+
+  ads demo [--duration S] [--speed N] [--out DIR] [--json]
+
+What runs (each its own process and process group; logs in DIR/logs/):
+
+  ads sim     the simulated sensor heads of the ``pass`` scenario (a pass that starts 120 s before
+              an eclipse entry), gyro and magnetometer as CAN frames over slcan on one
+              pseudo-terminal pair, the five sun heads as COBS packets on another; writes the
+              truth side channel DIR/truth.csv
+  ads fly     the flight loop, configured by DIR/flight.toml (the shipped example with the
+              transports, the link and the scenario's epoch and orbit filled in): reads both
+              transports, runs the hybrid filter, sends MAVLink 2 to udp 127.0.0.1, writes the
+              raw log DIR/rawlog/<UTC start>/ (CAN frames, serial bytes, processed samples)
+  ads ground  receives on udp 127.0.0.1, records DIR/pass.tlog and DIR/pass.rrd
+
+Then, in this process: the onboard estimates (from the tlog) against truth; the raw log re-run
+offline with another Q_dy (``ads replay sensors``: DIR/replay/ estimates.csv, replay.rrd,
+errors.png) against truth; the re-run with the onboard settings against the onboard estimates;
+the tlog replayed into Rerun (``ads replay``: DIR/replay_tlog.rrd) and its entities compared with
+the live DIR/pass.rrd. A table (or, with --json, one JSON object) says how it went.
+
+Defaults: 360 s of mission time (120 s of sun, then eclipse) at 12x, about 30 s of flying; the
+whole demo takes about a minute on a 2-core machine. Ctrl-C stops every child (SIGINT, then
+SIGTERM, then SIGKILL to each process group) and keeps the files written so far.
+"""
+
+from __future__ import annotations
+
+HELP = "run the whole chain (sim heads -> flight loop -> ground) on real transports, then replay"
+
+DEFAULT_DURATION_S = 360.0
+DEFAULT_SPEED = 12.0
+DEFAULT_SEED = 1
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
+                   help="mission time flown, s (default %(default)g: 120 s of sun, then eclipse)")
+    p.add_argument("--speed", type=float, default=DEFAULT_SPEED, metavar="N",
+                   help="times real time (default %(default)g)")
+    p.add_argument("--out", default="out/demo", metavar="DIR",
+                   help="where the files go (default %(default)s)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="simulation seed (default 1)")
+    p.add_argument("--replay-q-dy", type=float, default=None, metavar="X",
+                   help="Q_dy of the offline re-run, rad^2/s^3 (default 100 x the onboard value)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def run(args) -> int:
+    import sys
+
+    from replay.demo import DemoError, run_demo
+
+    try:
+        summary = run_demo(out=args.out, duration_s=args.duration, speed=args.speed,
+                           seed=args.seed, replay_q_dy=args.replay_q_dy,
+                           progress=None if args.json else (lambda m: print(m, flush=True)))
+    except DemoError as exc:
+        print(f"ads demo: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("ads demo: interrupted; every child stopped, files kept", file=sys.stderr)
+        return 130
+    if args.json:
+        import json
+
+        print(json.dumps(summary))
+    else:
+        from replay.demo import format_summary
+
+        print(format_summary(summary))
+    return 0 if summary.get("ok") else 1

@@ -1,0 +1,255 @@
+"""The end-to-end demo behind ``ads demo`` (its docstring says what runs): orchestration and summary.
+
+Everything here calls the project's own tools: the three children are the ``ads sim``, ``ads
+fly`` and ``ads ground`` commands (:mod:`replay.procs` supervises them), and the analysis is
+``ads replay sensors`` (:func:`replay.session.replay_sensors`) and ``ads replay``
+(:func:`replay.player.replay_tlog`). Nothing is simulated in-process that the children do.
+
+Timing (the defaults, measured on the project's 2-core machine): children up in ~3 s, the heads
+start sending 5 s after they open their ports (time for the flight loop to open its ports),
+360 s of mission time at 12x is 30 s of flying, the analysis ~15 s.
+
+Each run replaces the previous demo's files in its directory (``pass.tlog``, ``pass.rrd``,
+``truth.csv``, ``flight.toml``, ``rawlog/``, ``replay/``, ``replay_tlog.rrd``, ``logs/``,
+``summary.json``); nothing else there is touched.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import signal
+import time
+from pathlib import Path
+
+from replay.procs import Child, Supervisor, ads_argv, free_udp_port, wait_for_line
+
+START_DELAY_S = 5.0        # heads wait this long after opening their ports before sending
+IDLE_EXIT_S = 3.0          # the flight loop stops this long (wall) after the last sample
+GROUND_DRAIN_S = 1.0       # the ground keeps listening this long after the flight loop ends
+SCENARIO = "pass"
+_OWN = ("pass.tlog", "pass.rrd", "truth.csv", "flight.toml", "rawlog", "replay",
+        "replay_tlog.rrd", "logs", "summary.json")
+
+
+class DemoError(RuntimeError):
+    """The demo could not run (a child failed to start or died); the message says which."""
+
+
+def _clean(out: Path) -> None:
+    for name in _OWN:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def flight_overrides(scn, can_spec: str, serial_port: str, udp_port: int, log_dir: Path) -> list[str]:
+    """``ads fly --set`` overrides that point the shipped configuration at the demo's transports
+    and at the scenario's epoch, orbit and models (the onboard references must describe the
+    same sky as the truth simulator)."""
+    o = scn.orbit
+    epoch = scn.epoch.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    return [
+        f'can.spec="{can_spec}"',
+        f'serial.port="{serial_port}"',
+        f'link.url="udpout:127.0.0.1:{udp_port}"',
+        f'log.dir="{log_dir}"',
+        f'mission.epoch_utc="{epoch}"',
+        f'mission.field="{scn.field}"',
+        f'mission.eclipse_model="{scn.eclipse_model}"',
+        f"mission.a_m={o.a_m!r}", f"mission.e={o.e!r}", f"mission.inc_rad={o.inc_rad!r}",
+        f"mission.raan_rad={o.raan_rad!r}", f"mission.argp_rad={o.argp_rad!r}",
+        f"mission.nu0_rad={o.nu0_rad!r}",
+    ]
+
+
+def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, seed: int = 1,
+             replay_q_dy: float | None = None, progress=None) -> dict:
+    """Run the demo (module docstring); returns the summary dict (``ads demo --json``)."""
+    from ads.flight import config as fc
+    from ads.sim.scenarios import get_scenario
+
+    say = progress or (lambda m: None)
+    t_start = time.monotonic()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _clean(out)
+    logs = out / "logs"
+    files = {"tlog": out / "pass.tlog", "rrd": out / "pass.rrd", "truth": out / "truth.csv",
+             "flight_config": out / "flight.toml"}
+    scn = get_scenario(SCENARIO, duration_s=duration_s)
+    port = free_udp_port()
+    sup = Supervisor()
+    interrupted = []
+
+    def on_signal(signum, frame):
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    fly = ground = sim = None
+    try:
+        ground = sup.start(Child("ground", ads_argv(
+            "ground", "--link", f"udpin:127.0.0.1:{port}", "--tlog", str(files["tlog"]),
+            "--rrd", str(files["rrd"])), logs / "ground.log"))
+        sim = sup.start(Child("sim", ads_argv(
+            "sim", "--scenario", SCENARIO, "--seed", str(seed), "--duration", f"{duration_s:g}",
+            "--speed", f"{speed:g}", "--can", "slcan:pty", "--serial", "pty",
+            "--truth", str(files["truth"]), "--start-delay", f"{START_DELAY_S:g}",
+            "--linger", "2"), logs / "sim.log"))
+        readers = wait_for_line(sim, "reader: ", 2, timeout_s=30.0)
+        can_spec = next(r.split(" ", 1)[1] for r in readers if r.startswith("reader: can:"))
+        serial_port = next(r.split(" ", 1)[1] for r in readers if r.startswith("reader: serial:"))
+        serial_port = serial_port[len("serial:"):]
+        cfg = fc.load(None, flight_overrides(scn, can_spec, serial_port, port, out / "rawlog"))
+        files["flight_config"].write_text(fc.to_toml(cfg), encoding="utf-8")
+        fly = sup.start(Child("fly", ads_argv(
+            "fly", "--config", str(files["flight_config"]), "--idle-exit", f"{IDLE_EXIT_S:g}"),
+            logs / "fly.log"))
+        say(f"ads demo: sim (pid {sim.pid}) -> fly (pid {fly.pid}) -> ground (pid {ground.pid}); "
+            f"{duration_s:g} s of the '{SCENARIO}' scenario at {speed:g}x over slcan and serial "
+            f"ptys, MAVLink on udp 127.0.0.1:{port}")
+        budget = START_DELAY_S + duration_s / speed * 2.0 + 60.0
+        deadline = time.monotonic() + budget
+        while fly.running:
+            if time.monotonic() > deadline:
+                raise DemoError(f"the flight loop did not finish within {budget:.0f} s: see {logs}")
+            if not ground.running:
+                raise DemoError(f"ads ground exited early ({ground.poll()}): see {ground.log}")
+            time.sleep(0.2)
+        if fly.poll() != 0:
+            raise DemoError(f"ads fly failed ({fly.poll()}): see {fly.log}\n{fly.text()[-800:]}")
+        time.sleep(GROUND_DRAIN_S)
+        sup.stop_all([sim, ground])
+        if ground.poll() not in (0, -signal.SIGINT, 130):
+            raise DemoError(f"ads ground failed ({ground.poll()}): see {ground.log}")
+    except KeyboardInterrupt:
+        sup.stop_all([c for c in (sim, fly, ground) if c is not None])
+        say(f"ads demo: stopped; files kept in {out}")
+        raise
+    except BaseException:
+        sup.stop_all([c for c in (sim, fly, ground) if c is not None])
+        raise
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    t_fly = time.monotonic() - t_start
+    say(f"ads demo: pass flown in {t_fly:.0f} s; replaying")
+    summary = analyse(out, files, fly, seed=seed, replay_q_dy=replay_q_dy, scenario=scn)
+    summary["wall_s"] = {"flight": round(t_fly, 1), "total": round(time.monotonic() - t_start, 1)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+    summary["files"]["summary"] = str(out / "summary.json")
+    return summary
+
+
+def _session(out: Path) -> Path:
+    sessions = sorted(p for p in (out / "rawlog").glob("*") if p.is_dir())
+    if not sessions:
+        raise DemoError(f"the flight loop wrote no raw log under {out / 'rawlog'}")
+    return sessions[-1]
+
+
+def _sent(fly_log: str, received: int, lost: int) -> tuple[int, str]:
+    m = re.search(r"(\d+) (?:messages|packets) sent", fly_log)
+    if m:
+        return int(m.group(1)), "flight loop"
+    return received + lost, "sequence numbers"
+
+
+def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scenario) -> dict:
+    """Everything after the pass: the table's numbers and the files (module docstring)."""
+    from replay import readers
+    from replay.player import replay_tlog
+    from replay.session import replay_sensors
+
+    session = _session(out)
+    files["rawlog"] = session
+    cfg_q = None
+    onboard_run = replay_sensors(session, tlog=files["tlog"], truth=files["truth"], out=None,
+                                 plot=False, rrd=False)
+    cfg_q = onboard_run.run.q_dy
+    q2 = replay_q_dy if replay_q_dy is not None else cfg_q * 100.0
+    other = replay_sensors(session, q_dy=q2, tlog=files["tlog"], truth=files["truth"],
+                           out=out / "replay", label="replay")
+    for k, v in other.files.items():
+        files[k] = v
+    tl = replay_tlog(files["tlog"], rrd=out / "replay_tlog.rrd")
+    files["replay_tlog_rrd"] = out / "replay_tlog.rrd"
+    live = readers.rrd_entities(files["rrd"])
+    again = readers.rrd_entities(files["replay_tlog_rrd"])
+    est = readers.tlog_estimates(files["tlog"])
+    sent, sent_from = _sent(fly.text(), est.received, est.lost)
+    v = onboard_run.vs_onboard or {}
+    ok = (onboard_run.onboard_stats is not None and other.stats is not None
+          and v.get("matched", 0) > 0)
+    return {
+        "ok": bool(ok),
+        "scenario": SCENARIO, "seed": seed, "duration_s": scenario.duration_s,
+        "onboard": _stats(onboard_run.onboard_stats, onboard_run.run.filter, cfg_q),
+        "replay": _stats(other.stats, other.run.filter, q2),
+        "replay_onboard_settings": {
+            "q_dy": cfg_q, "matched": v.get("matched", 0), "of": v.get("onboard", 0),
+            "max_diff_rad": v.get("max_rad"), "rms_diff_rad": v.get("rms_rad"),
+            "replay_truth": _stats(onboard_run.stats, onboard_run.run.filter, cfg_q)},
+        "sent": sent, "sent_counted_by": sent_from, "received": est.received, "lost": est.lost,
+        "estimates_received": len(est),
+        "tlog_replay": {"packets": tl.packets, "live_entities": len(live),
+                        "replay_entities": len(again),
+                        "same_entities": sorted(live) == sorted(again),
+                        "only_live": sorted(set(live) - set(again)),
+                        "only_replay": sorted(set(again) - set(live))},
+        "files": {k: str(p) for k, p in files.items()},
+    }
+
+
+def _stats(s, filt: str, q_dy) -> dict:
+    d = {"filter": filt, "q_dy": q_dy}
+    keys = ("sun_max_deg", "sun_rms_deg", "eclipse_max_deg", "eclipse_rms_deg")
+    if s is None:
+        d.update({k: None for k in keys})
+    else:
+        sd = s.as_dict()
+        d.update({k: sd[k] for k in keys})
+        d["rows_sun"], d["rows_eclipse"] = s.sun_n, s.eclipse_n
+    return d
+
+
+def _f(v, fmt="{:8.3f}"):
+    return "     n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
+
+
+def format_summary(s: dict) -> str:
+    """The table ``ads demo`` prints."""
+    lines = [f"ads demo: '{s['scenario']}' pass, {s['duration_s']:g} s of mission time "
+             f"(seed {s['seed']}), flown in {s['wall_s']['flight']:.0f} s, "
+             f"analysed in {s['wall_s']['total'] - s['wall_s']['flight']:.0f} s", ""]
+    lines.append(f"{'attitude error vs truth (deg)':38s} {'sun max':>8s} {'sun rms':>8s} "
+                 f"{'ecl max':>8s} {'ecl rms':>8s}")
+    for name, key in (("onboard", "onboard"), ("replay", "replay")):
+        d = s[key]
+        label = f"{name} ({d['filter']}, Q_dy {d['q_dy']:.2g})"
+        lines.append(f"  {label:36s} {_f(d['sun_max_deg'])} {_f(d['sun_rms_deg'])} "
+                     f"{_f(d['eclipse_max_deg'])} {_f(d['eclipse_rms_deg'])}")
+    r = s["replay_onboard_settings"]
+    lines.append("")
+    if r["matched"]:
+        lines.append(f"re-run with the onboard settings vs onboard estimates: {r['matched']} of "
+                     f"{r['of']} matched, max {r['max_diff_rad']:.2g} rad")
+    lines.append(f"telemetry: {s['sent']} messages sent (by {s['sent_counted_by']}), "
+                 f"{s['received']} received, {s['lost']} lost")
+    t = s["tlog_replay"]
+    lines.append(f"tlog replayed into Rerun: {t['replay_entities']} entities, "
+                 f"{'the same as' if t['same_entities'] else 'NOT the same as'} the live "
+                 f"recording's {t['live_entities']}"
+                 + ("" if t["same_entities"] else f" (only live: {t['only_live']}, only replay: "
+                                                  f"{t['only_replay']})"))
+    lines.append("")
+    for k in ("tlog", "rrd", "rawlog", "truth", "estimates_csv", "replay_rrd", "errors_png",
+              "replay_tlog_rrd", "flight_config", "summary"):
+        if k in s["files"]:
+            lines.append(f"  {k:16s} {s['files'][k]}")
+    return "\n".join(lines)
