@@ -62,10 +62,29 @@ class _Rotating:
             self.owner.errors += 1
             self.f = None
 
+    def _put(self, data, n: int) -> None:
+        """Write ``data`` (``n`` bytes) to the open file, counting (not raising) an error."""
+        try:
+            self.f.write(data)
+        except (OSError, ValueError):
+            self.owner.errors += 1
+            self._abandon()      # the next write starts the next file
+            return
+        self.bytes += n
+        self.owner.bytes += n
+        self.dirty = True
+
     def ensure(self) -> bool:
         if self.f is None or self.bytes >= self.rotate_bytes:
             self._next()
         return self.f is not None
+
+    def _abandon(self) -> None:
+        try:
+            self._close()
+        except (OSError, ValueError):
+            pass
+        self.f = None
 
     def flush(self) -> None:
         if self.f is not None and self.dirty:
@@ -99,16 +118,8 @@ class _BinaryStream(_Rotating):
         self.f = open(path, "wb")
 
     def write(self, data: bytes) -> None:
-        if not self.ensure():
-            return
-        try:
-            self.f.write(data)
-        except (OSError, ValueError):
-            self.owner.errors += 1
-            return
-        self.bytes += len(data)
-        self.owner.bytes += len(data)
-        self.dirty = True
+        if self.ensure():
+            self._put(data, len(data))
 
 
 class _CsvStream(_Rotating):
@@ -128,21 +139,14 @@ class _CsvStream(_Rotating):
         col = _COL_OF[s.kind]
         v = s.value
         if s.valid and math.isfinite(v[0]):
-            vec = f"{v[0]!r},{v[1]!r},{v[2]!r}"
+            vec = f"{float(v[0])!r},{float(v[1])!r},{float(v[2])!r}"   # shortest exact text
         else:
             vec = _EMPTY3
         cells = [_EMPTY3, _EMPTY3, _EMPTY3]
         cells[col] = vec
-        line = (f"{s.t_s!r},{cells[0]},{cells[1]},{cells[2]},{s.kind.value},{s.sensor_id},"
+        line = (f"{float(s.t_s)!r},{cells[0]},{cells[1]},{cells[2]},{s.kind.value},{s.sensor_id},"
                 f"{int(s.valid)},{s.seq}\n")
-        try:
-            self.f.write(line)
-        except (OSError, ValueError):
-            self.owner.errors += 1
-            return
-        self.bytes += len(line)
-        self.owner.bytes += len(line)
-        self.dirty = True
+        self._put(line, len(line))
 
 
 class _CanStream(_Rotating):
@@ -159,6 +163,7 @@ class _CanStream(_Rotating):
             self.f.on_message_received(msg)
         except (OSError, ValueError):
             self.owner.errors += 1
+            self._abandon()
             return
         n = (self.f.file.tell() - before) if self.suffix != ".blf" else 32 + msg.dlc
         self.bytes += n

@@ -1,0 +1,106 @@
+"""Raw log: every stream readable, rotation by size, and a kill -9 loses at most ~1 s."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import can
+import numpy as np
+import pytest
+
+from ads.flight.rawlog import RawLog
+from ads.samples import Sample, SensorKind
+from ads.sensorlog import read_log
+
+
+def _msg(i: int, t: float) -> can.Message:
+    return can.Message(arbitration_id=0x100 + (i % 2), data=bytes([i % 256] * 8), timestamp=t,
+                       is_extended_id=False)
+
+
+@pytest.mark.parametrize("fmt", ["asc", "blf"])
+def test_streams_read_back_and_rotate(tmp_path, fmt):
+    log = RawLog(tmp_path, "[mission]\nepoch_utc = \"x\"\n", rotate_bytes=8192, can_format=fmt)
+    for i in range(2000):
+        log.can_frame(_msg(i, 1000.0 + i * 0.01))
+        log.serial_bytes(bytes([i % 256]) * 5)
+        log.sample(Sample(SensorKind.GYRO, i * 0.05, np.array([1e-3, -2e-3, 3e-3]), True, 0, i))
+        if i % 2 == 0:
+            log.sample(Sample(SensorKind.SUN, i * 0.05, np.full(3, np.nan), False, 2, i // 2))
+    log.close()
+    s = log.session
+    assert (s / "config.toml").read_text().startswith("[mission]")
+    cans = log.files_of("can")
+    assert len(cans) > 2 and all(p.suffix == "." + fmt for p in cans)
+    frames = [m for p in cans for m in can.LogReader(str(p))]
+    assert len(frames) == 2000
+    assert [m.data[0] for m in frames] == [i % 256 for i in range(2000)]
+    serial = b"".join(p.read_bytes() for p in log.files_of("serial"))
+    assert serial == b"".join(bytes([i % 256]) * 5 for i in range(2000))
+    csvs = log.files_of("samples")
+    assert len(csvs) > 2 and all(p.stat().st_size < 8192 + 200 for p in csvs)
+    rows = 0
+    for p in csvs:   # each rotated file is a complete sensor log in the CSV contract
+        sl = read_log(p)
+        rows += len(sl)
+        g = sl.gyro_B[~np.isnan(sl.gyro_B[:, 0])]
+        np.testing.assert_array_equal(g[0], [1e-3, -2e-3, 3e-3])
+    assert rows == 3000
+    assert log.errors == 0 and log.files == len(cans) + len(log.files_of("serial")) + len(csvs)
+
+
+def test_write_errors_are_counted_not_raised(tmp_path):
+    log = RawLog(tmp_path, "", rotate_bytes=4096)
+    log.sample(Sample(SensorKind.GYRO, 0.0, np.zeros(3), True, 0, 0))
+    log.samples.f.close()   # as if the disk went away under the file
+    log.sample(Sample(SensorKind.GYRO, 0.05, np.zeros(3), True, 0, 1))   # lost, counted
+    log.sample(Sample(SensorKind.GYRO, 0.10, np.zeros(3), True, 0, 2))   # goes on, next file
+    log.close()
+    assert log.errors == 1
+    assert [len(read_log(p)) for p in log.files_of("samples")] == [1, 1]
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    import can, numpy as np
+    from ads.flight.rawlog import RawLog
+    from ads.samples import Sample, SensorKind
+    log = RawLog(sys.argv[1], "", flush_interval_s=0.5, can_format=sys.argv[2])
+    print(log.session, flush=True)
+    i = 0
+    while True:
+        t = time.monotonic()
+        log.can_frame(can.Message(arbitration_id=0x100, data=bytes(8), timestamp=t))
+        log.sample(Sample(SensorKind.GYRO, t, np.zeros(3), True, 0, i))
+        log.serial_bytes(b"x" * 10)
+        log.tick(t)
+        i += 1
+        time.sleep(0.005)
+""")
+
+
+@pytest.mark.parametrize("fmt", ["asc", "blf"])
+def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path), fmt],
+                             stdout=subprocess.PIPE, text=True)
+    session = child.stdout.readline().strip()
+    time.sleep(2.7)
+    t_kill = time.monotonic()
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    from pathlib import Path
+
+    s = Path(session)
+    sl = read_log(s / "samples_0000.csv")
+    assert t_kill - sl.t[-1] <= 1.0, f"CSV lost {t_kill - sl.t[-1]:.2f} s"
+    frames = list(can.LogReader(str(s / f"can_0000.{fmt}")))
+    assert frames, "no CAN frame survived"
+    # ASC keeps times relative to its first frame: anchor on the first CSV row (same iteration)
+    last = sl.t[0] + (frames[-1].timestamp - frames[0].timestamp)
+    assert t_kill - last <= 1.0, f"{fmt} lost {t_kill - last:.2f} s"
+    assert (s / "serial_0000.bin").stat().st_size > 10 * 200
