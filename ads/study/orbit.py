@@ -30,11 +30,16 @@ DEG = math.pi / 180.0
 
 
 def orbit_task(seed_root: int, run: int, filters: tuple, q_dy: float | None, grade: str,
-               keep_series: bool = True) -> dict:
-    """Simulate run ``run`` of the orbit scenario and run each filter over it (single-run)."""
+               keep_series: bool = True, duration_s: float | None = None) -> dict:
+    """Simulate run ``run`` of the orbit scenario and run each filter over it (single-run).
+
+    ``duration_s``: shorten the orbit (tests); None: the scenario's one orbit.
+    """
     from ads.sim.truth import simulate
 
     scn = {"name": "orbit", "grade": grade}
+    if duration_s is not None:
+        scn["duration_s"] = float(duration_s)
     sim1 = simulate(batched.make_scenario(scn), RunSeed(seed_root, run).sequence(), keep_heads=False)
     # run_single indexes a run axis: give the single run one.
     sim = _with_run_axis(sim1)

@@ -82,18 +82,20 @@ def sweep_task(tau_Nm: float, seed_root: int, run_indices: tuple, specs: tuple,
 
 
 def plan(tau_Nm, q_dy, filters, n_runs: int, seed_root: int, scenario: dict,
-         workers: int = 1) -> list[Task]:
-    """Tasks of a sweep: per tau, the runs cut into blocks so each worker gets >= 2 tasks.
+         block_runs: int = 50) -> list[Task]:
+    """Tasks of a sweep: per tau, the runs cut into blocks of at most ``block_runs``.
 
-    A block holds every filter and every Q_dy of its runs (truth simulated once per run).
+    A block holds every filter and every Q_dy of its runs (truth simulated once per run). The
+    plan does not depend on where the tasks run, so a local, a pooled and a Dask run compute
+    the very same batches and agree bit for bit (numpy's batched kernels may round differently
+    for a different batch size, at the 1e-14 level). 50 runs x 13 configurations = 650 filter
+    runs per batch is near the fastest per run-step measured here (bench/bench_study.py); the
+    default sweep is then 6 tasks, an even load for 2 workers.
     """
     specs = tuple((name, tuple(q_dy) if batched.uses_q_dy(name) else (None,)) for name in filters)
     n_cfg = sum(len(q) for _, q in specs)
     steps = batched.steps_of(scenario)
-    per_tau = max(1, -(-2 * max(workers, 1) // len(tau_Nm))) if workers > 1 else 1
-    # Blocks of at most ~1200 filter-runs keep the batch in cache; more blocks than that only
-    # add per-step Python overhead (measured in bench/bench_study.py).
-    per_tau = max(per_tau, -(-n_cfg * n_runs // 1200))
+    per_tau = max(1, -(-n_runs // max(1, block_runs)))
     tasks = []
     for tau in tau_Nm:
         for block in chunks(tuple(range(n_runs)), per_tau):
@@ -112,7 +114,7 @@ def run_sweep(tau_Nm, q_dy, filters=DEFAULT_FILTERS, n_runs: int = 100, seed_roo
     filters = list(filters)
     for name in filters:
         batched.check_filter_name(name)
-    tasks = plan(tau_Nm, q_dy, filters, n_runs, seed_root, scenario, workers)
+    tasks = plan(tau_Nm, q_dy, filters, n_runs, seed_root, scenario)
     t0 = time.perf_counter()
     outs = run_tasks(tasks, workers=workers, dask_address=dask_address, progress=progress,
                      desc="sweep")

@@ -1,10 +1,12 @@
 """Campaign machinery: seeds that re-run alone, chunking, and the same results on every executor."""
 
 import argparse
+import json
 
 import numpy as np
 import pytest
 
+from ads.cli import main
 from ads.commands.study import parse_float_list
 from ads.study import campaign as c
 
@@ -91,3 +93,15 @@ def test_float_list_parsing():
     for bad in ("", "a,b", "1:2", "-1:1:3", "1e-3:1:0"):
         with pytest.raises(argparse.ArgumentTypeError):
             parse_float_list(bad)
+
+
+def test_table3_json(capsys):
+    assert main(["study", "table3", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert set(rec) == {"gravity_gradient", "solar_pressure", "magnetic", "aerodynamic", "total"}
+    for v in rec.values():
+        assert v["computed"] > 0 and v["paper"] > 0 and v["note"]
+    assert rec["magnetic"]["paper"] == pytest.approx(4.93e-7)
+    assert rec["aerodynamic"]["computed"] == pytest.approx(rec["aerodynamic"]["paper"] / 2, rel=0.01)
+
+
