@@ -10,6 +10,12 @@ table and export) without a recorder, and feeds it the packets of the ``.tlog`` 
 path and give the same entities, timelines (``onboard_time`` and ``recv_time`` = the tlog
 timestamps) and alarms.
 
+Link silences: live, the receiver reports the link lost after ``link_timeout_s`` without a
+packet and restored at the next one (wall time). A tlog has the packet times, so the replay
+raises the same two events at the same times for every gap longer than ``link_timeout_s``
+between packets (give the live station's ``--link-timeout``). A silence before the first
+packet or after the last one cannot be seen in the file and is not shown.
+
 Pacing: ``speed`` = 1 plays the pass in its own time (packet ``k`` is handed over at wall time
 ``start + (t_rx[k] - t_rx[0]) / speed``), N plays it N times faster, ``math.inf`` ("max") as fast
 as the view takes it. Pacing only decides *when* a packet goes in; the data logged are the same
@@ -92,6 +98,7 @@ class TlogReplay:
     t_last_s: float = math.nan
     onboard_last_s: float = math.nan
     wall_s: float = 0.0
+    link_gaps: int = 0           # silences longer than the link timeout (shown as lost/restored)
     alarm_events: list = field(default_factory=list)
     rrd: str | None = None
 
@@ -99,7 +106,8 @@ class TlogReplay:
 def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool = False,
                 serve: str | None = None, speed: float = math.inf, alarms=None,
                 export: str | Path | None = None, key: bytes | None = None,
-                recording_id: str | None = None, pacer: Pacer | None = None) -> TlogReplay:
+                recording_id: str | None = None, pacer: Pacer | None = None,
+                link_timeout_s: float = 3.0) -> TlogReplay:
     """Play ``tlog`` through the ground tool's pipeline into Rerun (module docstring).
 
     Parameters
@@ -111,9 +119,10 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
     export : also write the pass as one wide table (``.csv`` / ``.parquet``), as live.
     key : MAVLink 2 signing key: check signatures as the live station did.
     recording_id : Rerun recording id (default: a new one).
+    link_timeout_s : a gap between packets longer than this is shown as link lost / restored.
     """
     from ground.app import Pipeline, open_recording
-    from ground.receiver import packets_from_tlog
+    from ground.receiver import LinkEvent, packets_from_tlog
 
     path = Path(tlog)
     if not path.is_file():
@@ -134,8 +143,19 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
     out = TlogReplay(rrd=str(rrd) if rrd else None)
     w0 = time.monotonic()
     try:
+        name = f"tlog {path.name}"
+        t_prev = None
         for p in packets_from_tlog(path, key=key):
             pacer.wait(p.recv_time_s)
+            t = p.recv_time_s
+            if t_prev is not None and t - t_prev > link_timeout_s:
+                pipe.handle_link_event(LinkEvent(
+                    "lost", t_prev + link_timeout_s,
+                    f"link {name} lost: no packet for {link_timeout_s:.1f} s"))
+                pipe.handle_link_event(LinkEvent(
+                    "restored", t, f"link {name} restored after {t - t_prev:.1f} s of silence"))
+                out.link_gaps += 1
+            t_prev = t
             pipe.handle_packet(p)
             out.packets += 1
             if out.packets == 1:

@@ -18,8 +18,8 @@ Comparisons (:func:`compare`)
     * against truth (the ``ads sim --truth`` log): matched to the nearest truth row within half a
       gyro period. Statistics split by the truth's ``eclipse`` flag.
 
-Settling: the error statistics leave out the first ``settle_s`` (default 20 s) after the filter
-first initialises (its TRIAD start has a few degrees of error by construction; what the pass is
+Settling: the error statistics leave out the first ``settle_s`` (default 20 s, or a fifth of
+the log when that is shorter) after the filter first initialises (its TRIAD start has a few degrees of error by construction; what the pass is
 about is the tracking that follows). The PNG and the CSV keep every step.
 """
 
@@ -295,17 +295,12 @@ def error_stats(err_deg, eclipse, used) -> ErrorStats:
 def onboard_difference(run: RunResult, onboard) -> dict:
     """Replay vs onboard (tlog) estimates at the onboard telemetry points.
 
-    A point is matched by its time to the microsecond (``time_usec``) and, for a flight re-run,
-    its step count too: two filter steps can fall in one microsecond (a sun head's clock ticks
-    apart from the gyro's, 12.299999999999999 s vs 12.3 s) and are then told apart by step.
+    A point is matched by its time to the microsecond (``time_usec``); two filter steps can fall
+    in one microsecond (a sun head's clock ticks apart from the gyro's: 12.299999999999999 s and
+    12.3 s), and are then paired in order of occurrence.
     """
-    us_run = np.round(run.t_s * 1e6).astype(np.int64).tolist()
-    us_on = np.round(onboard.t_s * 1e6).astype(np.int64).tolist()
-    if run.step is not None and len(run.step) == len(us_run):
-        keys_run = list(zip(us_run, run.step.tolist()))
-        keys_on = list(zip(us_on, onboard.step.tolist()))
-    else:
-        keys_run, keys_on = us_run, us_on
+    keys_run = _occurrences(np.round(run.t_s * 1e6).astype(np.int64).tolist())
+    keys_on = _occurrences(np.round(onboard.t_s * 1e6).astype(np.int64).tolist())
     idx = {k: i for i, k in enumerate(keys_run)}
     pairs = [(idx[k], j) for j, k in enumerate(keys_on) if k in idx]
     if not pairs:
@@ -314,6 +309,17 @@ def onboard_difference(run: RunResult, onboard) -> dict:
     d = attitude_error_angle(onboard.q_ib[io], run.q_ib[ir])
     return {"matched": int(len(ir)), "onboard": int(len(onboard)), "max_rad": float(np.max(d)),
             "rms_rad": float(np.sqrt(np.mean(d * d))), "t_s": onboard.t_s[io], "diff_rad": d}
+
+
+def _occurrences(values: list) -> list:
+    """``[(v, k)]``: each value with its occurrence number (0 for the first ``v``, 1 ...)."""
+    seen: dict = {}
+    out = []
+    for v in values:
+        k = seen.get(v, 0)
+        seen[v] = k + 1
+        out.append((v, k))
+    return out
 
 
 # --- outputs ---------------------------------------------------------------------------------
@@ -350,7 +356,8 @@ def plot_errors(path: str | Path, curves: list, eclipse_spans: list, diff=None,
     ax.set_yscale("log")
     ax.set_ylabel("attitude error vs truth (deg)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    if curves or eclipse_spans:
+        ax.legend(loc="upper left", fontsize=8)
     if title:
         ax.set_title(title, fontsize=10)
     if diff is not None:

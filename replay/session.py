@@ -64,7 +64,6 @@ def replay_sensors(log, *, filter_name: str | None = None, q_dy: float | None = 
                    settle_s: float | None = None, plot: bool = True, rrd: bool = True,
                    label: str = "replay") -> SensorsReplay:
     """Re-run the estimator on ``log`` and compare (see ``ads replay sensors --help``)."""
-    settle = rx.SETTLE_S if settle_s is None else float(settle_s)
     src = readers.open_raw_log(log, source)
     truth_log = None
     if src.kind == readers.KIND_CONTRACT:
@@ -90,6 +89,12 @@ def replay_sensors(log, *, filter_name: str | None = None, q_dy: float | None = 
         if tpath is not None:
             truth_log = readers.truth_log(tpath)
             truth = str(tpath)
+    if settle_s is None:
+        # the default settling, shortened for a short log so that it still has statistics
+        span = float(run.t_s[-1] - run.t_s[0]) if len(run.t_s) else 0.0
+        settle = min(rx.SETTLE_S, 0.2 * span)
+    else:
+        settle = float(settle_s)
     res = SensorsReplay(str(log), src.describe(), run, truth=truth,
                         tlog=str(tlog) if tlog else None)
     onboard = readers.tlog_estimates(tlog) if tlog else None

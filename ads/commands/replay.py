@@ -72,6 +72,9 @@ def add_arguments(p) -> None:
     t.add_argument("--alarms", help="evaluate this alarm table (TOML) as the live tool did")
     t.add_argument("--export", help="also write the pass as one wide table (.csv or .parquet)")
     t.add_argument("--key", help="MAVLink 2 signing key file: check signatures as live")
+    t.add_argument("--link-timeout", type=float, default=3.0, metavar="S",
+                   help="show a gap between packets longer than this as link lost/restored, as "
+                        "the live station did (its --link-timeout; default %(default)s)")
     t.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     s = sub.add_parser("sensors", help="re-run the estimator on an onboard raw log")
@@ -140,9 +143,9 @@ def _run_tlog(args) -> int:
     if not (args.rrd or args.spawn or args.serve or args.export):
         print("ads replay: no --rrd, --spawn, --serve or --export: counting packets only")
     r = replay_tlog(args.tlog, rrd=args.rrd, spawn=args.spawn, serve=args.serve, speed=speed,
-                    alarms=alarms, export=args.export, key=key)
+                    alarms=alarms, export=args.export, key=key, link_timeout_s=args.link_timeout)
     summary = {"tlog": args.tlog, "packets": r.packets, "received": r.received, "lost": r.lost,
-               "shown": r.view_handled, "alarm_events": len(r.alarm_events),
+               "shown": r.view_handled, "alarm_events": len(r.alarm_events), "link_gaps": r.link_gaps,
                "onboard_span_s": r.onboard_last_s if r.onboard_last_s == r.onboard_last_s else None, "wall_s": round(r.wall_s, 3), "rrd": r.rrd}
     if args.json:
         print(json.dumps(summary))

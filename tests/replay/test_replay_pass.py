@@ -1,0 +1,122 @@
+"""Replay of the committed small pass (tests/data/pass_small, made by ``ads demo``; see its README).
+
+The pass: 20 s of the ``pass`` scenario flown by ``ads demo --duration 20 --speed 5``: ads sim ->
+slcan/serial ptys -> ads fly -> UDP loopback -> ads ground. Committed: the ground's ``pass.tlog``,
+the flight loop's raw-log session (``rawlog/``: config.toml, CAN frames, serial bytes, processed
+samples) and the entity list of the live ground recording (``live_entities.json``, from the live
+``pass.rrd`` by :func:`replay.readers.rrd_entities`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ads.cli import main as ads_main
+from replay import readers
+from replay.player import replay_tlog
+from replay.session import replay_sensors
+
+DATA = Path(__file__).resolve().parent.parent / "data" / "pass_small"
+TLOG = DATA / "pass.tlog"
+RAWLOG = DATA / "rawlog"
+
+
+def test_tlog_replay_has_the_live_recordings_entities(tmp_path):
+    live = json.loads((DATA / "live_entities.json").read_text())
+    r = replay_tlog(TLOG, rrd=tmp_path / "replay.rrd")
+    assert r.packets > 1000 and r.lost == 0
+    again = readers.rrd_entities(tmp_path / "replay.rrd")
+    assert sorted(again) == sorted(live)
+    for path, comps in live.items():
+        assert sorted(again[path]) == comps, path
+    # the attitude itself is there, not only the static scene
+    assert "Transform3D:quaternion" in again["/world/sat"]
+
+
+def test_reestimate_with_onboard_settings_matches_onboard_estimates():
+    res = replay_sensors(RAWLOG, tlog=TLOG, plot=False, rrd=False)
+    onboard = readers.tlog_estimates(TLOG)
+    v = res.vs_onboard
+    assert len(onboard) > 150
+    assert v["matched"] == len(onboard)            # every onboard estimate has its replay step
+    assert v["max_rad"] < 1e-6                     # float32 on the wire is ~1e-7 rad
+    assert res.run.filter == "hybrid"
+    assert res.run.q_dy == pytest.approx(2.8e-8)   # the session's own config.toml
+
+
+def test_another_q_dy_gives_other_estimates():
+    """The comparison can fail: with another Q_dy the re-run leaves the onboard estimates."""
+    res = replay_sensors(RAWLOG, q_dy=2.8e-4, filter_name="dynamics", tlog=TLOG, plot=False,
+                         rrd=False)
+    assert res.run.q_dy == pytest.approx(2.8e-4)
+    assert res.vs_onboard["max_rad"] > 1e-4
+
+
+def test_raw_captures_decode_to_what_the_filter_consumed():
+    """The CAN log and serial capture, decoded again by the drivers, contain every sample the
+    flight loop processed, bit for bit (they may hold more: samples that came too late)."""
+    from ads.flight.app import sensor_layout
+    from replay.reestimate import flight_config, load_samples
+
+    processed = readers.read_samples_csv(readers.open_raw_log(RAWLOG).samples)
+    src = readers.open_raw_log(RAWLOG, "raw")
+    assert src.kind == readers.KIND_RAW and src.can and src.serial
+    decoded, health = load_samples(src, sensor_layout(flight_config(src.config)))
+
+    def key(s):
+        return (s.kind, s.sensor_id, s.t_s, s.valid, tuple(np.nan_to_num(s.value, nan=9.0)))
+
+    missing = {key(s) for s in processed} - {key(s) for s in decoded}
+    assert not missing
+    assert health["can"]["bus"]["frames_in"] > 0 and health["serial"]["bus"]["bytes_in"] > 0
+    # re-estimated from the decoded captures: the same pass to well under the sensor noise
+    res = replay_sensors(RAWLOG, source="raw", tlog=TLOG, plot=False, rrd=False)
+    assert res.vs_onboard["matched"] == len(readers.tlog_estimates(TLOG))
+    assert res.vs_onboard["max_rad"] < 1e-2
+
+
+def test_cli_sensors_writes_csv_rrd_png(tmp_path, capsys):
+    rc = ads_main(["replay", "sensors", str(RAWLOG), "--tlog", str(TLOG), "--q-dy", "1e-6",
+                   "--out", str(tmp_path), "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["q_dy"] == 1e-6 and out["vs_onboard"]["matched"] > 150
+    from ads.commands.estimate import ESTIMATE_COLUMNS
+
+    lines = [ln for ln in (tmp_path / "estimates.csv").read_text().splitlines()
+             if not ln.startswith("#")]
+    assert lines[0].split(",") == list(ESTIMATE_COLUMNS)
+    assert len(lines) - 1 == out["steps"]
+    assert (tmp_path / "errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ents = readers.rrd_entities(tmp_path / "replay.rrd")
+    assert {"/replay/q", "/onboard/q", "/replay/diff_onboard_rad"} <= set(ents)
+
+
+def test_cli_tlog_form_without_the_word(tmp_path, capsys):
+    rc = ads_main(["replay", str(TLOG), "--rrd", str(tmp_path / "r.rrd"), "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["packets"] > 1000 and (tmp_path / "r.rrd").stat().st_size > 0
+
+
+def test_cli_missing_log_is_a_clear_error(tmp_path, capsys):
+    rc = ads_main(["replay", "sensors", str(tmp_path / "nope")])
+    assert rc == 2
+    assert "no such file or directory" in capsys.readouterr().err
+
+
+def test_samples_csv_bad_row_names_file_and_line(tmp_path):
+    text = (RAWLOG / "samples_0000.csv").read_text().splitlines()
+    data = [i for i, ln in enumerate(text) if ln and not ln.startswith("#")]
+    bad = data[5]
+    cells = text[bad].split(",")
+    cells[0] = "abc"
+    text[bad] = ",".join(cells)
+    p = tmp_path / "samples_0000.csv"
+    p.write_text("\n".join(text) + "\n")
+    with pytest.raises(readers.RawLogError, match=rf"samples_0000.csv:{bad + 1}:"):
+        readers.read_samples_csv([p])
