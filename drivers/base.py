@@ -261,6 +261,7 @@ class SensorChannel:
         self._tol_s = max(time_tol_frac * self._period_s, 1e-3)
         self._last: tuple[float, int, int] | None = None   # (t_s, seq wrapped, seq unwrapped)
         self._candidate: tuple[float, int] | None = None   # a rejected (t_s, seq): clock step?
+        self._held: tuple[RawReading, float] | None = None  # first reading, awaiting its second
 
     # the kind's hooks ------------------------------------------------------------------------
     def _in_range(self, x: float, y: float, z: float) -> bool:  # pragma: no cover - abstract
@@ -285,26 +286,62 @@ class SensorChannel:
             return 0
         return k
 
-    def accept(self, raw: RawReading, t_s: float, bus_ok: bool) -> Sample | None:
-        """Judge one reading already placed on the bus time axis (``t_s``); ``bus_ok`` says the
-        time agrees with the rest of the bus. Returns the body-frame Sample or None (counted)."""
+    def accept(self, raw: RawReading, t_s: float, bus_ok: bool = True, anchored: bool = True,
+               may_resync: bool | None = None) -> tuple[Sample, ...]:
+        """Judge one reading already placed on the bus time axis.
+
+        Parameters
+        ----------
+        raw : the decoded reading; ``t_s`` its unwrapped time, s.
+        bus_ok : the time agrees with the bus (:class:`TimeBase`).
+        anchored : the bus has a time reference. Until it has, a channel's first reading is
+            held until its second confirms it (time and sequence agree), so that one bad
+            timestamp cannot set the reference; both are then returned together.
+        may_resync : whether a clock step may be re-acquired now (default: ``bus_ok``).
+
+        Returns
+        -------
+        The samples released (none, one, or two at start-up), body frame; rejections counted.
+        """
         h = self.health
+        if may_resync is None:
+            may_resync = bus_ok
+        held = None
         if self._last is None:
             k, seq_u = (1, raw.seq) if bus_ok else (0, 0)
+            if self._held is not None:
+                held_raw, held_t = self._held
+                self._held = None
+                kh = self._steps(t_s, raw.seq, held_t, held_raw.seq, raw.seq_mod)
+                if kh:                            # the two agree: release both
+                    held = self._judge(held_raw, held_t, held_raw.seq)
+                    k, seq_u = kh, held_raw.seq + kh
+                    h.dropouts += kh - 1
+                else:
+                    h.time_jumps += 1             # one of the two is wrong: drop the older
+                    if not anchored:
+                        self._held = (raw, t_s)
+                        return ()
+            elif not anchored:
+                self._held = (raw, t_s)
+                return ()
         else:
             t0, seq0, seq_u0 = self._last
             if raw.seq == seq0 and abs(t_s - t0) <= self._tol_s:
                 h.stale += 1                       # the same sample again
-                return None
+                return ()
             k = self._steps(t_s, raw.seq, t0, seq0, raw.seq_mod) if bus_ok else 0
             seq_u = seq_u0 + k
+            if k:
+                h.dropouts += k - 1
         if k == 0:
             cand = self._candidate
-            if cand is not None and self._steps(t_s, raw.seq, cand[0], cand[1], raw.seq_mod):
-                # two readings agree with each other but not with the past: the sensor clock
-                # stepped (reset, resync). Re-acquire rather than reject it forever.
+            if cand is not None and may_resync and \
+                    self._steps(t_s, raw.seq, cand[0], cand[1], raw.seq_mod):
+                # two readings agree with each other but not with the past, and the bus does
+                # not contradict them: the sensor clock stepped (reset, resync). Re-acquire
+                # rather than reject it forever.
                 h.time_resyncs += 1
-                k = 1
                 seq_u = raw.seq if self._last is None else self._last[2] + 1
             else:
                 self._candidate = (t_s, raw.seq)
@@ -312,10 +349,29 @@ class SensorChannel:
                     h.stale += 1                   # older than what we already have
                 else:
                     h.time_jumps += 1
-                return None
-        else:
-            h.dropouts += k - 1
+                return ()
         self._candidate = None
+        s = self._judge(raw, t_s, seq_u)
+        if held is None:
+            return () if s is None else (s,)
+        return tuple(x for x in (held, s) if x is not None)
+
+    def release_held(self, bus_ok: bool) -> tuple[Sample, ...]:
+        """The bus just got its time reference: judge a held first reading against it."""
+        if self._held is None or self._last is not None:
+            return ()
+        raw, t_s = self._held
+        self._held = None
+        if not bus_ok:
+            self.health.time_jumps += 1
+            self._candidate = (t_s, raw.seq)
+            return ()
+        s = self._judge(raw, t_s, raw.seq)
+        return () if s is None else (s,)
+
+    def _judge(self, raw: RawReading, t_s: float, seq_u: int) -> Sample | None:
+        """Range, validity and mounting of a reading whose time is accepted."""
+        h = self.health
         self._last = (t_s, raw.seq, seq_u)
         x, y, z = raw.value_S
         valid = raw.valid and not raw.saturated
@@ -384,19 +440,34 @@ class TimeBase:
     since. So unwrapping survives any silence as long as the sensor clocks and the reader's
     clock agree to within half a wrap (21 s for CAN frames, 36 min for serial packets); a
     sensor-time speed-up (``ads sim --speed``) shortens that to half a wrap of wall time / speed.
+
+    The reference is set only by accepted samples (the first ones after each channel's first
+    two agree), moves forward only, and is re-anchored when a clock step is re-acquired. A clock
+    step may be re-acquired by a channel whose time disagrees with the bus only once the bus
+    has accepted nothing for ``quiet_s`` of wall time (a whole-bus step, e.g. a resync of the
+    heads' clocks); a single sensor whose clock is off while the others agree never is.
     """
 
     def __init__(self, t0_s: float = 0.0, clock: Callable[[], float] = time.monotonic,
-                 max_skew_s: float = 1.0):
+                 max_skew_s: float = 1.0, quiet_s: float = 2.0):
         self._clock = clock
         self.t_ref_s = float(t0_s)
         self._wall_ref = None
         self.max_skew_s = max_skew_s
+        self.quiet_s = quiet_s
+
+    @property
+    def anchored(self) -> bool:
+        return self._wall_ref is not None
 
     def predicted(self) -> float:
         if self._wall_ref is None:
             return self.t_ref_s
         return self.t_ref_s + (self._clock() - self._wall_ref)
+
+    def quiet(self) -> bool:
+        """Nothing accepted for ``quiet_s`` (or never): a clock step may be re-acquired."""
+        return self._wall_ref is None or self._clock() - self._wall_ref > self.quiet_s
 
     def place(self, raw: RawReading) -> tuple[float, bool]:
         """(t_s, agrees): the unwrapped time and whether it is within ``max_skew_s`` of the
@@ -408,9 +479,10 @@ class TimeBase:
         agrees = self._wall_ref is None or abs(t_s - pred) <= self.max_skew_s
         return t_s, agrees
 
-    def advance(self, t_s: float) -> None:
-        if self._wall_ref is None or t_s > self.t_ref_s:
+    def advance(self, t_s: float, reanchor: bool = False) -> None:
+        if reanchor or self._wall_ref is None or t_s > self.t_ref_s:
             self.t_ref_s = t_s
+        if reanchor or self._wall_ref is None or t_s >= self.t_ref_s:
             self._wall_ref = self._clock()
 
 
@@ -429,13 +501,17 @@ class SensorBus(abc.ABC):
         Monotonic wall clock, s (the reader's; tests may inject one).
     max_skew_s : float
         A sample whose time is further than this from the bus's predicted time is a time jump.
+    quiet_s : float
+        After this long (wall s) with no sample accepted, a clock step of the heads may be
+        re-acquired (see :class:`TimeBase`).
     """
 
     #: what the backend says it is, e.g. "can:virtual:chan0"
     channel_info: str = "unknown"
 
     def __init__(self, layout: SensorLayout | None = None, *, t0_s: float = 0.0,
-                 clock: Callable[[], float] = time.monotonic, max_skew_s: float = 1.0):
+                 clock: Callable[[], float] = time.monotonic, max_skew_s: float = 1.0,
+                 quiet_s: float = 2.0):
         self.layout = layout or SensorLayout.from_suite()
         self.bus_health = BusHealth()
         self.sensor_health: dict[tuple[SensorKind, int], SensorHealth] = {}
@@ -443,7 +519,7 @@ class SensorBus(abc.ABC):
         for cfg in self.layout.sensors:
             h = self.sensor_health[cfg.key] = SensorHealth()
             self._channels[cfg.key] = CHANNELS[cfg.kind](cfg, h)
-        self.timebase = TimeBase(t0_s, clock, max_skew_s)
+        self.timebase = TimeBase(t0_s, clock, max_skew_s, quiet_s)
         self._clock = clock
 
     # the hook ---------------------------------------------------------------------------------
@@ -466,22 +542,33 @@ class SensorBus(abc.ABC):
         while True:
             remaining = None if deadline is None else max(deadline - self._clock(), 0.0)
             for raw in self._recv_raw(remaining):
-                s = self._accept(raw)
-                if s is not None:
-                    out.append(s)
+                out.extend(self._accept(raw))
             if out or (deadline is not None and self._clock() >= deadline):
                 return out
 
-    def _accept(self, raw: RawReading) -> Sample | None:
+    def _accept(self, raw: RawReading) -> tuple[Sample, ...]:
         ch = self._channels.get((raw.kind, raw.sensor_id))
         if ch is None:
             self.bus_health.unknown_sensor += 1
-            return None
-        t_s, agrees = self.timebase.place(raw)
-        s = ch.accept(raw, t_s, agrees)
-        if s is not None:
-            self.timebase.advance(t_s)
-        return s
+            return ()
+        tb = self.timebase
+        t_s, agrees = tb.place(raw)
+        resyncs = ch.health.time_resyncs
+        was_anchored = tb.anchored
+        out = ch.accept(raw, t_s, agrees, was_anchored, agrees or tb.quiet())
+        if out:
+            tb.advance(out[-1].t_s, reanchor=ch.health.time_resyncs != resyncs)
+            if not was_anchored:
+                # the first confirmed sensor set the reference: the others' held first
+                # readings need not wait for their second any more
+                pred = tb.predicted()
+                for other in self._channels.values():
+                    if other is not ch and other._held is not None:
+                        # held for up to one of its periods: allow for that much age
+                        age = pred - other._held[1]
+                        ok = -tb.max_skew_s <= age <= tb.max_skew_s + other._period_s
+                        out += other.release_held(ok)
+        return out
 
     def health(self) -> dict[str, dict]:
         """``{"bus": {...}, "gyro0": {...}, "mag0": {...}, "sun0": {...}, ...}`` (counters)."""

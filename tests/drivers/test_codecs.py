@@ -257,7 +257,8 @@ def test_reader_never_raises_and_accounts_every_reading(pairs, drop):
             assert np.all(np.isnan(s.value))
     h = rx.sensor_health.values()
     judged = sum(x.samples + x.out_of_range + x.time_jumps + x.stale for x in h)
-    assert judged + rx.bus_health.unknown_sensor == readings
+    held = sum(ch._held is not None for ch in rx._channels.values())   # awaiting a second
+    assert judged + held + rx.bus_health.unknown_sensor == readings
     assert len(got) == sum(x.samples for x in h)
     assert readings >= len(pairs) - len(drop)
     rx.close()

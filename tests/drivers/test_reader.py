@@ -27,10 +27,13 @@ _chan = itertools.count()
 
 
 class FakeClock:
+    """A wall clock the test moves; every reading advances it by 10 us so deadlines expire."""
+
     def __init__(self):
         self.t = 100.0
 
     def __call__(self):
+        self.t += 1e-5
         return self.t
 
 
@@ -97,6 +100,13 @@ def test_samples_arrive_in_order_in_si_body_frame(link):
     reader = reader_f(layout=layout)
     sent, got = _pump(stream, layout, writer_f(), reader)
     assert len(got) == len(sent) == len(stream)
+    # arrival order: each sensor's samples in order; across sensors only the first reading of
+    # each sensor may come late (held until the bus has a time reference)
+    key = lambda x: (x.kind.value, x.sensor_id)          # noqa: E731
+    sent = sorted(sent, key=key)                          # stable: per-sensor order kept
+    n_late = sum(1 for i, g in enumerate(got[1:]) if g.t_s < got[i].t_s)
+    assert n_late <= len(layout.sensors)
+    got = sorted(got, key=key)
     for s, g in zip(sent, got):
         assert (g.kind, g.sensor_id, g.seq, g.valid) == (s.kind, s.sensor_id, s.seq, s.valid)
         assert g.t_s == pytest.approx(s.t_s, abs=1e-6)
@@ -137,13 +147,15 @@ def test_mounting_rotation_is_applied(link):
     layout = SensorLayout((SensorConfig(SensorKind.GYRO, 0, 20.0, 30.0, R),))
     reader = reader_f(layout=layout)
     writer = writer_f()
-    raw = SimHeads(SensorLayout((SensorConfig(SensorKind.GYRO, 0, 20.0, 30.0),))).reading(
-        Sample(SensorKind.GYRO, 0.0, np.array([0.1, 0.0, 0.0]), True, 0, 0),
-        writer.tick_s, writer.seq_mod, writer.t_mod)
-    writer.send(raw)                         # the head says +x in its own frame
+    heads = SimHeads(SensorLayout((SensorConfig(SensorKind.GYRO, 0, 20.0, 30.0),)))
+    for i in range(2):                       # the head says +x in its own frame
+        writer.send(heads.reading(Sample(SensorKind.GYRO, i * 0.05, np.array([0.1, 0.0, 0.0]),
+                                         True, 0, i), writer.tick_s, writer.seq_mod,
+                                  writer.t_mod))
     writer.flush()
-    (g,) = reader.poll(0.1)
-    assert np.allclose(g.value, [0.0, 0.1, 0.0], atol=1e-5)   # = +y in the body
+    got = reader.poll(0.1)
+    assert len(got) == 2
+    assert np.allclose(got[0].value, [0.0, 0.1, 0.0], atol=1e-5)   # = +y in the body
 
 
 def test_out_of_range_and_saturated(link):
@@ -171,15 +183,33 @@ def test_clock_step_is_reacquired_after_two_agreeing_samples():
     def raw(seq):
         return RawReading(SensorKind.GYRO, 0, seq % 256, 256, 0, 1 << 22, 1e-5, (0.0, 0.0, 0.0))
 
-    assert ch.accept(raw(0), 1.00, True) is not None
-    assert ch.accept(raw(1), 1.05, True) is not None
-    assert ch.accept(raw(2), 7.10, True) is None            # stepped by +6 s
+    assert len(ch.accept(raw(0), 1.00)) == 1
+    assert len(ch.accept(raw(1), 1.05)) == 1
+    assert ch.accept(raw(2), 7.10) == ()                   # stepped by +6 s
     assert ch.health.time_jumps == 1
-    s = ch.accept(raw(3), 7.15, True)                       # agrees with the step
-    assert s is not None and s.t_s == 7.15 and ch.health.time_resyncs == 1
-    assert ch.accept(raw(3), 7.15, True) is None and ch.health.stale == 1   # duplicate
-    assert ch.accept(raw(4), 7.20, True) is not None
-    assert ch.accept(raw(10), 7.50, True) is not None and ch.health.dropouts == 5
+    (s,) = ch.accept(raw(3), 7.15)                          # agrees with the step
+    assert s.t_s == 7.15 and ch.health.time_resyncs == 1
+    assert ch.accept(raw(3), 7.15) == () and ch.health.stale == 1   # duplicate
+    assert len(ch.accept(raw(4), 7.20)) == 1
+    assert len(ch.accept(raw(10), 7.50)) == 1 and ch.health.dropouts == 5
+    # a step the bus contradicts is never re-acquired
+    assert ch.accept(raw(11), 9.55, bus_ok=False) == ()
+    assert ch.accept(raw(12), 9.60, bus_ok=False) == ()
+    assert ch.health.time_resyncs == 1 and ch.health.time_jumps == 3
+
+
+def test_first_reading_is_held_until_the_second_confirms_it():
+    from drivers.base import GyroChannel, RawReading
+
+    ch = GyroChannel(SensorConfig(SensorKind.GYRO, 0, 20.0, 30.0))
+
+    def raw(seq):
+        return RawReading(SensorKind.GYRO, 0, seq, 256, 0, 1 << 22, 1e-5, (0.0, 0.0, 0.0))
+
+    assert ch.accept(raw(0), 16.0, anchored=False) == ()   # a jumped first timestamp
+    assert ch.accept(raw(1), 1.05, anchored=False) == ()   # disagrees: the first is dropped
+    got = ch.accept(raw(2), 1.10, anchored=False)          # confirms the second
+    assert [g.t_s for g in got] == [1.05, 1.10] and ch.health.time_jumps == 1
 
 
 def test_can_time_unwraps_across_silences_with_the_reader_clock():
@@ -191,13 +221,15 @@ def test_can_time_unwraps_across_silences_with_the_reader_clock():
     with open_sensors(f"can:virtual:{name}", layout=layout, clock=clock) as reader:
         w = CanHeadWriter(tx)
         heads = SimHeads(layout)
+        got = []
+        prev = 5.0
         for seq, t in ((0, 5.0), (1, 5.05), (2, 105.1)):
-            clock.t += t - (5.0 if seq == 0 else prev)
+            clock.t += t - prev
             prev = t
             w.send(heads.reading(Sample(SensorKind.GYRO, t, np.zeros(3), True, 0, seq),
                                  w.tick_s, w.seq_mod, w.t_mod))
-            got = reader.poll(0.05)
-            assert len(got) == 1 and got[0].t_s == pytest.approx(t, abs=1e-6)
+            got += reader.poll(0.0)           # virtual delivers at once
+        assert [g.t_s for g in got] == pytest.approx([5.0, 5.05, 105.1], abs=1e-6)
     tx.shutdown()
 
 
@@ -285,3 +317,59 @@ def test_head_mounting_is_a_rotation_with_z_along_the_boresight(n):
     R = np.asarray(head_mounting(n))
     assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
     assert np.allclose(R[:, 2], np.asarray(n) / np.linalg.norm(n))
+
+
+def _run_real_time(stream, layout, shift_of):
+    """Send ``stream`` over virtual CAN in (fake) real time, the time of each sample shifted by
+    ``shift_of(sample)`` s; return (received, reader health)."""
+    clock = FakeClock()
+    name = f"test-reader-{next(_chan)}"
+    tx = can.Bus(interface="virtual", channel=name)
+    got = []
+    with open_sensors(f"can:virtual:{name}", layout=layout, clock=clock) as reader:
+        w = CanHeadWriter(tx)
+        heads = SimHeads(layout)
+        t_first = stream[0].t_s
+        for s in stream:
+            clock.t = 100.0 + (s.t_s - t_first)
+            sent = Sample(s.kind, s.t_s + shift_of(s), s.value, s.valid, s.sensor_id, s.seq)
+            w.send(heads.reading(sent, w.tick_s, w.seq_mod, w.t_mod))
+            got += reader.poll(0.0)
+        health = reader.health()
+    tx.shutdown()
+    return got, health
+
+
+def test_a_jumped_first_timestamp_cannot_poison_the_bus_time():
+    scn, stream = _stream("orbit", seconds=5.0)
+    first = stream[0]
+    got, h = _run_real_time(stream, SensorLayout.from_scenario(scn),
+                            lambda s: 15.0 if s is first else 0.0)
+    assert len(got) == len(stream) - 1
+    assert all(abs(g.t_s - round(g.t_s * 20) / 20) < 1e-6 for g in got)   # all on the grid
+    assert h["gyro0"]["time_jumps"] == 1
+
+
+def test_a_sensor_with_a_wrong_clock_is_rejected_while_the_others_agree():
+    scn, stream = _stream("orbit", seconds=5.0)
+    got, h = _run_real_time(stream, SensorLayout.from_scenario(scn),
+                            lambda s: 5.0 if s.kind is SensorKind.MAG and s.seq >= 20 else 0.0)
+    mags = [g for g in got if g.kind is SensorKind.MAG]
+    assert [g.seq for g in mags] == list(range(20))        # none after its clock went wrong
+    assert h["mag0"]["time_jumps"] == 30 and h["mag0"]["time_resyncs"] == 0
+    assert len(got) == len(stream) - 30
+
+
+def test_a_step_of_every_clock_is_reacquired_after_the_quiet_time():
+    """All heads' clocks step by +10 s (less than half the 41.9 s CAN time wrap, beyond which
+    a step is indistinguishable from a smaller one)."""
+    scn, stream = _stream("orbit", seconds=10.0)
+    got, h = _run_real_time(stream, SensorLayout.from_scenario(scn),
+                            lambda s: 10.0 if s.t_s >= 4.0 else 0.0)
+    late = [g for g in got if g.t_s > 12.0]
+    assert late and all(abs(g.t_s - round(g.t_s * 20) / 20) < 1e-6 for g in late)
+    assert min(g.t_s for g in late) >= 14.0 + 2.0 - 0.1     # after the 2 s quiet time
+    lost = len(stream) - len(got)
+    # about the quiet time (2 s) of the whole bus, 80 samples/s, plus one per sensor
+    assert 2.0 * 80 <= lost <= 2.6 * 80 + 7
+    assert sum(d.get("time_resyncs", 0) for d in h.values()) >= 7
