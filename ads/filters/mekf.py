@@ -117,7 +117,7 @@ class AttitudeFilter:
         self.q_ib = self._x[0:4]
         self.bias_B = self._x[4:7]
         self.omega_dy_B = self._x[7:10]
-        self.omega_B = np.zeros(3)          # best rate estimate (gyro - bias, or omega_dy)
+        self._omega = np.zeros(3)           # storage of the omega_B property
         self.domega_sum_B = self._x[10:13]  # running sum of omega_dy corrections (see module doc)
         self.P = np.zeros((9, 9))
         self.n = 6
@@ -169,6 +169,13 @@ class AttitudeFilter:
     # ------------------------------------------------------------------ public API
 
     @property
+    def omega_B(self) -> np.ndarray:
+        """Best body-rate estimate (rad/s): the last gyro sample minus the bias estimate in the
+        gyro-driven mode, ``omega_dy`` in the dynamics mode (refreshed on every read)."""
+        self._refresh_omega()
+        return self._omega
+
+    @property
     def mode(self) -> str:
         if not self.initialized:
             return "init"
@@ -210,7 +217,7 @@ class AttitudeFilter:
             self.initialized = True
         else:
             self.initialized = True
-            self.omega_B[:] = (self._g_last - self.bias_B) if (omega_B is None and self._g_last is not None) \
+            self._omega[:] = (self._g_last - self.bias_B) if (omega_B is None and self._g_last is not None) \
                 else (0.0 if omega_B is None else omega_B)
 
     def propagate(self, t_s: float, gyro_B, tau_ctrl_B=None) -> None:
@@ -255,15 +262,15 @@ class AttitudeFilter:
         if self.n == 6:
             g_prev = self._g_prev if self._g_prev is not None else g
             if self._kernels is not None and not self._n_stuck:
-                self._kernels.conv_step(self._x, self.P, g, g_prev, self.omega_B, dt, self._c6)
+                self._kernels.conv_step(self._x, self.P, g, g_prev, self._omega, dt, self._c6)
             else:
                 w_mid = 0.5 * (g_prev + g) - self.bias_B
                 self._prop_conv(dt, w_mid)
-                self.omega_B[:] = g - self.bias_B
+                self._omega[:] = g - self.bias_B
             # the aid starts at an eclipse *entry*: only after the sun has been valid once
             if self._bias_aid and self._t_sun_ok > -math.inf and self.sun_invalid(t_s):
                 if self._omega_aid is None:
-                    self._omega_aid = self.omega_B.copy()   # rate estimate at eclipse entry
+                    self._omega_aid = self._omega.copy()   # rate estimate at eclipse entry
                 else:
                     self._omega_aid = self._rk4_sub(self._omega_aid, dt, tau)
                     self._fuse_gyro(g - self.bias_B - self._omega_aid, with_domega=False)
@@ -285,11 +292,11 @@ class AttitudeFilter:
                 else:
                     c["rejected"]["gyro"] += 1
                     self._step_rejected += 1
-            self.omega_B[:] = self.omega_dy_B
+            self._omega[:] = self.omega_dy_B
         else:
             self._prop_dyn(dt, tau)
             self._fuse_gyro(g - self.bias_B - self.omega_dy_B, with_domega=True)
-            self.omega_B[:] = self.omega_dy_B
+            self._omega[:] = self.omega_dy_B
         self._g_prev = self._g_last = g.copy()
         self.t_s = t_s
         P = self.P
@@ -363,7 +370,7 @@ class AttitudeFilter:
         n = self.n
         self._refresh_omega()
         return Estimate(
-            t_s=self.t_s, q_ib=self.q_ib.copy(), omega_B=self.omega_B.copy(),
+            t_s=self.t_s, q_ib=self.q_ib.copy(), omega_B=self._omega.copy(),
             bias_B=self.bias_B.copy(),
             domega_B=self.domega_sum_B.copy() if n == 9 else np.full(3, np.nan),
             P=self.P[:n, :n].copy(), mode=self.mode, nis=self._step_nis, nis_dof=self._step_dof,
@@ -377,7 +384,7 @@ class AttitudeFilter:
         """
         self._refresh_omega()
         out[0:4] = self.q_ib
-        out[4:7] = self.omega_B
+        out[4:7] = self._omega
         out[7:10] = self.bias_B
         if self.n == 9:
             out[10:13] = self.domega_sum_B
@@ -413,7 +420,7 @@ class AttitudeFilter:
             self.P[:, DOMEGA] = 0.0
             self.P[DOMEGA, :] = 0.0
             self.P[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
-        self.omega_B[:] = self.omega_dy_B
+        self._omega[:] = self.omega_dy_B
         self.domega_sum_B[:] = 0.0
         if self.initialized and self.n != 9:
             self.counters["mode_switches"] += 1
@@ -658,9 +665,9 @@ class AttitudeFilter:
 
     def _refresh_omega(self) -> None:
         if self.n == 9:
-            self.omega_B[:] = self.omega_dy_B
+            self._omega[:] = self.omega_dy_B
         elif self._g_last is not None and self.initialized:
-            self.omega_B[:] = self._g_last - self.bias_B
+            self._omega[:] = self._g_last - self.bias_B
 
     def _count_fused(self, d2: float, dof: int) -> None:
         self._step_fused += 1
