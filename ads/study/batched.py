@@ -599,6 +599,15 @@ class BatchedFilter:
         return idx[keep]
 
     # ------------------------------------------------------------------ outputs
+    def refresh_omega(self) -> None:
+        """The rate estimate as the single-run filter reports it when read (``estimate()``):
+        ``omega_dy`` in the 9-state dynamics mode, else the newest gyro sample minus the bias."""
+        ini = self.initialized
+        dyn = self.n9 & ~self._fused
+        self.omega_B[:] = np.where(dyn[:, None], self.omega_dy_B,
+                                   np.where((ini & self.has_g)[:, None], self.g_last - self.bias_B,
+                                            self.omega_B))
+
     def sigma_att(self) -> np.ndarray:
         """(N, 3) 1-sigma attitude error per body axis, rad."""
         return np.sqrt(np.diagonal(self.P[:, ATT, ATT], axis1=-2, axis2=-1))
@@ -647,6 +656,7 @@ def _feed(f, sim, k: int, reps: int) -> None:
     if sim.sun_row[k]:
         sun = tile(sim.sun_B[:, k])
         f.update_sun(t, sun, tile(sim.sun_I[:, k]), np.all(np.isfinite(sun), axis=-1))
+    f.refresh_omega()
 
 
 def run_single(name: str, tuning: FilterTuning, sim, run: int, fast: bool = True):
@@ -675,7 +685,11 @@ def run_single(name: str, tuning: FilterTuning, sim, run: int, fast: bool = True
             sun = sim.sun_B[run, k]
             f.update_sun(t, sun, sim.sun_I[run, k], valid=bool(np.all(np.isfinite(sun))))
         if f.initialized:
-            q[k], w[k], b[k] = f.q_ib, f.omega_B, f.bias_B
+            if hasattr(f, "estimate"):
+                e = f.estimate()            # reads the state as the flight loop does
+                q[k], w[k], b[k] = e.q_ib, e.omega_B, e.bias_B
+            else:
+                q[k], w[k], b[k] = f.q_ib, f.omega_B, f.bias_B
             s[k] = np.sqrt(np.diag(f.P)[:3])
     return q, w, b, s, f
 

@@ -80,6 +80,7 @@ class FusedFilter:
 
     @property
     def omega_B(self) -> np.ndarray:
+        self._b.refresh_omega()
         return self._b.omega_B[0]
 
     @property
