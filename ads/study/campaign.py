@@ -181,7 +181,7 @@ class _Progress:
                 tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
                 self.bar = tqdm(total=total, desc=desc, unit="step", unit_scale=True,
                                 file=sys.stderr, dynamic_ncols=True, smoothing=0.1,
-                                mininterval=0.5 if tty else 15.0)
+                                mininterval=0.5 if tty else 15.0, miniters=1)
 
     def update(self, n: int) -> None:
         if self.bar is not None and n > 0:
