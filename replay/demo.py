@@ -127,12 +127,13 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
         sup.stop_all([sim, ground])
         if ground.poll() not in (0, -signal.SIGINT, 130):
             raise DemoError(f"ads ground failed ({ground.poll()}): see {ground.log}")
-    except KeyboardInterrupt:
+    except BaseException as exc:
+        # a second Ctrl-C must not cut the shutdown short and orphan a child
+        for s in old:
+            signal.signal(s, lambda *_: None)
         sup.stop_all([c for c in (sim, fly, ground) if c is not None])
-        say(f"ads demo: stopped; files kept in {out}")
-        raise
-    except BaseException:
-        sup.stop_all([c for c in (sim, fly, ground) if c is not None])
+        if isinstance(exc, KeyboardInterrupt):
+            say(f"ads demo: stopped; files kept in {out}")
         raise
     finally:
         for s, h in old.items():
