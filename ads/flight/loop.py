@@ -21,12 +21,13 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    only when no head gave a valid sample for ``sensors.sun.valid_window_s`` (or every head fell
    silent); the hybrid filter then switches to its dynamics-aided mode (paper Fig. 1).
 3. **Watchdog** (sensor time): a sensor with no sample for its ``watchdog_s`` while others go on
-   is *silent*: STATUSTEXT, its ``ADS_SENSOR_STATUS.health``, a flag in ``ADS_FILTER_STATUS``,
-   HEARTBEAT ``system_status`` CRITICAL while the gyro or magnetometer is silent. All sun heads
-   silent forces the sun invalid (eclipse mode). With no sample at all for ``wall_watchdog_s``
-   (wall time: sensor time itself has stopped) every sensor is declared silent. While the gyro
-   is silent the filter is not propagated and vector samples are not fused (they would be fused
-   at a stale filter time); they are counted in ``ADS_SENSOR_STATUS.invalid``.
+   (and nothing from it for ``loop.reorder_hold_wall_s`` of wall time) is *silent*: STATUSTEXT,
+   its ``ADS_SENSOR_STATUS.health``, a flag in ``ADS_FILTER_STATUS``, HEARTBEAT
+   ``system_status`` CRITICAL while the gyro or magnetometer is silent. All sun heads silent
+   forces the sun invalid (eclipse mode). With no sample at all for ``wall_watchdog_s`` (wall
+   time: sensor time itself has stopped) every sensor is declared silent. While the gyro is
+   silent the filter is not propagated and vector samples are not fused (they would be fused at
+   a stale filter time); they are counted in ``ADS_SENSOR_STATUS.invalid``.
 4. **Telemetry**: the estimate at ``link.rates_hz.estimate`` and the status at ``status``, both in
    sensor time (every simulated second is covered equally at any speed-up); HEARTBEAT at
    ``heartbeat`` in wall time (it says the process is alive); STATUSTEXT and an immediate status
@@ -72,7 +73,8 @@ SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 class SensorTrack:
     """Per-head bookkeeping: the telemetry status record plus watchdog state."""
 
-    __slots__ = ("status", "watchdog_s", "period_s", "last_t", "newest_t", "silent", "name")
+    __slots__ = ("status", "watchdog_s", "period_s", "last_t", "newest_t", "last_rx_wall", "silent",
+                 "name")
 
     def __init__(self, kind: SensorKind, sensor_id: int, rate_hz: float, watchdog_s: float):
         self.status = codec.SensorStatus(kind=kind, sensor_id=sensor_id)
@@ -80,6 +82,7 @@ class SensorTrack:
         self.period_s = 1.0 / rate_hz
         self.last_t = math.nan       # newest processed sample time
         self.newest_t = -math.inf    # newest arrived sample time (the watermark's input)
+        self.last_rx_wall = -math.inf  # wall time of the newest arrival
         self.silent = False
         self.name = f"{kind.value}{sensor_id}"
 
@@ -242,6 +245,7 @@ class FlightLoop:
                 self.t_newest = t
             if t > tr.newest_t:
                 tr.newest_t = t
+            tr.last_rx_wall = now_wall
             if self.t_first != self.t_first:
                 self.t_first = t
             self._arrivals += 1
@@ -365,12 +369,20 @@ class FlightLoop:
 
     # ========================================================================= watchdog
     def _check_watchdogs(self, t: float) -> None:
+        """Silent: no sample for ``watchdog_s`` of sensor time while the others went on, *and*
+        nothing from it for ``reorder_hold_wall_s`` of wall time. The second condition is always
+        met at real time (the hold is shorter than any watchdog); at a 10x+ speed-up it keeps a
+        few tens of ms of transport jitter (a second of sensor time) from reading as silence."""
+        now = -math.inf
         for tr in self._track_list:
             if tr.silent:
                 continue
             last = tr.last_t if tr.last_t == tr.last_t else self.t_first
             if t - last > tr.watchdog_s:
-                self._declare_silent(tr, t - last)
+                if now == -math.inf:
+                    now = self.wall()
+                if now - tr.last_rx_wall > self._hold_wall:
+                    self._declare_silent(tr, t - last)
 
     def _declare_silent(self, tr: SensorTrack, for_s: float) -> None:
         tr.silent = True

@@ -24,12 +24,14 @@ class StreamReader:
     """A stand-in for the drivers' reader: the simulator's samples, ``per_poll`` at a time,
     optionally delayed (``delay(sample) -> extra samples of lag``) or dropped (``drop(sample)``)."""
 
-    def __init__(self, stream, per_poll=8, drop=None, delay=None):
+    def __init__(self, stream, per_poll=8, drop=None, delay=None, hold_until=None):
         self._it = iter(stream)
         self.per_poll = per_poll
         self.truth: dict[float, TruthSample] = {}
         self.drop = drop
         self.delay = delay
+        self.hold_until = hold_until   # sample -> sensor time until which it is held (or None)
+        self._burst: list[tuple[float, Sample]] = []
         self._held: list[tuple[int, Sample]] = []
         self._n = 0
         self.polls = 0
@@ -46,8 +48,13 @@ class StreamReader:
                 continue
             self._n += 1
             self.now = max(self.now, item.t_s)
+            while self._burst and self._burst[0][0] <= item.t_s:
+                out.append(self._burst.pop(0)[1])
+            until = self.hold_until(item) if self.hold_until is not None else None
             lag = self.delay(item) if self.delay is not None else 0
-            if lag:
+            if until is not None:
+                self._burst.append((until, item))
+            elif lag:
                 self._held.append((self._n + lag, item))
             else:
                 out.append(item)
@@ -57,9 +64,10 @@ class StreamReader:
                 out.append(h[1])
             if len(out) >= self.per_poll:
                 break
-        if not out and self._held:
-            out = [h[1] for h in self._held]
+        if not out and (self._held or self._burst):
+            out = [h[1] for h in self._held] + [b[1] for b in self._burst]
             self._held.clear()
+            self._burst.clear()
         return out
 
 
@@ -180,6 +188,17 @@ def test_a_burst_on_one_transport_is_merged_in_time_order(samples, scn):
     assert all(t.status.silent_events == 0 for t in loop._track_list)
 
 
+def test_jitter_at_a_speed_up_is_not_silence(samples, scn):
+    # at 20x, the sun heads' samples come in bursts 0.06 s of wall time apart (1.2 s of sensor
+    # time, more than their 1 s watchdog): held and merged, never declared silent, none late
+    def burst(s):   # held back to the end of their 1.2 s block, then all at once
+        return (int(s.t_s / 1.2) + 1) * 1.2 if s.kind is SensorKind.SUN else None
+
+    loop, _ = _run(samples, scn, speed=20.0, hold_until=burst)
+    assert all(t.status.silent_events == 0 for t in loop._track_list)
+    assert loop.lstatus.late == 0
+
+
 def test_gyro_gap_counts_missed_samples_and_time_slip(samples, scn):
     loop, _ = _run(samples, scn, drop=lambda s: s.kind is SensorKind.GYRO and 10.0 < s.t_s < 12.0)
     # 39 samples missing (10.05 .. 11.95); the step across the gap bridges 2.0 s, 1.95 s too long
@@ -189,7 +208,7 @@ def test_gyro_gap_counts_missed_samples_and_time_slip(samples, scn):
 
 def test_silent_magnetometer_trips_the_watchdog_and_recovers(samples, scn):
     link = Capture()
-    loop, _ = _run(samples, scn, link=link,
+    loop, _ = _run(samples, scn, link=link, speed=10.0,
                    drop=lambda s: s.kind is SensorKind.MAG and 15.0 <= s.t_s < 20.0)
     mag = loop.tracks[(SensorKind.MAG, 0)].status
     assert mag.silent_events == 1 and mag.health == "ok"
@@ -204,7 +223,8 @@ def test_silent_magnetometer_trips_the_watchdog_and_recovers(samples, scn):
 
 def test_all_sun_heads_silent_switch_the_hybrid_to_eclipse(samples, scn):
     link = Capture()
-    loop, _ = _run(samples, scn, link=link, drop=lambda s: s.kind is SensorKind.SUN and s.t_s >= 20.0)
+    loop, _ = _run(samples, scn, link=link, speed=10.0,
+                   drop=lambda s: s.kind is SensorKind.SUN and s.t_s >= 20.0)
     assert loop.filter.mode == "eclipse"
     assert loop.fstatus.flags & codec.mavlink.ADS_STATUS_FLAGS_SUN_SILENT
     texts = link.texts()
