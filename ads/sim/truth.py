@@ -315,12 +315,25 @@ def simulate_batch(scenario, seeds: Sequence, keep_heads: bool = False,
     """Simulate runs ``seeds`` together; arrays ``(N, K, ...)`` (see :class:`SimResult`)."""
     eng = _Engine(_resolve(scenario), seeds, keep_heads)
     rows = max(1, int(round(chunk_s * eng.scn.gyro_hz)))
-    parts = list(eng.chunks(rows))
-    cat = {k: np.concatenate([p[k] for p in parts], axis=1) for k in _PER_RUN}
-    shared = {k: np.concatenate([p[k] for p in parts], axis=0) for k in _SHARED}
-    N = eng.N
-    heads = np.concatenate([p["sun_heads_B"] for p in parts], axis=1) if keep_heads else None
-    t = np.concatenate([p["t"] for p in parts])
+    N, K = eng.N, eng.K_total
+    cat: dict = {}
+    shared: dict = {}
+    heads = None
+    t = np.empty(K)
+    for c in eng.chunks(rows):          # fill preallocated arrays: no second copy of the run
+        k0, k1 = eng.k - c["t"].shape[0], eng.k
+        if not cat:
+            cat = {f: np.empty((N, K) + c[f].shape[2:], c[f].dtype) for f in _PER_RUN}
+            shared = {f: np.empty((K,) + c[f].shape[1:], c[f].dtype) for f in _SHARED}
+            if keep_heads:
+                heads = np.empty((N, K) + c["sun_heads_B"].shape[2:])
+        for f in _PER_RUN:
+            cat[f][:, k0:k1] = c[f]
+        for f in _SHARED:
+            shared[f][k0:k1] = c[f]
+        if keep_heads:
+            heads[:, k0:k1] = c["sun_heads_B"]
+        t[k0:k1] = c["t"]
     return SimResult(
         t=t,
         sun_I=np.broadcast_to(shared["sun_I"], (N,) + shared["sun_I"].shape),
