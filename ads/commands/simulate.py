@@ -34,6 +34,8 @@ def add_arguments(p) -> None:
                         "orbit (the file's lines starting '1 ' and '2 '; give --epoch near its epoch)")
     p.add_argument("--field", default=None, help="igrf | tilted-dipole | dipole")
     p.add_argument("--disturbance", default=None, help="sinusoid | physical | none")
+    p.add_argument("--control", default=None, metavar="TX,TY,TZ",
+                   help="known constant control torque, N m, body (written to the tau_* columns)")
     p.add_argument("--out", required=True, help="output CSV path")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
 
@@ -58,9 +60,15 @@ def run(args) -> int:
 
     try:
         tle = _read_tle(args.tle) if args.tle else None
+        control = None
+        if args.control:
+            control = tuple(float(x) for x in args.control.split(","))
+            if len(control) != 3:
+                raise ValueError(f"--control needs three comma-separated values, got {args.control!r}")
         scn = get_scenario(args.scenario, tau_Nm=args.tau, duration_s=args.duration, tle=tle,
                            grade=args.grade, gyro_hz=args.gyro_hz, mag_hz=args.mag_hz,
                            sun_hz=args.sun_hz, field=args.field, disturbance=args.disturbance,
+                           control_Nm=control,
                            epoch=parse_epoch(args.epoch) if args.epoch else None)
     except (ValueError, OSError) as exc:
         print(f"ads simulate: {exc}")

@@ -80,3 +80,20 @@ def test_simulate_with_a_tle(tmp_path):
     bad.write_text("nothing here\n")
     p = _run("--scenario", "orbit", "--tle", str(bad), "--out", str(tmp_path / "b.csv"))
     assert p.returncode == 2 and "no two-line element set" in p.stdout
+
+
+def test_simulate_with_a_known_control_torque(tmp_path):
+    out = tmp_path / "c.csv"
+    p = _run("--scenario", "paper-1000s", "--duration", "20", "--disturbance", "none",
+             "--control", "1e-6,0,-2e-6", "--out", str(out), "--quiet")
+    assert p.returncode == 0, p.stdout + p.stderr
+    log = read_log(out)
+    np.testing.assert_array_equal(log.tau_B, np.tile([1e-6, 0.0, -2e-6], (200, 1)))
+    # the torque acted: Euler's equation with J and the known torque predicts the rate change
+    J = np.array([0.003, 0.007, 0.008])
+    w = log.omega_B
+    wdot = (w[2:] - w[:-2]) / 0.2
+    pred = (np.cross(-w[1:-1], J * w[1:-1]) + log.tau_B[1:-1]) / J
+    np.testing.assert_allclose(wdot, pred, atol=1e-7)
+    p = _run("--scenario", "paper-1000s", "--control", "1,2", "--out", str(tmp_path / "x.csv"))
+    assert p.returncode == 2 and "three comma-separated" in p.stdout
