@@ -124,7 +124,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
         if fly.poll() != 0:
             raise DemoError(f"ads fly failed ({fly.poll()}): see {fly.log}\n{fly.text()[-800:]}")
         time.sleep(GROUND_DRAIN_S)
-        sup.stop_all([sim, ground])
+        sup.stop_all([ground, sim])      # the ground first: a lingering sim must not make it
+        #                                  see the silence after the pass as a lost link
         if ground.poll() not in (0, -signal.SIGINT, 130):
             raise DemoError(f"ads ground failed ({ground.poll()}): see {ground.log}")
     except BaseException as exc:
