@@ -62,6 +62,9 @@ __all__ = [
     "aerodynamic_B",
     "solar_pressure_B",
     "physical_torque_B",
+    "drag_force",
+    "srp_force",
+    "surface_torque_B",
     "sinusoid_B",
 ]
 
@@ -184,21 +187,35 @@ def magnetic_B(m_B: np.ndarray, B_B: np.ndarray) -> np.ndarray:
     return _cross(m_B, B_B)
 
 
+def drag_force(v_hat: np.ndarray, p: DisturbanceParams = TABLE2, speed_m_s=None) -> np.ndarray:
+    """``-1/2 rho Cd A V^2 v_hat`` (N), in the frame ``v_hat`` is given in; ``(..., 3)``."""
+    V = p.V_m_s if speed_m_s is None else np.asarray(speed_m_s, dtype=float)[..., None]
+    return -0.5 * p.rho_kg_m3 * p.Cd * p.A_m2 * V ** 2 * np.asarray(v_hat, dtype=float)
+
+
+def srp_force(s_hat: np.ndarray, lit, p: DisturbanceParams = TABLE2) -> np.ndarray:
+    """``-(Fs/c) As (1+q) s_hat * lit`` (N, normal incidence), in the frame of ``s_hat``."""
+    k = -(p.Fs_W_m2 / p.c_m_s) * p.As_m2 * (1 + p.q_reflect)
+    return k * np.asarray(s_hat, dtype=float) * np.asarray(lit, dtype=float)[..., None]
+
+
+def surface_torque_B(F_B: np.ndarray, p: DisturbanceParams = TABLE2,
+                     r_cp_B: np.ndarray | None = None) -> np.ndarray:
+    """``r_cp x F_B`` (N m): a force at the centre of pressure, cp-cg along body +x by default."""
+    r_cp = np.array([p.cp_cg_m, 0.0, 0.0]) if r_cp_B is None else r_cp_B
+    return _cross(r_cp, F_B)
+
+
 def aerodynamic_B(v_hat_B: np.ndarray, p: DisturbanceParams = TABLE2, speed_m_s=None,
                   r_cp_B: np.ndarray | None = None) -> np.ndarray:
     """Drag torque ``r_cp x (-1/2 rho Cd A V^2 v_hat_B)`` (N m); ``r_cp`` default cp-cg along +x."""
-    V = p.V_m_s if speed_m_s is None else np.asarray(speed_m_s, dtype=float)[..., None]
-    r_cp = np.array([p.cp_cg_m, 0.0, 0.0]) if r_cp_B is None else r_cp_B
-    F = -0.5 * p.rho_kg_m3 * p.Cd * p.A_m2 * V ** 2 * v_hat_B
-    return _cross(r_cp, F)
+    return surface_torque_B(drag_force(v_hat_B, p, speed_m_s), p, r_cp_B)
 
 
 def solar_pressure_B(s_hat_B: np.ndarray, lit, p: DisturbanceParams = TABLE2,
                      r_cp_B: np.ndarray | None = None) -> np.ndarray:
     """SRP torque ``r_cp x (-(Fs/c) As (1+q) s_hat_B) * lit`` (N m); ``lit`` 0..1."""
-    r_cp = np.array([p.cp_cg_m, 0.0, 0.0]) if r_cp_B is None else r_cp_B
-    F = -(p.Fs_W_m2 / p.c_m_s) * p.As_m2 * (1 + p.q_reflect) * s_hat_B
-    return _cross(r_cp, F) * np.asarray(lit, dtype=float)[..., None]
+    return surface_torque_B(srp_force(s_hat_B, lit, p), p, r_cp_B)
 
 
 def physical_torque_B(r_hat_B, R_m, v_hat_B, speed_m_s, s_hat_B, lit, B_B, m_B, J_diag,

@@ -58,7 +58,8 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from ads.config import SNUSAT1, suite
-from ads.models.disturbance import TABLE2, physical_torque_B
+from ads.models.disturbance import (TABLE2, drag_force, gravity_gradient_B, magnetic_B,
+                                    srp_force, surface_torque_B)
 from ads.models.environment import Environment
 from ads.models.sensors import GyroModel, MagModel, SunHeads, combine_sun_heads
 from ads.rotations import random_quat, rotate_inverse
@@ -173,15 +174,22 @@ class _Engine:
         scn = self.scn
         return (scn.tau_Nm * np.sin(2.0 * math.pi * scn.dist_freq_hz * t + self.phase)) * self.u
 
-    def _physical(self, y: np.ndarray, env, j: int) -> np.ndarray:
+    def _physical_env(self, env) -> dict:
+        """The attitude-independent part of the physical torques for a chunk, ``(K, ...)``."""
+        R = np.linalg.norm(env.r_I, axis=-1)
+        V = np.linalg.norm(env.v_I, axis=-1)
+        # drag and solar pressure both act at the centre of pressure: one ECI force vector
+        F_I = drag_force(env.v_I / V[:, None], TABLE2, V) + srp_force(env.sun_I, env.lit, TABLE2)
+        # (K, 3 vectors, 3): position direction, field, surface force, rotated together below
+        vecs = np.stack([env.r_I / R[:, None], env.mag_I, F_I], axis=1)
+        return {"R": R, "vecs": vecs}
+
+    def _physical(self, y: np.ndarray, pe: dict, j: int) -> np.ndarray:
         """The four physical torques (3, N) at the state ``y`` and environment row ``j``."""
-        q = y[:4].T                                                    # (N, 4)
-        R = float(np.linalg.norm(env.r_I[j]))
-        V = float(np.linalg.norm(env.v_I[j]))
-        vecs = np.stack([env.r_I[j] / R, env.v_I[j] / V, env.sun_I[j], env.mag_I[j]])  # (4, 3)
-        body = rotate_inverse(q[:, None, :], vecs[None, :, :])          # (N, 4, 3)
-        tau = physical_torque_B(body[:, 0], R, body[:, 1], V, body[:, 2], env.lit[j],
-                                body[:, 3], self.m_dip.T, self.J)
+        body = rotate_inverse(y[:4].T[:, None, :], pe["vecs"][j][None, :, :])   # (N, 3, 3)
+        tau = (gravity_gradient_B(body[:, 0], pe["R"][j], self.J)
+               + magnetic_B(self.m_dip.T, body[:, 1])
+               + surface_torque_B(body[:, 2], TABLE2))
         return np.ascontiguousarray(tau.T)
 
     # q_dot = 1/2 Xi(q) omega, Xi(q) = [[-q1,-q2,-q3],[q0,-q3,q2],[q3,q0,-q1],[-q2,q1,q0]]
@@ -231,12 +239,13 @@ class _Engine:
         taus = np.empty((K, 3, self.N))
         mode = scn.disturbance
         zero = np.zeros((3, self.N))
+        pe = self._physical_env(env) if mode == "physical" else None
         y = self.y
         for j in range(K):
             tj = float(t[j])
             states[j] = y
             if mode == "physical":
-                tau_hold = self._physical(y, env, j)     # held over the base step (module doc)
+                tau_hold = self._physical(y, pe, j)      # held over the base step (module doc)
                 taus[j] = tau_hold
             elif mode == "none":
                 tau_hold = taus[j] = zero
