@@ -161,23 +161,26 @@ def _number(cell: str) -> float:
     return float(s)
 
 
-def _find_bad_line(path: str, lines: list[str], numbers: list[int], header: list[str],
-                   check: set) -> None:
-    """Walk the data lines in Python and raise the error for the first bad one."""
+def _parse_python(path: str, lines: list[str], numbers: list[int], header: list[str],
+                  use: list[int]) -> np.ndarray:
+    """The slow, exact path: parse cell by cell, raising for the first bad line.
+
+    Used only when numpy's tokenizer refused the file: either a line is bad (the error names
+    it) or the file has a legal form the fast path does not handle (whitespace-only cells).
+    """
     n = len(header)
-    for text, lineno in zip(lines, numbers):
+    out = np.empty((len(lines), len(use)))
+    for r, (text, lineno) in enumerate(zip(lines, numbers)):
         cells = text.rstrip("\r").split(",")
         if len(cells) != n:
             raise SensorLogError(path, lineno, f"expected {n} fields (header), found {len(cells)}")
-        for name, cell in zip(header, cells):
-            if name not in check:
-                continue
+        for k, i in enumerate(use):
             try:
-                _number(cell)
+                out[r, k] = _number(cells[i])
             except ValueError:
-                raise SensorLogError(path, lineno,
-                                     f"column {name!r}: not a number: {cell.strip()!r}") from None
-    raise SensorLogError(path, None, "could not parse the file (no single bad line found)")
+                raise SensorLogError(path, lineno, f"column {header[i]!r}: not a number: "
+                                     f"{cells[i].strip()!r}") from None
+    return out
 
 
 def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLUMNS) -> SensorLog:
@@ -272,8 +275,7 @@ def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLU
                 raise ValueError("field count")
         except ValueError:
             lines = body.decode("utf-8", errors="replace").split("\n")
-            _find_bad_line(path, lines, list(numbers), header, set(used))
-            raise  # pragma: no cover  (_find_bad_line always raises)
+            arr = _parse_python(path, lines, list(numbers), header, use)
     else:
         arr = np.empty((0, len(use)))
 

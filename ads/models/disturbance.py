@@ -131,7 +131,11 @@ def table3(p: DisturbanceParams = TABLE2) -> list[dict]:
     Returns a list of rows ``{"model", "computed_Nm", "paper_Nm", "ratio", "note"}`` for
     gravity_gradient, solar_pressure, magnetic, aerodynamic and total (the sum of the
     computed magnitudes, an upper bound since the torques need not be parallel). The notes
-    state the discrepancies listed in the module docstring.
+    state the discrepancies of the paper (module docstring): R0 = 6728.137 km is 350 km, not
+    380 km, altitude; Table 3's gg and magnetic values need R0 ~ 6860-6880 km; eq. (16)'s
+    ``2M/R0`` must be ``2M/R0^3``; Table 3's aero value lacks eq. (17)'s 1/2; eq. (15) takes
+    cos(i) = 1; Table 2's V = 7.61 km/s is not the circular 7.68 km/s (380 km); the sinusoid's
+    1.85e-4 Hz is not the orbital 1.81e-4 Hz (380 km) / 1.82e-4 Hz (6728.137 km).
     """
     R0_km = p.R0_m / 1e3
     r_match = (3 * p.mu_m3_s2 / 2 * abs(p.Iz_kg_m2 - p.Ix_kg_m2) * math.sin(2 * p.theta_rad)

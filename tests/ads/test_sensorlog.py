@@ -72,6 +72,18 @@ def test_empty_and_nan_cells_comments_crlf_and_extra_text_columns(tmp_path):
     assert log.q_ib is None and log.eclipse is None
 
 
+def test_whitespace_cells_nan_spellings_and_t_not_first(tmp_path):
+    cols = list(REQUIRED_COLUMNS[1:]) + ["t"]
+    rows = ["1,2,3, , ,\t,NaN,nan,NAN,0.5", "1,2,3,4,5,6,0,0,1,0.7"]
+    log = read_log(_write(tmp_path / "w.csv", ",".join(cols) + "\n" + "\n".join(rows) + "\n"))
+    np.testing.assert_array_equal(log.t, [0.5, 0.7])
+    assert np.isnan(log.mag_B[0]).all() and np.isnan(log.sun_B[0]).all()
+    np.testing.assert_array_equal(log.sun_B[1], [0, 0, 1])
+    rows = [",2,3,4,5,6,7,8,9,0.1"]
+    log = read_log(_write(tmp_path / "l.csv", ",".join(cols) + "\n" + "\n".join(rows)))
+    assert np.isnan(log.gyro_B[0, 0]) and log.gyro_B[0, 1] == 2.0
+
+
 def test_missing_required_column_names_header_line(tmp_path):
     cols = [c for c in REQUIRED_COLUMNS if c != "mag_y"]
     p = _write(tmp_path / "m.csv", "# x: 1\n" + ",".join(cols) + "\n" + ",".join(["0"] * len(cols)))
