@@ -157,6 +157,10 @@ class BatchedFilter:
         self.fused = np.zeros(N, dtype=int)
         self.resets = np.zeros(N, dtype=int)
         self.iterated = np.zeros(N, dtype=int)
+        # Runs whose numbers broke down (singular innovation covariance, non-finite state): the
+        # single-run filter would raise or carry NaN; here the run is frozen, counted and scored
+        # as lost (180 deg) so one bad run cannot stop a campaign.
+        self.dead = np.zeros(N, dtype=bool)
         self.rejected = {"sun": np.zeros(N, dtype=int), "mag": np.zeros(N, dtype=int),
                          "gyro": np.zeros(N, dtype=int)}
 
@@ -279,7 +283,7 @@ class BatchedFilter:
             if not init.any():
                 return
         dt = t_s - self.t_s
-        act = init & (dt > 0.0)
+        act = init & (dt > 0.0) & ~self.dead
         if not act.any():
             return
         self.steps[act] += 1
@@ -327,6 +331,11 @@ class BatchedFilter:
         self.g_prev[act] = g[act]
         self.g_last[act] = g[act]
         self.t_s[act] = t_s
+        broken = act & ~(np.isfinite(self.q_ib).all(axis=1)
+                         & np.isfinite(np.diagonal(self.P, axis1=-2, axis2=-1)).all(axis=1))
+        if broken.any():
+            self.dead |= broken
+            act = act & ~broken
         sig = np.sqrt(np.max(np.diagonal(self.P[:, ATT, ATT], axis1=-2, axis2=-1), axis=-1))
         div = act & (sig > self.tuning.sigma_att_limit_rad)
         if div.any():
@@ -427,7 +436,23 @@ class BatchedFilter:
         """
         sl = _contiguous(idx)
         P = self.P[sl, :n, :n] if isinstance(sl, slice) else self.P[sl][:, :n, :n]
-        K, S = eq.kalman_gain(P, H, R)
+        try:
+            K, S = eq.kalman_gain(P, H, R)
+        except np.linalg.LinAlgError:
+            # Find the runs whose innovation covariance is singular, retire them, redo the rest.
+            S = H @ P @ np.swapaxes(H, -1, -2) + R
+            bad = ~np.isfinite(S).all(axis=(1, 2)) | (np.abs(np.linalg.det(S)) < 1e-300)
+            self.dead[idx[bad]] = True
+            keep = ~bad
+            ok = np.zeros(idx.size, dtype=bool)
+            d2 = np.full(idx.size, np.inf)
+            if keep.any():
+                sub = idx[keep]
+                Hs = H if H.ndim == 2 else H[keep]
+                Rs = R if R.ndim == 2 else R[keep]
+                it = None if iterate is None else tuple(a[keep] for a in iterate)
+                ok[keep], d2[keep] = self._update(sub, n, Hs, Rs, y[keep], gate, it)
+            return ok, d2
         d2 = eq.nis(y, S)
         ok = d2 <= gate
         if ok.any():
@@ -537,6 +562,7 @@ class BatchedFilter:
     def update_mag(self, t_s: float, mag_B: np.ndarray, mag_I: np.ndarray) -> None:
         """Fuse a magnetometer sample per run (T, body) with the field model (T, ECI), eq. (5)."""
         b, r, nb, ok = self._unit_pair(np.asarray(mag_B, float), np.asarray(mag_I, float))
+        ok &= ~self.dead
         idx = np.flatnonzero(ok)
         if idx.size == 0:
             return
@@ -559,7 +585,7 @@ class BatchedFilter:
         valid = np.asarray(valid, dtype=bool)
         self.sun_flag[~valid] = False
         b, r, _, ok = self._unit_pair(np.asarray(sun_B, float), np.asarray(sun_I, float))
-        ok &= valid
+        ok &= valid & ~self.dead
         # Attitude-independent consistency with the last magnetometer sample: the sample itself
         # within the pair window, else (initialised runs) the sample carried to now by the
         # filter's own attitude change, if it is at most consistency_window_s old.
@@ -730,7 +756,7 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
     for k in range(K):
         _feed(f, sim, k, reps)
         q_true = sim.q_ib[:, k] if reps == 1 else np.tile(sim.q_ib[:, k], (reps, 1))
-        e = np.where(f.initialized, attitude_error_angle(q_true, f.q_ib), math.pi) / DEG
+        e = np.where(f.initialized & ~f.dead, attitude_error_angle(q_true, f.q_ib), math.pi) / DEG
         for w, win in wins.items():
             wk = win[:, k]
             if wk.any():
@@ -746,7 +772,8 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
             progress(N * every)
     if progress is not None:
         progress(N * (K % every))
-    res = {"rejected": sum(f.rejected.values()).reshape(reps, n), "resets": f.resets.reshape(reps, n)}
+    res = {"rejected": sum(f.rejected.values()).reshape(reps, n), "resets": f.resets.reshape(reps, n),
+           "broken": f.dead.reshape(reps, n)}
     for w, win in wins.items():
         tag = "" if w == "eclipse" else f"@{w}"
         res["max_deg" + tag] = mx[w].reshape(reps, n)

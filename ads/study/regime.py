@@ -52,7 +52,7 @@ GRADE_LABEL = {"tactical": "tactical MEMS", "default": "industrial MEMS",
                "low-cost": "consumer MEMS (x10)"}
 TAUS = (1e-8, 1e-7, 5e-7, 1e-6)
 ECLIPSES_S = (300.0, 900.0, 2100.0)
-Q_GRID = (1e-9, 1e-7, 1e-5, 1e-3)
+Q_GRID = (1e-8, 1e-6, 1e-4)
 FILTERS = ("conventional", "bias-aided", "dynamics", "hybrid", "fused")
 SUN_S = 300.0
 

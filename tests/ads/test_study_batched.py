@@ -73,3 +73,19 @@ def test_unknown_filter_and_bad_q_dy_raise():
         B.BatchedFilter("kalman", tu, 2)
     with pytest.raises(ValueError, match="q_dy"):
         B.BatchedFilter("dynamics", tu, 2, q_dy=[-1.0, 1.0])
+
+
+def test_a_broken_run_is_retired_not_fatal(sim):
+    """A run whose covariance turns non-finite is frozen and counted; the others go on."""
+    f = B.BatchedFilter("dynamics", B.tuning_for(SCN), 3)
+    for k in range(25):
+        B._feed(f, sim, k, 1)
+    f.P[1, 0, 0] = np.nan
+    for k in range(25, 60):
+        B._feed(f, sim, k, 1)
+    assert f.dead.tolist() == [False, True, False]
+    assert np.all(np.isfinite(f.q_ib[[0, 2]])) and np.all(np.isfinite(f.P[[0, 2]]))
+    ref = B.BatchedFilter("dynamics", B.tuning_for(SCN), 3)
+    for k in range(60):
+        B._feed(ref, sim, k, 1)
+    np.testing.assert_allclose(f.q_ib[[0, 2]], ref.q_ib[[0, 2]], atol=1e-12)
