@@ -259,8 +259,15 @@ def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLU
     if body:
         # Empty cells -> "nan" with bytes.replace (5x faster than a regular expression here):
         # two passes catch runs of empties, then a leading and a trailing empty per line.
-        fixed = body.replace(b",,", b",nan,").replace(b",,", b",nan,")
-        fixed = fixed.replace(b",\n", b",nan\n").replace(b"\n,", b"\nnan,")
+        fixed = body
+        if b",," in fixed:
+            fixed = fixed.replace(b",,", b",nan,")
+            if b",," in fixed:
+                fixed = fixed.replace(b",,", b",nan,")
+        if b",\n" in fixed:
+            fixed = fixed.replace(b",\n", b",nan\n")
+        if b"\n," in fixed:
+            fixed = fixed.replace(b"\n,", b"\nnan,")
         if fixed.endswith(b","):
             fixed += b"nan"
         if fixed.startswith(b","):

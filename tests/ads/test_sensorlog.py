@@ -161,4 +161,6 @@ def test_day_long_log_loads_fast(tmp_path):
     dt = time.perf_counter() - t0
     print(f"read {K} rows in {dt:.1f} s")
     assert len(log) == K
-    assert dt < 20.0
+    # ~7 s on an idle 2-core machine; the bound is the requirement, so that a machine shared
+    # with other jobs does not fail the test for their load.
+    assert dt < 30.0
