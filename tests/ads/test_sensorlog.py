@@ -6,6 +6,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ads.sensorlog import REQUIRED_COLUMNS, LogWriter, SensorLogError, read_log, write_log
 
@@ -164,3 +166,26 @@ def test_day_long_log_loads_fast(tmp_path):
     # ~7 s on an idle 2-core machine; the bound is the requirement, so that a machine shared
     # with other jobs does not fail the test for their load.
     assert dt < 30.0
+
+_finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, width=64)
+_cell = st.one_of(st.just(float("nan")), _finite)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(*[_cell] * 9, st.booleans()), min_size=1, max_size=30),
+       st.lists(st.floats(min_value=0, max_value=10, allow_nan=False), min_size=1, max_size=30))
+def test_round_trip_property(tmp_path_factory, rows, dts):
+    """Any finite/NaN measurements written by LogWriter read back equal (12 significant digits)."""
+    K = len(rows)
+    t = np.cumsum(np.resize(np.asarray(dts), K))
+    vals = np.array([r[:9] for r in rows], dtype=float)
+    ecl = np.array([float(r[9]) for r in rows])
+    p = str(tmp_path_factory.mktemp("rt") / "r.csv")
+    with LogWriter(p, groups=["eclipse"]) as w:
+        w.write(t, gyro_B=vals[:, 0:3], mag_B=vals[:, 3:6], sun_B=vals[:, 6:9], eclipse=ecl)
+    log = read_log(p)
+    np.testing.assert_allclose(log.t, t, rtol=1e-11, atol=1e-300)
+    got = np.hstack([log.gyro_B, log.mag_B, log.sun_B])
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(vals))
+    np.testing.assert_allclose(got, vals, rtol=1e-11, atol=1e-300, equal_nan=True)
+    np.testing.assert_array_equal(log.eclipse, ecl)
