@@ -142,6 +142,46 @@ def test_mean_nees_over_50_runs_in_sunlight_is_inside_the_95_percent_band():
         assert lo <= m <= hi, (k, m, (lo, hi), means)
 
 
+def test_dynamics_filter_nees_over_50_runs_is_not_overconfident():
+    """NEES of the 9-state ``[dtheta, dbias, domega]`` with the sinusoidal disturbance, 50 runs.
+
+    Measured (default Q_dy): 7.27 and 8.50 at 100 s and 200 s for seeds 200..249 (7.6-8.7 for
+    seeds 100..149) against the 95 % band [7.86, 10.21]: at or slightly below the band, i.e. the
+    random-walk model of the disturbance is a little conservative. The dangerous direction,
+    overconfidence, is asserted absent.
+    """
+    N = 50
+    scn = get_scenario("paper-1000s", duration_s=200.0, tau_Nm=5e-7)
+    sim = simulate_batch(scn, list(range(200, 200 + N)))
+    tu = FilterTuning.from_suite(suite("default", **RATES), mag_sigma_T=suite("default").mag.noise_T)
+    mag_clean = sim.mag_B - sim.mag_bias_B[:, None, :]
+    check = {1000: [], 1999: []}
+
+    class View:
+        pass
+
+    for i in range(N):
+        v = View()
+        v.t, v.sun_row, v.mag_row = sim.t, sim.sun_row, sim.mag_row
+        v.gyro_B, v.sun_B, v.mag_B = sim.gyro_B[i], sim.sun_B[i], mag_clean[i]
+        v.sun_I, v.mag_I = sim.sun_I[i], sim.mag_I[i]
+        f = make_filter("dynamics", tu)
+
+        def on_row(k, f, i=i):
+            if k in check:
+                dx = np.concatenate([r.small_angle_error(sim.q_ib[i, k], f.q_ib),
+                                     sim.bias_B[i, k] - f.bias_B,
+                                     f.omega_dy_B - sim.omega_B[i, k]])   # domega = est - true
+                check[k].append(float(dx @ np.linalg.solve(f.P, dx)))
+
+        feed(f, v, on_row=on_row)
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 9 * N) / N
+    means = {k: float(np.mean(v)) for k, v in check.items()}
+    for k, m in means.items():
+        assert m <= hi, (k, m, (lo, hi))
+        assert m > 0.7 * lo, (k, m, (lo, hi))   # and not grossly pessimistic either
+
+
 def test_hybrid_switches_without_a_jump(sunlit):
     sim = sunlit
     f = make_filter("hybrid", TUNING)
