@@ -158,14 +158,14 @@ def test_day_long_log_loads_fast(tmp_path):
                     sun_I=rng.normal(size=(k, 3)), mag_I=rng.normal(size=(k, 3)),
                     q_ib=rng.normal(size=(k, 4)), omega_B=rng.normal(size=(k, 3)),
                     eclipse=(rng.random(k) < 0.35).astype(float))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     log = read_log(p)
-    dt = time.perf_counter() - t0
-    print(f"read {K} rows in {dt:.1f} s")
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"read {K} rows in {dt:.1f} s wall, {cpu:.1f} s CPU")
     assert len(log) == K
-    # ~7 s on an idle 2-core machine; the bound is the requirement, so that a machine shared
-    # with other jobs does not fail the test for their load.
-    assert dt < 30.0
+    # ~7 s on an idle 2-core machine. Asserted on this process's CPU time, which other jobs
+    # sharing the machine do not inflate (the wall time does, up to 3x here).
+    assert cpu < 15.0
 
 _finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, width=64)
 _cell = st.one_of(st.just(float("nan")), _finite)
