@@ -43,6 +43,13 @@ DISTURBANCES = ("sinusoid", "physical", "none")
 SUN_FACES_ALL = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
 
 
+def _utc(epoch: _dt.datetime) -> _dt.datetime:
+    """An aware UTC datetime; a naive one is taken as UTC (as the environment models do)."""
+    if epoch.tzinfo is None:
+        return epoch.replace(tzinfo=_dt.timezone.utc)
+    return epoch.astimezone(_dt.timezone.utc)
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One simulation set-up. Override fields with :meth:`with_` (``None`` values are ignored).
@@ -110,8 +117,10 @@ class Scenario:
             raise ValueError("max_step_s must be > 0")
 
     def resolve(self) -> "Scenario":
-        """Validate and fix derived values (the eclipse-relative start of ``pass``)."""
+        """Validate and fix derived values (UTC epoch, the eclipse-relative start of ``pass``)."""
         self.validate()
+        if self.epoch.tzinfo is None or self.epoch.utcoffset() != _dt.timedelta(0):
+            return replace(self, epoch=_utc(self.epoch)).resolve()
         if self.start == "before-eclipse" and self.epoch_shift_s == 0.0:
             from ads.models.environment import Environment
             import numpy as np
@@ -139,7 +148,7 @@ class Scenario:
         """The resolved configuration as ``key -> str`` for a log header."""
         m = {
             "scenario": self.name,
-            "epoch": self.epoch.astimezone(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
+            "epoch": _utc(self.epoch).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
         }
         if self.tle:
             m["orbit"] = "tle"
