@@ -103,11 +103,8 @@ def main(argv=None) -> int:
         n = 0
         for i in range(0, len(stream), 2048):
             os.write(master, stream[i:i + 2048])
-            while True:
-                got = r.poll(0.0)
-                if not got:
-                    break
-                n += len(got)
+            while r._port.in_waiting:            # drain before the pty buffer fills
+                n += len(r.poll(0.0))
         assert n == len(samples), n
         r.close()
         os.close(master)
