@@ -212,7 +212,7 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
         if tl is not None:
             tl.close()
         if rawlog is not None:
-            rawlog.close()
+            rawlog.discard_if_empty()
         raise
     loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning), reference, rawlog)
     return Flight(loop, reader, tl, rawlog)

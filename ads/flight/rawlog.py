@@ -253,6 +253,17 @@ class RawLog:
             s.flush()
             s.close()
 
+    def discard_if_empty(self) -> bool:
+        """Close, and remove the session directory if nothing but its config was written (a
+        flight that could not start). Returns True if removed."""
+        self.close()
+        if self.bytes:
+            return False
+        for p in self.session.iterdir():
+            p.unlink()
+        self.session.rmdir()
+        return True
+
     def files_of(self, stem: str) -> list[Path]:
         """The files of one stream (``"can"``, ``"serial"``, ``"samples"``) in order."""
         return sorted(self.session.glob(f"{stem}_*"))

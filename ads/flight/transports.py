@@ -50,7 +50,12 @@ class TappedCanBus(can.BusABC):
 def tapped_serial_port(url: str, baudrate: int, tap: Callable[[bytes], None] | None,
                        timeout_s: float = 0.0):
     """An open pyserial port for ``url`` (device path or pyserial URL) whose reads go to ``tap``."""
-    probe = serial.serial_for_url(url, do_not_open=True)
+    try:
+        probe = serial.serial_for_url(url, do_not_open=True)
+    except (serial.SerialException, ValueError) as exc:
+        from ads.flight.config import ConfigError
+
+        raise ConfigError(f"[serial] port = {url!r}: {exc}") from None
     base = type(probe)
 
     if tap is None:
@@ -66,5 +71,10 @@ def tapped_serial_port(url: str, baudrate: int, tap: Callable[[bytes], None] | N
         _Tapped.__name__ = f"Tapped{base.__name__}"
         port = _Tapped(None, baudrate=baudrate, timeout=timeout_s)
     port.port = url
-    port.open()
+    try:
+        port.open()
+    except (serial.SerialException, OSError, ValueError) as exc:
+        from ads.flight.config import ConfigError
+
+        raise ConfigError(f"[serial] port = {url!r}: cannot open: {exc}") from None
     return port
