@@ -292,6 +292,7 @@ class TlogEstimates:
     packets: int = 0
     received: int = 0
     lost: int = 0
+    speed: float = float("nan")   # median ADS_LOOP_STATUS.speed: sensor time per wall time
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
@@ -305,13 +306,21 @@ def tlog_estimates(path: str | os.PathLike) -> TlogEstimates:
 
     if not Path(path).is_file():
         raise FileNotFoundError(f"no such tlog: {path}")
-    t, q, sig, mode, step = [], [], [], [], []
+    t, q, sig, mode, step, speed = [], [], [], [], [], []
     stats = LinkStats()
     n = 0
     for p in packets_from_tlog(path):
         n += 1
         stats.update(p)
-        if p.kind is not PacketKind.OK or p.msg.get_type() != "ADS_ESTIMATE":
+        if p.kind is not PacketKind.OK:
+            continue
+        name = p.msg.get_type()
+        if name == "ADS_LOOP_STATUS":
+            v = codec.decode(p.msg).speed
+            if v == v and v > 0:
+                speed.append(v)
+            continue
+        if name != "ADS_ESTIMATE":
             continue
         e = codec.decode(p.msg)
         t.append(e.t_s)
@@ -322,7 +331,8 @@ def tlog_estimates(path: str | os.PathLike) -> TlogEstimates:
     snap = stats.snapshot(stats.last_recv_s)
     return TlogEstimates(np.asarray(t, dtype=float), np.asarray(q, dtype=float).reshape(-1, 4),
                          np.asarray(sig, dtype=float).reshape(-1, 3), mode,
-                         np.asarray(step, dtype=np.int64), n, snap.received, snap.lost)
+                         np.asarray(step, dtype=np.int64), n, snap.received, snap.lost,
+                         float(np.median(speed)) if speed else float("nan"))
 
 
 # --- Rerun recordings -----------------------------------------------------------------------

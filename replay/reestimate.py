@@ -77,18 +77,37 @@ class StepRecorder:
 
 
 class ReplayReader:
-    """The drivers' reader interface (``poll``, ``health``, ``close``) over a list of samples.
+    """The drivers' reader interface (``poll``, ``health``, ``close``) over a list of samples,
+    and the loop's wall clock (:meth:`wall`).
 
     ``poll`` hands out ``batch`` samples at a time; after the last it calls ``on_end`` (the
     replay stops the loop there) and returns nothing.
+
+    Wall clock (:meth:`wall`): besides housekeeping, the flight loop uses wall time for two
+    decisions: a buffered sample waits at most ``loop.reorder_hold_wall_s`` for a stalled sensor,
+    and a sensor is declared silent only if nothing came from it for that long too. The raw log
+    has no arrival times, so offline neither can be repeated as it happened. The default clock
+    (``speed`` = inf) stands still: samples are released by the sensor-time watermark only (they
+    come in the order they were processed, so the order is the same) and no sensor is declared
+    silent by wall time. That reproduces the onboard estimates whenever the onboard wall-time
+    silences changed nothing the filter saw (the demo's passes: all of them); a silence that did
+    (every sun head silent while the filter still had the sun) is the case it cannot repeat.
+    A finite ``speed`` instead runs the clock at the sensor time of the newest sample over
+    ``speed`` (the arrival times of a jitter-free transport at that speed-up).
     """
 
-    def __init__(self, samples: list, batch: int = 64, health: dict | None = None):
+    def __init__(self, samples: list, batch: int = 8, health: dict | None = None,
+                 speed: float = math.inf):
         self._samples = samples
         self._i = 0
         self.batch = batch
         self._health = health or {}
         self.on_end = None
+        self.speed = float(speed)
+        self._now = samples[0].t_s / self.speed if samples else 0.0
+
+    def wall(self) -> float:
+        return self._now
 
     def poll(self, timeout_s=0.0):
         i = self._i
@@ -97,7 +116,9 @@ class ReplayReader:
                 self.on_end()
             return []
         self._i = i + self.batch
-        return self._samples[i:i + self.batch]
+        out = self._samples[i:i + self.batch]
+        self._now = max(self._now, out[-1].t_s / self.speed)
+        return out
 
     def health(self) -> dict:
         return self._health
@@ -146,7 +167,7 @@ def flight_config(config_path: str | Path | None, filter_name: str | None = None
 
 
 def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
-                 source: str = "") -> RunResult:
+                 source: str = "", speed: float = math.inf) -> RunResult:
     """Feed ``samples`` (in the order the flight loop processed them, or any time order) to a
     :class:`~ads.flight.loop.FlightLoop` built from ``cfg`` (module docstring)."""
     from ads.filters import make_filter
@@ -165,8 +186,9 @@ def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
         recorders.append(r)
         return r
 
-    reader = ReplayReader(samples, health=decode_health)
-    loop = FlightLoop(cfg, reader, None, new_filter, onboard_reference(cfg), None)
+    reader = ReplayReader(samples, health=decode_health, speed=speed)
+    loop = FlightLoop(cfg, reader, None, new_filter, onboard_reference(cfg), None,
+                      wall=reader.wall)
 
     def stop():
         loop.stop_requested = True

@@ -65,6 +65,7 @@ def replay_sensors(log, *, filter_name: str | None = None, q_dy: float | None = 
                    label: str = "replay") -> SensorsReplay:
     """Re-run the estimator on ``log`` and compare (see ``ads replay sensors --help``)."""
     src = readers.open_raw_log(log, source)
+    onboard = readers.tlog_estimates(tlog) if tlog else None
     truth_log = None
     if src.kind == readers.KIND_CONTRACT:
         from ads.sensorlog import read_log
@@ -97,7 +98,6 @@ def replay_sensors(log, *, filter_name: str | None = None, q_dy: float | None = 
         settle = float(settle_s)
     res = SensorsReplay(str(log), src.describe(), run, truth=truth,
                         tlog=str(tlog) if tlog else None)
-    onboard = readers.tlog_estimates(tlog) if tlog else None
 
     curves, spans, truth_curve = [], [], None
     if truth_log is not None:
