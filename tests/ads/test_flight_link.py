@@ -150,3 +150,46 @@ def test_key_file(tmp_path):
     (tmp_path / "empty").write_text("  \n")
     with pytest.raises(KeyFileError, match="empty"):
         load_key(tmp_path / "empty")
+
+
+def _free_tcp_port() -> int:
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.mark.parametrize("transport", ["tcp", "serial"])
+def test_tcp_and_serial_links_carry_telemetry_and_signed_commands(transport):
+    """The same link over TCP (flight side listening) and over a serial pseudo-terminal pair."""
+    if transport == "tcp":
+        port = _free_tcp_port()
+        flight_url, ground_url, cleanup = f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}", None
+    else:
+        from drivers.ptylink import PtyLink
+
+        pty = PtyLink()
+        flight_url, ground_url, cleanup = pty.paths[0], pty.paths[1], pty.close
+    link = TelemetryLink(flight_url, sysid=9, baud=115200, key=KEY)
+    ground = mavutil.mavlink_connection(ground_url, baud=115200, source_system=255,
+                                        source_component=190)
+    try:
+        codec.attach(ground)
+        ground.setup_signing(KEY, sign_outgoing=True, link_id=4)
+        deadline = time.monotonic() + 5
+        hb = None
+        while hb is None and time.monotonic() < deadline:   # tcpin accepts on first poll
+            link.poll()
+            link.send(codec.heartbeat_message(link.mav, "sun"))
+            hb = ground.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+        assert hb is not None and hb.get_srcSystem() == 9 and hb.get_srcComponent() == 1
+        ground.mav.send(codec.command_message(ground.mav, "reset", target_system=9))
+        (cmd,) = _poll(link, timeout=2.0)
+        assert cmd.kind == "reset" and cmd.signed
+    finally:
+        link.close()
+        ground.close()
+        if cleanup:
+            cleanup()
