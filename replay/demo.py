@@ -30,6 +30,11 @@ START_DELAY_S = 5.0        # heads wait this long after opening their ports befo
 IDLE_EXIT_S = 3.0          # the flight loop stops this long (wall) after the last sample
 GROUND_DRAIN_S = 1.0       # the ground keeps listening this long after the flight loop ends
 SCENARIO = "pass"
+# The re-run's Q_dy: the dynamics model trusted 280 times more than onboard (2.8e-8). On the
+# demo pass it roughly doubles the eclipse error and leaves the sun error alone: what the
+# paper's Q_dy sweep (Fig. 6) is about, shown on one pass. (x100 the other way changes little:
+# the middle of the sweep is flat, docs/filters.md.)
+REPLAY_Q_DY = 1e-10
 _OWN = ("pass.tlog", "pass.rrd", "truth.csv", "flight.toml", "rawlog", "replay",
         "replay_tlog.rrd", "logs", "summary.json")
 
@@ -174,7 +179,7 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
     onboard_run = replay_sensors(session, tlog=files["tlog"], truth=files["truth"], out=None,
                                  plot=False, rrd=False)
     cfg_q = onboard_run.run.q_dy
-    q2 = replay_q_dy if replay_q_dy is not None else cfg_q * 100.0
+    q2 = replay_q_dy if replay_q_dy is not None else REPLAY_Q_DY
     other = replay_sensors(session, q_dy=q2, tlog=files["tlog"], truth=files["truth"],
                            out=out / "replay", label="replay")
     for k, v in other.files.items():

@@ -43,7 +43,8 @@ def add_arguments(p) -> None:
                    help="where the files go (default %(default)s)")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="simulation seed (default 1)")
     p.add_argument("--replay-q-dy", type=float, default=None, metavar="X",
-                   help="Q_dy of the offline re-run, rad^2/s^3 (default 100 x the onboard value)")
+                   help="Q_dy of the offline re-run, rad^2/s^3 (default 1e-10: the dynamics trusted "
+                        "280 x more than onboard)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
