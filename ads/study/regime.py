@@ -28,9 +28,10 @@ Per run: the max attitude error over the eclipse window (the paper's Fig. 6 metr
 Q_dy-dependent filter's Q_dy is chosen per cell on the EVEN runs and its error reported on the
 ODD runs (held out), so the tuned filters get no optimistic selection bias against the untuned
 ones. The winner is the lowest held-out mean; a cell is marked a tie (``~`` in the map, ``tie``
-in the table) when the winner's paired advantage over the runner-up is less than two standard
-errors of the paired difference on the held-out runs. All filters see the very same simulated
-runs (paired comparison).
+in the table) when the winner's paired advantage over the conventional MEKF (the baseline a team
+already has; over the runner-up where the conventional MEKF wins) is less than two standard
+errors of the paired difference on the held-out runs, or under 0.01 deg. All filters see the
+very same simulated runs (paired comparison).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ ECLIPSES_S = (300.0, 900.0, 2100.0)
 Q_GRID = (1e-8, 1e-6, 1e-4)
 FILTERS = ("conventional", "bias-aided", "dynamics", "hybrid", "fused")
 SUN_S = 300.0
+MIN_MARGIN_DEG = 0.01   # a win smaller than this is no win for an attitude requirement of 10 deg
 
 
 def _stack(sims: list) -> SimpleNamespace:
@@ -119,9 +121,16 @@ def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=TAUS,
             "seed_root": seed_root, "elapsed_s": time.perf_counter() - t0}
 
 
+def _se(d: np.ndarray) -> float:
+    return float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("inf")
+
+
 def decide(res: dict) -> list[dict]:
     """Per cell: each filter's held-out mean max error at its Q_dy chosen on the even runs, the
-    winner, and whether the win is resolved (> 2 SE of the paired difference to the runner-up)."""
+    winner, and whether the win is resolved: the winner's paired advantage over the conventional
+    MEKF (over the runner-up when the conventional MEKF itself wins) exceeds two standard errors
+    on the held-out runs. ``<filter>_gain_vs_conv_deg`` (+ SE): each filter's paired advantage
+    over the conventional MEKF (positive: better)."""
     rows = []
     for g in res["grades"]:
         for i, tau in enumerate(res["taus"]):
@@ -136,16 +145,28 @@ def decide(res: dict) -> list[dict]:
                 order = sorted(FILTERS, key=lambda f: per[f]["mean_deg"])
                 best, second = order[0], order[1]
                 d = per[second]["test"] - per[best]["test"]
-                se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("inf")
-                resolved = bool(d.mean() > 2.0 * se)
-                rows.append({
+                se = _se(d)
+                # The question of the map: does the winner beat the gyro-driven MEKF? (Against the
+                # runner-up the dynamics-family filters are often near copies of each other.)
+                ref = second if best == "conventional" else "conventional"
+                dc = per[ref]["test"] - per[best]["test"]
+                # Resolved: more than two standard errors AND more than a practical 0.01 deg.
+                resolved = bool(dc.mean() > max(2.0 * _se(dc), MIN_MARGIN_DEG))
+                row = {
                     "grade": g, "tau_Nm": tau, "eclipse_s": L, "winner": best,
                     "runner_up": second, "resolved": resolved,
                     "winner_deg": per[best]["mean_deg"],
                     "margin_deg": float(d.mean()), "margin_se_deg": se,
+                    "vs": ref, "vs_margin_deg": float(dc.mean()), "vs_margin_se_deg": _se(dc),
                     **{f"{f}_deg": per[f]["mean_deg"] for f in FILTERS},
                     **{f"{f}_q_dy": per[f]["q_dy"] for f in FILTERS if batched.uses_q_dy(f)},
-                })
+                }
+                for f in FILTERS:
+                    if f != "conventional":
+                        dd = per["conventional"]["test"] - per[f]["test"]
+                        row[f"{f}_gain_vs_conv_deg"] = float(dd.mean())
+                        row[f"{f}_gain_vs_conv_se_deg"] = _se(dd)
+                rows.append(row)
     return rows
 
 
@@ -177,7 +198,8 @@ def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> d
     (out_dir / "regime.md").write_text(
         f"Regime map: held-out mean of the max attitude error in eclipse (deg), {res['n_runs']} "
         f"runs per cell (Q_dy chosen on the even runs, value shown as @Q_dy, errors from the odd "
-        f"runs). (tie): the winner's paired margin over the runner-up is under 2 standard errors.\n\n"
+        f"runs). (tie): the winner's paired advantage over the conventional MEKF (over the "
+        f"runner-up where the conventional MEKF wins) is under 2 standard errors.\n\n"
         + "\n".join(md) + "\n")
     G, T, E = len(res["grades"]), len(res["taus"]), len(res["eclipses_s"])
     winners = np.zeros((E, G, T), dtype=int)
@@ -194,8 +216,8 @@ def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> d
         out_dir / "regime_map.png", winners, [GRADE_LABEL.get(g, g) for g in res["grades"]],
         [f"{t:.0e}" for t in res["taus"]], [f"eclipse {L:.0f} s" for L in res["eclipses_s"]],
         list(FILTERS), vals, xlabel="disturbance amplitude (N m)", ylabel="gyro grade",
-        title=f"Lowest mean max attitude error in eclipse (deg in cell; ~ = within 2 SE of "
-              f"runner-up; {res['n_runs']} runs/cell)", ties=tie)
+        title=f"Lowest mean max attitude error in eclipse (deg in cell; ~ = not resolved against "
+              f"the conventional MEKF at 2 SE; {res['n_runs']} runs/cell)", ties=tie)
     rec = archive_record(command=command, params={k: v for k, v in res.items() if k != "errors"},
                          root_seed=res["seed_root"], n_runs=res["n_runs"],
                          results={"cells": rows,
@@ -205,6 +227,15 @@ def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> d
     (out_dir / "campaign.json").write_text(json.dumps(rec))
     return {"csv": out_dir / "regime.csv", "md": out_dir / "regime.md", "map": path,
             "campaign": out_dir / "campaign.json"}
+
+
+def from_archive(path) -> dict:
+    """The ``res`` of :func:`run_regime` back from a ``campaign.json`` (to re-decide or re-plot)."""
+    rec = json.loads(Path(path).read_text())
+    res = dict(rec["params"])
+    res["errors"] = {g: {f: np.asarray(a) for f, a in d.items()}
+                     for g, d in rec["results"]["per_run_max_deg"].items()}
+    return res
 
 
 def run_cli(args) -> int:
