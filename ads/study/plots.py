@@ -206,13 +206,19 @@ def regime_heatmap(path: Path, winners: np.ndarray, row_labels: Sequence[str],
         ax.set_xlabel(xlabel)
         if p == 0:
             ax.set_ylabel(ylabel)
-        if values_deg is not None:
-            for i in range(winners.shape[1]):
-                for j in range(winners.shape[2]):
+        from matplotlib.patches import Rectangle
+
+        for i in range(winners.shape[1]):
+            for j in range(winners.shape[2]):
+                tie = ties is not None and ties[p, i, j]
+                if tie:
+                    # An unresolved win is faded: the colour is only the noisy front-runner.
+                    ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, color="white", alpha=0.7,
+                                           lw=0))
+                if values_deg is not None:
                     v = values_deg[p, i, j]
-                    mark = "~" if ties is not None and ties[p, i, j] else ""
-                    ax.text(j, i, f"{mark}{v:.2g}", ha="center", va="center", fontsize=8,
-                            color="white", fontweight="bold")
+                    ax.text(j, i, f"~{v:.2g}" if tie else f"{v:.2g}", ha="center", va="center",
+                            fontsize=8, color="0.25" if tie else "white", fontweight="bold")
     handles = [Patch(color=palette[k], label=FILTER_LABEL.get(n, n))
                for k, n in enumerate(filter_names)]
     fig.legend(handles=handles, loc="lower center", ncol=len(filter_names), fontsize=8,

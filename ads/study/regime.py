@@ -216,8 +216,9 @@ def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> d
         out_dir / "regime_map.png", winners, [GRADE_LABEL.get(g, g) for g in res["grades"]],
         [f"{t:.0e}" for t in res["taus"]], [f"eclipse {L:.0f} s" for L in res["eclipses_s"]],
         list(FILTERS), vals, xlabel="disturbance amplitude (N m)", ylabel="gyro grade",
-        title=f"Lowest mean max attitude error in eclipse (deg in cell; ~ = not resolved against "
-              f"the conventional MEKF at 2 SE; {res['n_runs']} runs/cell)", ties=tie)
+        title=f"Filter with the lowest mean max attitude error in eclipse (deg in cell), "
+              f"{res['n_runs']} runs/cell\nfaded, ~: not better than the conventional MEKF by "
+              f"> 2 SE and 0.01 deg", ties=tie)
     rec = archive_record(command=command, params={k: v for k, v in res.items() if k != "errors"},
                          root_seed=res["seed_root"], n_runs=res["n_runs"],
                          results={"cells": rows,
@@ -239,6 +240,11 @@ def from_archive(path) -> dict:
 
 
 def run_cli(args) -> int:
+    if getattr(args, "from_archive", None):
+        res = from_archive(args.from_archive)
+        res.setdefault("elapsed_s", 0.0)
+        rows = decide(res)
+        return _report(args, res, rows)
     kw = {}
     if args.quick:
         kw = dict(grades=("default", "low-cost"), taus=(1e-8, 1e-6), eclipses_s=(300.0, 900.0),
@@ -246,10 +252,15 @@ def run_cli(args) -> int:
     res = run_regime(n_runs=args.runs, seed_root=args.seed, workers=args.workers,
                      dask_address=args.dask, progress=not args.no_progress, **kw)
     rows = decide(res)
+    return _report(args, res, rows)
+
+
+def _report(args, res: dict, rows: list) -> int:
     if args.out:
         paths = write_outputs(res, rows, Path(args.out), "ads study " + " ".join(sys.argv[2:]))
         print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
-    print(f"regime: {len(rows)} cells x {args.runs} runs in {res['elapsed_s']:.1f} s", file=sys.stderr)
+    print(f"regime: {len(rows)} cells x {res['n_runs']} runs in {res['elapsed_s']:.1f} s",
+          file=sys.stderr)
     if args.json:
         json.dump({"params": {k: v for k, v in res.items() if k != "errors"}, "cells": rows},
                   sys.stdout, indent=1)
@@ -257,7 +268,8 @@ def run_cli(args) -> int:
     else:
         wins: dict = {}
         for r in rows:
-            wins[r["winner"]] = wins.get(r["winner"], 0) + 1
+            key = r["winner"] if r["resolved"] else "unresolved (~)"
+            wins[key] = wins.get(key, 0) + 1
         print(f"{'gyro':<20}{'tau':>8}{'ecl s':>7}  {'winner':<14}{'deg':>7}  "
               + "".join(f"{f:>13}" for f in FILTERS))
         for r in rows:
