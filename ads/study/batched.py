@@ -112,6 +112,9 @@ class BatchedFilter:
         self._hybrid = self.names == "hybrid"
         N = int(n_runs)
         self.N = N
+        if getattr(tuning, "consider_mag_bias", False) and getattr(tuning, "mag_bias_sigma_T", 0.0) > 0:
+            raise ValueError("the batched filter has no Schmidt consider block for the "
+                             "magnetometer bias: use FilterTuning(consider_mag_bias=False)")
         self.tuning = tuning
         self.J_diag = np.asarray(spacecraft.J_kg_m2, dtype=float)
         qd = tuning.q_dy_rad2_s3 if q_dy is None else q_dy
