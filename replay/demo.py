@@ -5,9 +5,11 @@ fly`` and ``ads ground`` commands (:mod:`replay.procs` supervises them), and the
 ``ads replay sensors`` (:func:`replay.session.replay_sensors`) and ``ads replay``
 (:func:`replay.player.replay_tlog`). Nothing is simulated in-process that the children do.
 
-Timing (the defaults, measured on the project's 2-core machine): children up in ~3 s, the heads
-start sending 5 s after they open their ports (time for the flight loop to open its ports),
-360 s of mission time at 12x is 30 s of flying, the analysis ~15 s.
+Start-up order: the two pseudo-terminal pairs (held by this process), the ground, the flight loop;
+the heads start only once the flight loop's first HEARTBEAT has reached the ground's tlog (its
+ports are open then; a cold start spends seconds compiling the filter kernels). Timing (the
+defaults, on the project's 2-core machine, shared): start-up ~3 s warm, 360 s of mission time at
+12x is 30-45 s of flying, the analysis 15-25 s.
 
 Each run replaces the previous demo's files in its directory (``pass.tlog``, ``pass.rrd``,
 ``truth.csv``, ``flight.toml``, ``rawlog/``, ``replay/``, ``replay_tlog.rrd``, ``logs/``,
@@ -24,9 +26,11 @@ import signal
 import time
 from pathlib import Path
 
-from replay.procs import Child, Supervisor, ads_argv, free_udp_port, wait_for_line
+from drivers.ptylink import PtyLink
+from replay.procs import Child, Supervisor, ads_argv, free_udp_port
 
-START_DELAY_S = 5.0        # heads wait this long after opening their ports before sending
+START_DELAY_S = 0.5        # heads wait this long after opening their ports before sending
+READY_TIMEOUT_S = 120.0    # longest wait for the flight loop's first heartbeat
 IDLE_EXIT_S = 3.0          # the flight loop stops this long (wall) after the last sample
 GROUND_DRAIN_S = 1.0       # the ground keeps listening this long after the flight loop ends
 SCENARIO = "pass"
@@ -97,24 +101,31 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     fly = ground = sim = None
+    links = []
     try:
+        # The two "cables": pseudo-terminal pairs held by this process for the whole pass, so
+        # the flight loop can open its ends before the heads start and nothing is lost when the
+        # heads' process ends (drivers.ptylink; what socat would do).
+        can_link, ser_link = PtyLink(), PtyLink()
+        links += [can_link, ser_link]
         ground = sup.start(Child("ground", ads_argv(
             "ground", "--link", f"udpin:127.0.0.1:{port}", "--tlog", str(files["tlog"]),
             "--rrd", str(files["rrd"])), logs / "ground.log"))
-        sim = sup.start(Child("sim", ads_argv(
-            "sim", "--scenario", SCENARIO, "--seed", str(seed), "--duration", f"{duration_s:g}",
-            "--speed", f"{speed:g}", "--can", "slcan:pty", "--serial", "pty",
-            "--truth", str(files["truth"]), "--start-delay", f"{START_DELAY_S:g}",
-            "--linger", "2"), logs / "sim.log"))
-        readers = wait_for_line(sim, "reader: ", 2, timeout_s=30.0)
-        can_spec = next(r.split(" ", 1)[1] for r in readers if r.startswith("reader: can:"))
-        serial_port = next(r.split(" ", 1)[1] for r in readers if r.startswith("reader: serial:"))
-        serial_port = serial_port[len("serial:"):]
-        cfg = fc.load(None, flight_overrides(scn, can_spec, serial_port, port, out / "rawlog"))
+        can_spec = f"can:slcan:{can_link.paths[1]}?sleep_after_open=0"
+        cfg = fc.load(None, flight_overrides(scn, can_spec, ser_link.paths[1], port,
+                                             out / "rawlog"))
         files["flight_config"].write_text(fc.to_toml(cfg), encoding="utf-8")
         fly = sup.start(Child("fly", ads_argv(
             "fly", "--config", str(files["flight_config"]), "--idle-exit", f"{IDLE_EXIT_S:g}"),
             logs / "fly.log"))
+        # The flight loop is up when its first HEARTBEAT is in the ground's tlog (it opens its
+        # ports first; a cold start compiles the filter kernels, which can take many seconds).
+        _wait_ready(fly, ground, files["tlog"], READY_TIMEOUT_S)
+        sim = sup.start(Child("sim", ads_argv(
+            "sim", "--scenario", SCENARIO, "--seed", str(seed), "--duration", f"{duration_s:g}",
+            "--speed", f"{speed:g}", "--can", f"slcan:{can_link.paths[0]}?sleep_after_open=0",
+            "--serial", ser_link.paths[0], "--truth", str(files["truth"]),
+            "--start-delay", f"{START_DELAY_S:g}"), logs / "sim.log"))
         say(f"ads demo: sim (pid {sim.pid}) -> fly (pid {fly.pid}) -> ground (pid {ground.pid}); "
             f"{duration_s:g} s of the '{SCENARIO}' scenario at {speed:g}x over slcan and serial "
             f"ptys, MAVLink on udp 127.0.0.1:{port}")
@@ -142,6 +153,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
             say(f"ads demo: stopped; files kept in {out}")
         raise
     finally:
+        for link in links:
+            link.close()
         for s, h in old.items():
             signal.signal(s, h)
     t_fly = time.monotonic() - t_start
@@ -151,6 +164,19 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
     (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
     summary["files"]["summary"] = str(out / "summary.json")
     return summary
+
+
+def _wait_ready(fly: Child, ground: Child, tlog: Path, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not (tlog.exists() and tlog.stat().st_size > 0):
+        for c in (fly, ground):
+            if not c.running:
+                raise DemoError(f"ads {c.name} exited ({c.poll()}) before the pass: see {c.log}"
+                                f"\n{c.text()[-800:]}")
+        if time.monotonic() > deadline:
+            raise DemoError(f"no telemetry from the flight loop in {timeout_s:.0f} s: see "
+                            f"{fly.log} and {ground.log}")
+        time.sleep(0.1)
 
 
 def _session(out: Path) -> Path:

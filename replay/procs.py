@@ -114,25 +114,6 @@ class Supervisor:
             c.close()
 
 
-def wait_for_line(child: Child, prefix: str, count: int, timeout_s: float) -> list[str]:
-    """The first ``count`` lines of the child's log starting with ``prefix`` (polling the file).
-
-    Raises RuntimeError naming the child when it exits or the timeout passes first.
-    """
-    deadline = time.monotonic() + timeout_s
-    while True:
-        lines = [ln.strip() for ln in child.text().splitlines() if ln.startswith(prefix)]
-        if len(lines) >= count:
-            return lines[:count]
-        if not child.running:
-            raise RuntimeError(f"{child.name} exited ({child.poll()}) before printing "
-                               f"{prefix!r}: see {child.log}")
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"{child.name} printed no {prefix!r} line in {timeout_s:.0f} s: "
-                               f"see {child.log}")
-        time.sleep(0.05)
-
-
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port on ``host`` that nothing is bound to right now."""
     import socket

@@ -43,7 +43,10 @@ def test_reestimate_with_onboard_settings_matches_onboard_estimates():
     v = res.vs_onboard
     assert len(onboard) > 150
     assert v["matched"] == len(onboard)            # every onboard estimate has its replay step
-    assert v["max_rad"] < 1e-6                     # float32 on the wire is ~1e-7 rad
+    # float32 on the wire is ~1e-7 rad. A larger difference means the filter or the flight
+    # loop's sample handling changed: if intended, fly the pass again with
+    # tests/data/make_pass_small.py and commit it.
+    assert v["max_rad"] < 1e-6, v
     assert res.run.filter == "hybrid"
     assert res.run.q_dy == pytest.approx(2.8e-8)   # the session's own config.toml
 
