@@ -10,6 +10,11 @@ broadcasting equations directly (same results, slower). ``tests/ads/test_filters
 checks the kernels against the equations to 1e-12; ``bench/bench_filter_step.py`` measures them.
 
 The kernels assume valid arguments (the filter validates samples before calling them).
+
+Covariance storage: ``P`` is the filter's (12, 12) array, the estimated state in ``[:n, :n]``
+(``n`` = 6 or 9) and, when ``nc`` = 3, the Schmidt consider block of the magnetometer bias at
+the fixed offset :data:`CB` (``C = P[:n, CB:CB+3]``, ``P_bb = P[CB:, CB:]``; equations module
+docstring). With ``nc`` = 0 only ``P[:n, :n]`` is read or written (a (9, 9) array will do).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import math
 import numpy as np
 
 _SMALL_ANGLE = 1e-2   # must equal equations._SMALL_ANGLE
+CB = 9                # column of the consider block in the (12, 12) covariance storage
 _loaded = None
 
 
@@ -103,7 +109,22 @@ def sandwich(P, Phi, Q, n):
             P[i, j] = v
             P[j, i] = v
 
-def prop_conv(q, P, w, dt, arw2, rrw2, stuck_var):
+def cross_prop(P, Phi, n, nc):
+    # consider cross-covariance C = P[:n, CB:CB+nc] <- Phi C (and its mirror); P_bb unchanged
+    for l in range(nc):
+        col = np.empty(n)
+        for i in range(n):
+            acc = 0.0
+            for k in range(n):
+                f = Phi[i, k]
+                if f != 0.0:
+                    acc += f * P[k, CB + l]
+            col[i] = acc
+        for i in range(n):
+            P[i, CB + l] = col[i]
+            P[CB + l, i] = col[i]
+
+def prop_conv(q, P, w, dt, arw2, rrw2, stuck_var, nc):
     """Gyro-driven step (equations.propagate_quat, transition_conventional, process_noise_conventional)."""
     quat_step(q, w[0], w[1], w[2], dt)
     Phi = np.zeros((6, 6))
@@ -124,6 +145,8 @@ def prop_conv(q, P, w, dt, arw2, rrw2, stuck_var):
         Q[3 + i, i] = q12
         Q[3 + i, 3 + i] = rrw2 * dt
     sandwich(P, Phi, Q, 6)
+    if nc > 0:
+        cross_prop(P, Phi, 6, nc)
 
 def euler_rhs(wx, wy, wz, J, tau):
     Jx, Jy, Jz = J[0], J[1], J[2]
@@ -140,7 +163,7 @@ def rk4(w, h, J, tau, out):
     for i in range(3):
         out[i] = w[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
-def prop_dyn(q, w, P, h, J, tau, rrw2, qdy):
+def prop_dyn(q, w, P, h, J, tau, rrw2, qdy, nc):
     """Dynamics step (equations.euler_rk4, propagate_quat, transition_dynamics, process_noise_dynamics)."""
     w1 = np.empty(3)
     rk4(w, h, J, tau, w1)
@@ -180,12 +203,30 @@ def prop_dyn(q, w, P, h, J, tau, rrw2, qdy):
         Q[3 + i, 3 + i] = rrw2 * h
         Q[6 + i, 6 + i] = qdy * h
     sandwich(P, Phi, Q, 9)
+    if nc > 0:
+        cross_prop(P, Phi, 9, nc)
     for i in range(3):
         w[i] = w1[i]
 
-def update(P, n, H, Rd, y, dx, gate):
+def matmul_add(A, B, out):
+    # out += A @ B (small dense matrices)
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * B[k, j]
+            out[i, j] += acc
+
+def update(P, n, H, Hb, Rd, y, dx, gate, nc):
     """Gate then fuse: S = H P H^T + R, nis = y^T S^-1 y (Cholesky); if nis <= gate:
-    K = P H^T S^-1, dx = K y, P <- Joseph form, symmetrised. Returns nis (inf if S not PD)."""
+    K = P H^T S^-1, dx = K y, P <- Joseph form, symmetrised. Returns nis (inf if S not PD).
+
+    ``nc`` = 3: Schmidt consider update with the bias block of ``P`` (module docstring) and the
+    residual's bias sensitivity ``Hb`` (m, 3) (zeros for the sun and gyro rows):
+    ``S = H_aug P_aug H_aug^T + R``, ``K = (P H^T + C Hb^T) S^-1`` (consider rows zero),
+    ``A = I - K H``, ``G = K Hb``, ``C <- A C - G P_bb``, ``P <- (A P - G C^T) A^T - C_new G^T
+    + K R K^T`` (the Joseph form of the augmented problem, equations.joseph with that gain).
+    """
     m = H.shape[0]
     PHt = np.zeros((n, m))
     for i in range(n):
@@ -196,6 +237,22 @@ def update(P, n, H, Rd, y, dx, gate):
                 if h != 0.0:
                     acc += P[i, k] * h
             PHt[i, j] = acc
+    BHt = np.zeros((nc, m))         # consider rows of P_aug H_aug^T: C^T H^T + P_bb Hb^T
+    if nc > 0:
+        for l in range(nc):
+            for j in range(m):
+                acc = 0.0
+                for k in range(n):
+                    acc += P[CB + l, k] * H[j, k]
+                for k in range(nc):
+                    acc += P[CB + l, CB + k] * Hb[j, k]
+                BHt[l, j] = acc
+        for i in range(n):
+            for j in range(m):
+                acc = 0.0
+                for k in range(nc):
+                    acc += P[i, CB + k] * Hb[j, k]
+                PHt[i, j] += acc
     S = np.empty((m, m))
     for i in range(m):
         for j in range(m):
@@ -206,6 +263,8 @@ def update(P, n, H, Rd, y, dx, gate):
                     acc += h * PHt[k, j]
             S[i, j] = acc
         S[i, i] += Rd[i]
+    if nc > 0:
+        matmul_add(Hb, BHt, S)
     for i in range(m):   # symmetric S (the equations' solve sees the same S up to rounding)
         for j in range(i + 1, m):
             v = 0.5 * (S[i, j] + S[j, i])
@@ -273,11 +332,32 @@ def update(P, n, H, Rd, y, dx, gate):
             if a != 0.0:
                 for j in range(n):
                     T[i, j] += a * P[k, j]
+    G = np.zeros((n, nc))           # K Hb
+    Cn = np.zeros((n, nc))          # A C - G P_bb
+    if nc > 0:
+        matmul_add(K, Hb, G)
+        for i in range(n):
+            for l in range(nc):
+                acc = 0.0
+                for k in range(n):
+                    acc += A[i, k] * P[k, CB + l]
+                for k in range(nc):
+                    acc -= G[i, k] * P[CB + k, CB + l]
+                Cn[i, l] = acc
+        for i in range(n):          # T = A P - G C^T
+            for j in range(n):
+                acc = 0.0
+                for k in range(nc):
+                    acc += G[i, k] * P[j, CB + k]
+                T[i, j] -= acc
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
             for k in range(n):
                 acc += T[i, k] * A[j, k]
+            if nc > 0:
+                for k in range(nc):
+                    acc -= Cn[i, k] * G[j, k]
             kr = 0.0
             kr2 = 0.0
             for k in range(m):
@@ -287,10 +367,19 @@ def update(P, n, H, Rd, y, dx, gate):
     for i in range(n):
         for j in range(i):
             P[i, j] = P[j, i]
+    if nc > 0:
+        for i in range(n):
+            for l in range(nc):
+                P[i, CB + l] = Cn[i, l]
+                P[CB + l, i] = Cn[i, l]
     return d2
 
-def update_vector(q, P, n, b, r, sigma, dx, gate):
-    """Unit-vector measurement (4)/(5): y = (I - p p^T)(b - p), p = C_bi r, H = [skew(p), 0]."""
+def update_vector(q, P, n, b, r, sigma, dx, gate, nc, bnorm):
+    """Unit-vector measurement (4)/(5): y = (I - p p^T)(b - p), p = C_bi r, H = [skew(p), 0].
+
+    ``nc`` = 3 and ``bnorm`` > 0 (the magnetometer: measured field magnitude, T): consider
+    update with ``Hb = (I - p p^T) / bnorm`` (equations.mag_bias_jacobian); ``bnorm`` = 0 (sun):
+    ``Hb = 0``."""
     w, x, yq, zq = q[0], q[1], q[2], q[3]
     # C_bi = R(q)^T: pred = R^T r
     R00 = 1.0 - 2.0 * (yq * yq + zq * zq)
@@ -321,7 +410,16 @@ def update_vector(q, P, n, b, r, sigma, dx, gate):
     yv[2] = ez - a * pz
     Rd = np.empty(3)
     Rd[:] = sigma * sigma
-    return update(P, n, H, Rd, yv, dx, gate)
+    Hb = np.zeros((3, 3))
+    if nc > 0 and bnorm > 0.0:
+        pv = np.empty(3)
+        pv[0] = px
+        pv[1] = py
+        pv[2] = pz
+        for i in range(3):
+            for j in range(3):
+                Hb[i, j] = ((1.0 if i == j else 0.0) - pv[i] * pv[j]) / bnorm
+    return update(P, n, H, Hb, Rd, yv, dx, gate, nc)
 
 def apply_reset(q, bias, wdy, dsum, dx, n):
     """q <- q (x) dq(dtheta) (renormalised), bias += dbias, omega_dy -= domega."""
@@ -342,7 +440,8 @@ def dyn_step(x, P, dx, g, tau, c, info):
     reset if accepted.
 
     ``x`` (13,): q [0:4], bias [4:7], omega_dy [7:10], domega sum [10:13] (in place).
-    ``c`` (17,): h, nsub, J (3), rrw2, q_dy, R diag (3), rows in use (3, 1/0), gate by m (4).
+    ``c`` (18,): h, nsub, J (3), rrw2, q_dy, R diag (3), rows in use (3, 1/0), gate by m (4),
+    nc (consider columns, 0 or 3; the gyro rows have ``Hb = 0``).
     ``info`` <- [nis (-1 if no row), 1.0 if fused, max P_att diagonal, -].
     """
     q = x[0:4]
@@ -352,8 +451,9 @@ def dyn_step(x, P, dx, g, tau, c, info):
     h = c[0]
     nsub = int(c[1])
     J = c[2:5]
+    nc = int(c[17])
     for _ in range(nsub):
-        prop_dyn(q, w, P, h, J, tau, c[5], c[6])
+        prop_dyn(q, w, P, h, J, tau, c[5], c[6], nc)
     m = 0
     for i in range(3):
         if c[10 + i] != 0.0:
@@ -374,7 +474,7 @@ def dyn_step(x, P, dx, g, tau, c, info):
                 R[j] = c[7 + i]
                 j += 1
         gate = c[13 + m]
-        d2 = update(P, 9, H, R, y, dx, gate)
+        d2 = update(P, 9, H, np.zeros((m, 3)), R, y, dx, gate, nc)
         info[0] = d2
         if d2 <= gate:
             apply_reset(q, b, w, dsum, dx, 9)
@@ -384,11 +484,12 @@ def dyn_step(x, P, dx, g, tau, c, info):
 
 def conv_step(x, P, g, g_prev, omega_out, dt, c):
     """One gyro-driven step, fused (no stuck axis): ``w_mid = (g_prev + g)/2 - b``,
-    :func:`prop_conv`, ``omega_out <- g - b``. ``x`` as in :func:`dyn_step`; ``c`` = [arw2, rrw2]."""
+    :func:`prop_conv`, ``omega_out <- g - b``. ``x`` as in :func:`dyn_step`; ``c`` = [arw2, rrw2,
+    nc]."""
     w = np.empty(3)
     for i in range(3):
         w[i] = 0.5 * (g_prev[i] + g[i]) - x[4 + i]
-    prop_conv(x[0:4], P, w, dt, c[0], c[1], np.zeros(3))
+    prop_conv(x[0:4], P, w, dt, c[0], c[1], np.zeros(3), int(c[2]))
     for i in range(3):
         omega_out[i] = g[i] - x[4 + i]
 
@@ -397,14 +498,20 @@ def vec_step(x, P, Pprior, dx, meas, ref, c, info):
     """A unit-vector update, fused: keep the prior in ``Pprior``, :func:`update_vector`, and the
     reset when accepted and the attitude correction is at most ``sqrt(thr2)`` (a larger one is
     left to the filter's iterated update). ``x`` as in :func:`dyn_step`; ``c`` = [n, sigma,
-    gate, thr2]. ``info[0]`` <- nis, ``info[1]`` <- 1 fused, 2 accepted but to iterate, 0
-    rejected."""
+    gate, thr2, nc, |B| (T; 0 for the sun)]. ``info[0]`` <- nis, ``info[1]`` <- 1 fused, 2
+    accepted but to iterate, 0 rejected. ``Pprior`` (like ``P``) receives the whole prior."""
     n = int(c[0])
+    nc = int(c[4])
     gate = c[2]
-    for i in range(n):
-        for j in range(n):
-            Pprior[i, j] = P[i, j]
-    d2 = update_vector(x[0:4], P, n, meas, ref, c[1], dx, gate)
+    if nc > 0:
+        for i in range(P.shape[0]):
+            for j in range(P.shape[1]):
+                Pprior[i, j] = P[i, j]
+    else:
+        for i in range(n):
+            for j in range(n):
+                Pprior[i, j] = P[i, j]
+    d2 = update_vector(x[0:4], P, n, meas, ref, c[1], dx, gate, nc, c[5])
     info[0] = d2
     if d2 <= gate:
         if dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] > c[3]:
@@ -416,7 +523,7 @@ def vec_step(x, P, Pprior, dx, meas, ref, c, info):
         info[1] = 0.0
 
 
-_ORDER = ["so3", "quat_mul_right", "quat_step", "phi_blocks", "sandwich", "prop_conv",
+_ORDER = ["so3", "quat_mul_right", "quat_step", "phi_blocks", "sandwich", "cross_prop", "prop_conv", "matmul_add",
           "euler_rhs", "rk4", "prop_dyn", "update", "update_vector", "apply_reset",
           "dyn_step", "conv_step", "vec_step"]
 

@@ -44,6 +44,22 @@ Jacobian to second order; the third-order term is below 1e-6 relative at 1 rad/s
 walk of the white inputs over the step, neglecting the rotation of the error frame within one step
 (an isotropic noise is invariant to it; the neglected part is ``O(|omega| dt)`` relative).
 
+Schmidt-Kalman "consider" treatment of the magnetometer bias
+--------------------------------------------------------------
+The magnetometer reads ``m_B = C_bi m_I + b_mag + n`` with a constant residual hard-iron bias
+``b_mag`` (T, body; about 200 nT per axis after calibration, drawn once per unit). It is not
+averaged away like white noise, so folding it into R leaves the filter overconfident. Without
+adding estimated states, the covariance is augmented with ``b_mag``'s block, which is carried but
+never estimated: ``P_aug = [[P, C], [C^T, P_bb]]`` with ``P_bb = sigma_b^2 I3`` (constant bias:
+``C <- Phi C``, ``P_bb`` unchanged over propagation). Every update uses the gain
+``K_aug = P_aug H_aug^T S^-1`` with ``S = H_aug P_aug H_aug^T + R`` (so S holds the ``C`` and
+``P_bb`` terms and the gate sees them) and its consider rows set to zero; the Joseph form is
+valid for any gain, so ``P_aug <- (I - K_aug H_aug) P_aug (...)^T + K_aug R K_aug^T`` is the
+exact covariance of the suboptimal (consider) filter. ``H_b``, the magnetometer residual's
+sensitivity to ``b_mag``, is :func:`mag_bias_jacobian`; the sun and gyro-minus-dynamics rows
+have ``H_b = 0`` (they change ``C`` only through the state part). ``N_CONSIDER = 3`` columns are
+appended after the estimated state: the augmented matrices are ``(..., n + 3, n + 3)``.
+
 Q_dy units: a continuous power spectral density in rad^2/s^3 per axis (the angular-acceleration
 noise ``J^-1 d_tau`` is white with ``E[w(t) w(s)^T] = q_dy I delta(t - s)``), so
 ``||Q_dy|| = q_dy`` (spectral norm). The per-step covariance of the rate error it adds is
@@ -65,6 +81,8 @@ __all__ = [
     "vector_predict", "vector_residual", "vector_jacobian", "H_GYRO_DYN", "H_BIAS_ONLY",
     "kalman_gain", "nis", "joseph", "symmetrize", "reset_attitude",
     "augment_dynamics", "marginalize_dynamics",
+    "N_CONSIDER", "mag_bias_jacobian", "augment_jacobian", "consider_propagate", "consider_gain",
+    "augment_cross_dynamics",
 ]
 
 ATT = slice(0, 3)
@@ -330,3 +348,62 @@ def augment_dynamics(P6: np.ndarray, gyro_var_rad2_s2: float) -> np.ndarray:
 def marginalize_dynamics(P9: np.ndarray) -> np.ndarray:
     """9 -> 6 states: the marginal covariance of ``[dtheta, dbias]`` (drop DOMEGA)."""
     return np.array(P9[..., :6, :6])
+
+
+# --- Schmidt "consider" magnetometer bias (module docstring) -----------------------------------
+
+N_CONSIDER = 3   # consider parameters appended after the estimated state: b_mag (T, body)
+
+
+def mag_bias_jacobian(pred_B: np.ndarray, field_norm_T) -> np.ndarray:
+    """``H_b = d y / d b_mag = (I - p p^T) / |B|`` (..., 3, 3), 1/T: the projected unit-vector
+    residual's sensitivity to a body-frame field bias.
+
+    With ``b = m / |m|`` and ``m = |B| p + b_mag`` (the field the prediction stands for plus the
+    bias), ``d b / d b_mag = (I - b b^T) / |m|``; :func:`vector_residual` projects with
+    ``(I - p p^T)``, and at the prediction (``b = p``, the point every H here is evaluated at)
+    the product is the projection divided by the field magnitude. ``pred_B`` (..., 3) unit,
+    ``field_norm_T`` (...,) the measured field magnitude, T.
+    """
+    p = np.asarray(pred_B, dtype=float)
+    proj = _I3 - p[..., :, None] * p[..., None, :]
+    return proj / np.asarray(field_norm_T, dtype=float)[..., None, None]
+
+
+def augment_jacobian(H: np.ndarray, H_b: np.ndarray | None = None) -> np.ndarray:
+    """``H_aug = [H, H_b]`` (..., m, n + 3); ``H_b`` None: zeros (sun, gyro-minus-dynamics rows)."""
+    H = np.asarray(H, dtype=float)
+    if H_b is None:
+        H_b = np.zeros(H.shape[:-1] + (N_CONSIDER,))
+    return np.concatenate([H, np.broadcast_to(H_b, H.shape[:-1] + (N_CONSIDER,))], axis=-1)
+
+
+def consider_propagate(P_aug: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Propagate ``P_aug`` (..., n + 3, n + 3): ``P <- Phi P Phi^T + Q``, ``C <- Phi C``, ``P_bb``
+    unchanged (constant bias), symmetrised. ``Phi``, ``Q`` (..., n, n) of the estimated state."""
+    n = Phi.shape[-1]
+    out = np.array(P_aug, dtype=float)
+    PhiT = np.swapaxes(Phi, -1, -2)
+    out[..., :n, :n] = Phi @ P_aug[..., :n, :n] @ PhiT + Q
+    C = Phi @ P_aug[..., :n, n:]
+    out[..., :n, n:] = C
+    out[..., n:, :n] = np.swapaxes(C, -1, -2)
+    return symmetrize(out)
+
+
+def consider_gain(P_aug: np.ndarray, H_aug: np.ndarray, R: np.ndarray, n_est: int):
+    """Schmidt-Kalman gain: :func:`kalman_gain` of the augmented problem with the consider rows
+    (``n_est:``) set to zero. Returns ``(K_aug (..., n + 3, m), S (..., m, m))``; S includes the
+    ``C`` and ``P_bb`` terms (use it for the gate). Update ``P_aug`` with :func:`joseph`."""
+    K, S = kalman_gain(P_aug, H_aug, R)
+    K[..., n_est:, :] = 0.0
+    return K, S
+
+
+def augment_cross_dynamics(C6: np.ndarray) -> np.ndarray:
+    """6 -> 9 of the consider cross-covariance ``C`` (..., 6, k) -> (..., 9, k).
+
+    ``domega = dbias + n`` at the switch (:func:`augment_dynamics`) with the gyro noise ``n``
+    independent of ``b_mag``, so ``C_domega = C_bias``. (9 -> 6: drop the DOMEGA rows.)
+    """
+    return np.concatenate([C6, C6[..., BIAS, :]], axis=-2)

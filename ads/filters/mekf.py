@@ -60,6 +60,15 @@ Robustness (issue item 6), per sensor and counted in :attr:`AttitudeFilter.count
   ``iekf_threshold_rad`` (``iterated_updates``).
 * Long runs: every covariance update is Joseph form and symmetrised; the quaternion is
   renormalised after every propagation and reset.
+
+Magnetometer bias, Schmidt "consider" treatment (``FilterTuning.consider_mag_bias``; the
+equations and why: :mod:`ads.filters.equations`): the covariance is stored as a (12, 12) array
+``_Pa`` with the error state in ``[:9, :9]`` (``P`` is that view; the first 6 rows/columns in the
+gyro-driven mode) and the never-estimated magnetometer-bias block at ``[9:12, 9:12]``, its
+cross-covariance ``C = _Pa[:n, 9:12]``. ``C`` follows every propagation and update, is carried
+across the 6 <-> 9 switch (``C_domega = C_bias`` at 6 -> 9, dropped at 9 -> 6), is cleared on
+initialisation and, for the attitude rows, on a divergence reset (as the attitude's other
+cross-covariances). ``estimate().P`` stays the error-state covariance, without the consider block.
 """
 
 from __future__ import annotations
@@ -119,10 +128,14 @@ class AttitudeFilter:
         self.omega_dy_B = self._x[7:10]
         self._omega = np.zeros(3)           # storage of the omega_B property
         self.domega_sum_B = self._x[10:13]  # running sum of omega_dy corrections (see module doc)
-        self.P = np.zeros((9, 9))
+        # covariance storage: error state [:9, :9] (P is that view), consider block [9:12, 9:12]
+        self._Pa = np.zeros((12, 12))
+        self.P = self._Pa[:9, :9]
+        self._nc = 3 if (tuning.consider_mag_bias and tuning.mag_bias_sigma_T > 0.0) else 0
+        self._ia = {6: np.r_[0:6, 9:12], 9: np.arange(12)}   # augmented indices (numpy path)
         self.n = 6
         self._dx = np.zeros(9)
-        self._P_prior = np.zeros((9, 9))
+        self._P_prior = np.zeros((12, 12))
         self._iekf_threshold2 = tuning.iekf_threshold_rad ** 2
         self.initialized = False
         self.forced_mode: str | None = None
@@ -137,15 +150,16 @@ class AttitudeFilter:
         self._sigma_limit2 = tuning.sigma_att_limit_rad ** 2
         # constants of the fused kernels (_kernels.dyn_step / vec_step), packed to keep the
         # compiled call's argument unboxing cheap
-        self._c9 = np.zeros(17)
+        self._c9 = np.zeros(18)
         self._c9[2:5] = self.J_diag
         self._c9[5] = self._rrw2
         self._c9[6] = tuning.q_dy_rad2_s3
         self._c9[7:10] = self._r_gyro
         self._c9[10:13] = 1.0                # rows in use (0: stuck axis)
         self._c9[13:17] = self._gates
-        self._c6 = np.array([self._arw2, self._rrw2])
-        self._cv = np.array([6.0, 0.0, self.gate_vec, tuning.iekf_threshold_rad ** 2])
+        self._c9[17] = self._nc
+        self._c6 = np.array([self._arw2, self._rrw2, self._nc])
+        self._cv = np.array([6.0, 0.0, self.gate_vec, tuning.iekf_threshold_rad ** 2, self._nc, 0.0])
         self._sun_flag = False
         self._t_sun_ok = -math.inf
         self._last_sun = None   # (t, sun_B unit, sun_I unit)
@@ -205,9 +219,11 @@ class AttitudeFilter:
         self.q_ib[:] = q / np.linalg.norm(q)
         self.bias_B[:] = 0.0 if bias_B is None else bias_B
         tu = self.tuning
-        self.P[:] = 0.0
+        self._Pa[:] = 0.0
         self.P[ATT, ATT] = tu.p0_att_rad ** 2 * _I3
         self.P[BIAS, BIAS] = tu.p0_bias_rad_s ** 2 * _I3
+        if self._nc:
+            self._Pa[9:, 9:] = tu.mag_bias_sigma_T ** 2 * _I3
         self.n = 6
         self.t_s = float(t_s)
         self._pending_reinit = False
@@ -262,7 +278,7 @@ class AttitudeFilter:
         if self.n == 6:
             g_prev = self._g_prev if self._g_prev is not None else g
             if self._kernels is not None and not self._n_stuck:
-                self._kernels.conv_step(self._x, self.P, g, g_prev, self._omega, dt, self._c6)
+                self._kernels.conv_step(self._x, self._Pa, g, g_prev, self._omega, dt, self._c6)
             else:
                 w_mid = 0.5 * (g_prev + g) - self.bias_B
                 self._prop_conv(dt, w_mid)
@@ -283,7 +299,7 @@ class AttitudeFilter:
             c9 = self._c9
             c9[0] = dt / nsub
             c9[1] = nsub
-            self._kernels.dyn_step(self._x, self.P, self._dx, g, _ZERO3 if tau is None else tau,
+            self._kernels.dyn_step(self._x, self._Pa, self._dx, g, _ZERO3 if tau is None else tau,
                                    c9, info)
             d2 = info[0]
             if d2 >= 0.0:
@@ -352,7 +368,7 @@ class AttitudeFilter:
                 return True
             if not self.initialized:
                 return False
-        return self._fuse_vector(b, r, self.tuning.mag_sigma_T / nb, "mag", t_s)
+        return self._fuse_vector(b, r, self.tuning.mag_sigma_T / nb, "mag", t_s, nb)
 
     def _unit_pair(self, body, ref, kind: str):
         """Unit body and reference vectors and the body norm; (None, None, 0) counted if unusable."""
@@ -407,19 +423,24 @@ class AttitudeFilter:
         """6 -> 9: ``omega_dy`` from the bias-corrected gyro, covariance of eq.-(7) consistency."""
         if self.n == 9:
             return
+        Pa = self._Pa
         if omega_B is not None:
             self.omega_dy_B[:] = omega_B
-            self.P[:, DOMEGA] = 0.0
-            self.P[DOMEGA, :] = 0.0
-            self.P[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
+            Pa[:, DOMEGA] = 0.0
+            Pa[DOMEGA, :] = 0.0
+            Pa[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
         elif self._g_last is not None:
             self.omega_dy_B[:] = self._g_last - self.bias_B
             self.P[:, :] = eq.augment_dynamics(self.P[:6, :6], self._r_gyro)
+            if self._nc:   # consider cross-covariance carried: C_domega = C_bias
+                C9 = eq.augment_cross_dynamics(Pa[:6, 9:])
+                Pa[:9, 9:] = C9
+                Pa[9:, :9] = C9.T
         else:
             self.omega_dy_B[:] = 0.0
-            self.P[:, DOMEGA] = 0.0
-            self.P[DOMEGA, :] = 0.0
-            self.P[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
+            Pa[:, DOMEGA] = 0.0
+            Pa[DOMEGA, :] = 0.0
+            Pa[DOMEGA, DOMEGA] = self.tuning.p0_domega_rad_s ** 2 * _I3
         self._omega[:] = self.omega_dy_B
         self.domega_sum_B[:] = 0.0
         if self.initialized and self.n != 9:
@@ -428,8 +449,8 @@ class AttitudeFilter:
 
     def _leave_dynamics(self) -> None:
         """9 -> 6: marginalise (the attitude and bias and their covariance are untouched)."""
-        self.P[:, DOMEGA] = 0.0
-        self.P[DOMEGA, :] = 0.0
+        self._Pa[:, DOMEGA] = 0.0
+        self._Pa[DOMEGA, :] = 0.0
         self.n = 6
         self.counters["mode_switches"] += 1
 
@@ -470,8 +491,8 @@ class AttitudeFilter:
     def _declare_divergence(self) -> None:
         self.counters["resets"] += 1
         s2 = self.tuning.reinit_att_sigma_rad ** 2
-        self.P[ATT, :] = 0.0
-        self.P[:, ATT] = 0.0
+        self._Pa[ATT, :] = 0.0      # with the consider cross-covariance of the attitude
+        self._Pa[:, ATT] = 0.0
         self.P[ATT, ATT] = s2 * _I3
         self._pending_reinit = True
         self._consec_rej = 0
@@ -512,7 +533,7 @@ class AttitudeFilter:
             sv = self._stuck_var
             for i in range(3):
                 sv[i] = stuck_var if self.stuck_axes[i] else 0.0
-            k.prop_conv(self.q_ib, self.P, w_mid, dt, self._arw2, self._rrw2, sv)
+            k.prop_conv(self.q_ib, self._Pa, w_mid, dt, self._arw2, self._rrw2, sv, self._nc)
             return
         self.q_ib[:] = eq.propagate_quat(self.q_ib, w_mid, dt)
         Phi = eq.transition_conventional(w_mid, dt)
@@ -520,7 +541,10 @@ class AttitudeFilter:
         for i in range(3):
             if self.stuck_axes[i]:
                 Q[i, i] += stuck_var
-        self.P[:6, :6] = eq.symmetrize(Phi @ self.P[:6, :6] @ Phi.T + Q)
+        if self._nc:
+            self._set_aug(6, eq.consider_propagate(self._aug(6), Phi, Q))
+        else:
+            self.P[:6, :6] = eq.symmetrize(Phi @ self.P[:6, :6] @ Phi.T + Q)
 
     def _prop_dyn(self, dt: float, tau) -> None:
         nsub = max(1, int(math.ceil(dt / self.tuning.max_substep_s)))
@@ -528,8 +552,9 @@ class AttitudeFilter:
         k = self._kernels
         for _ in range(nsub):
             if k is not None:
-                k.prop_dyn(self.q_ib, self.omega_dy_B, self.P, h, self.J_diag,
-                           _ZERO3 if tau is None else tau, self._rrw2, self.tuning.q_dy_rad2_s3)
+                k.prop_dyn(self.q_ib, self.omega_dy_B, self._Pa, h, self.J_diag,
+                           _ZERO3 if tau is None else tau, self._rrw2, self.tuning.q_dy_rad2_s3,
+                           self._nc)
                 continue
             w0 = self.omega_dy_B
             w1 = eq.euler_rk4(w0, h, self.J_diag, tau)
@@ -537,7 +562,10 @@ class AttitudeFilter:
             self.q_ib[:] = eq.propagate_quat(self.q_ib, w_mid, h)
             Phi = eq.transition_dynamics(w_mid, h, self.J_diag)
             Q = eq.process_noise_dynamics(h, self._rrw2, self.tuning.q_dy_rad2_s3)
-            self.P[:, :] = eq.symmetrize(Phi @ self.P @ Phi.T + Q)
+            if self._nc:
+                self._Pa[:, :] = eq.consider_propagate(self._Pa, Phi, Q)
+            else:
+                self.P[:, :] = eq.symmetrize(Phi @ self.P @ Phi.T + Q)
             self.omega_dy_B[:] = w1
 
     def _fuse_gyro(self, y: np.ndarray, with_domega: bool) -> None:
@@ -554,22 +582,22 @@ class AttitudeFilter:
         gate = self._gate_by_dof[m]
         k = self._kernels
         if k is not None:
-            d2 = k.update(self.P, n, H, self._r_gyro_diag[:m], y, self._dx, gate)
+            d2 = k.update(self._Pa, n, H, _ZERO33[:m], self._r_gyro_diag[:m], y, self._dx, gate,
+                          self._nc)
         else:
-            R = self._r_gyro * np.eye(m)
-            K, S = eq.kalman_gain(self.P[:n, :n], H, R)
-            d2 = float(eq.nis(y, S))
-            if d2 <= gate:
-                self._dx[:n] = K @ y
-                self.P[:n, :n] = eq.joseph(self.P[:n, :n], K, H, R)
+            d2 = self._update_eq(H, None, self._r_gyro * np.eye(m), y, gate, n)
         if not d2 <= gate:
             self.counters["rejected"]["gyro"] += 1
             self._step_rejected += 1
             return
         self._apply(d2, m)
 
-    def _fuse_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, kind: str, t_s: float) -> bool:
-        """Unit-vector measurement (4)/(5) with H of (12)/(13) in body form; ``R = sigma^2 I3``."""
+    def _fuse_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, kind: str, t_s: float,
+                     bnorm: float = 0.0) -> bool:
+        """Unit-vector measurement (4)/(5) with H of (12)/(13) in body form; ``R = sigma^2 I3``.
+
+        ``bnorm``: the measured field magnitude (T) of a magnetometer sample, for the consider
+        block's ``H_b`` (0: the sun, ``H_b = 0``)."""
         n = self.n
         k = self._kernels
         if k is not None:
@@ -577,7 +605,8 @@ class AttitudeFilter:
             cv = self._cv
             cv[0] = n
             cv[1] = sigma
-            k.vec_step(self._x, self.P, self._P_prior, self._dx, b, r, cv, info)
+            cv[5] = bnorm
+            k.vec_step(self._x, self._Pa, self._P_prior, self._dx, b, r, cv, info)
             d2 = info[0]
             if info[1] == 1.0:       # fused and reset inside the kernel
                 self._consec_rej = 0
@@ -585,16 +614,12 @@ class AttitudeFilter:
                 self._after_vector(kind, t_s)
                 return True
         else:
-            np.copyto(self._P_prior, self.P)
+            np.copyto(self._P_prior, self._Pa)
             pred = eq.vector_predict(self.q_ib, r)
             y = eq.vector_residual(b, pred)
             H = eq.vector_jacobian(pred, n)
-            R = sigma * sigma * _I3
-            K, S = eq.kalman_gain(self.P[:n, :n], H, R)
-            d2 = float(eq.nis(y, S))
-            if d2 <= self.gate_vec:
-                self._dx[:n] = K @ y
-                self.P[:n, :n] = eq.joseph(self.P[:n, :n], K, H, R)
+            Hb = eq.mag_bias_jacobian(pred, bnorm) if bnorm > 0.0 else None
+            d2 = self._update_eq(H, Hb, sigma * sigma * _I3, y, self.gate_vec, n)
         if not d2 <= self.gate_vec:
             self.counters["rejected"][kind] += 1
             self._step_rejected += 1
@@ -605,7 +630,7 @@ class AttitudeFilter:
         self._consec_rej = 0
         dth = self._dx
         if dth[0] * dth[0] + dth[1] * dth[1] + dth[2] * dth[2] > self._iekf_threshold2:
-            self._iterate_vector(b, r, sigma, n)
+            self._iterate_vector(b, r, sigma, n, bnorm)
         self._apply(d2, 2)
         self._after_vector(kind, t_s)
         return True
@@ -618,7 +643,8 @@ class AttitudeFilter:
                 # 6-state update on the marginal, so update-then-marginalise is exact.
                 self._leave_dynamics()
 
-    def _iterate_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, n: int) -> None:
+    def _iterate_vector(self, b: np.ndarray, r: np.ndarray, sigma: float, n: int,
+                        bnorm: float = 0.0) -> None:
         """Iterated EKF (Gauss-Newton) for a large vector correction, from the prior in ``_P_prior``.
 
         A single linearised update from a large error (tens of degrees, at start-up or after a
@@ -628,22 +654,61 @@ class AttitudeFilter:
         attitude, ``delta <- K_i (y_i + H_i delta)``, up to ``iekf_max_iter`` times (the rare
         path: numpy equations; the normal update is one iteration).
         """
-        P0 = self._P_prior[:n, :n]
+        nc = self._nc
+        P0 = self._P_prior[np.ix_(self._ia[n], self._ia[n])] if nc else self._P_prior[:n, :n]
         R = sigma * sigma * _I3
         delta = self._dx[:n].copy()
         for _ in range(self.tuning.iekf_max_iter):
             qi = eq.reset_attitude(self.q_ib, delta[ATT])
             pred = eq.vector_predict(qi, r)
             H = eq.vector_jacobian(pred, n)
-            K, _S = eq.kalman_gain(P0, H, R)
-            new = K @ (eq.vector_residual(b, pred) + H[:, ATT] @ delta[ATT])
+            if nc:   # consider: the bias is never estimated, its error stays at the prior's 0
+                H = eq.augment_jacobian(H, eq.mag_bias_jacobian(pred, bnorm) if bnorm > 0.0 else None)
+                K, _S = eq.consider_gain(P0, H, R, n)
+            else:
+                K, _S = eq.kalman_gain(P0, H, R)
+            new = K[:n] @ (eq.vector_residual(b, pred) + H[:, ATT] @ delta[ATT])
             step = float(np.max(np.abs(new - delta)))
             delta = new
             if step < 1e-7:
                 break
         self._dx[:n] = delta
-        self.P[:n, :n] = eq.joseph(P0, K, H, R)
+        if nc:
+            self._set_aug(n, eq.joseph(P0, K, H, R))
+        else:
+            self.P[:n, :n] = eq.joseph(P0, K, H, R)
         self.counters["iterated_updates"] += 1
+
+    def _aug(self, n: int) -> np.ndarray:
+        """The augmented covariance ``[[P, C], [C^T, P_bb]]`` of the active state (a copy)."""
+        ia = self._ia[n]
+        return self._Pa[np.ix_(ia, ia)]
+
+    def _set_aug(self, n: int, Pa: np.ndarray) -> None:
+        ia = self._ia[n]
+        self._Pa[np.ix_(ia, ia)] = Pa
+
+    def _update_eq(self, H, Hb, R, y, gate: float, n: int) -> float:
+        """Gate and fuse on the broadcasting equations (the path without compiled kernels).
+
+        Consider block on: the Schmidt gain of the augmented problem (``H_b`` None: zero).
+        Returns the NIS; on acceptance ``_dx[:n]`` holds the correction and the covariance is
+        updated (Joseph form)."""
+        if self._nc:
+            Ha = eq.augment_jacobian(H, Hb)
+            Pa = self._aug(n)
+            K, S = eq.consider_gain(Pa, Ha, R, n)
+            d2 = float(eq.nis(y, S))
+            if d2 <= gate:
+                self._dx[:n] = K[:n] @ y
+                self._set_aug(n, eq.joseph(Pa, K, Ha, R))
+            return d2
+        K, S = eq.kalman_gain(self.P[:n, :n], H, R)
+        d2 = float(eq.nis(y, S))
+        if d2 <= gate:
+            self._dx[:n] = K @ y
+            self.P[:n, :n] = eq.joseph(self.P[:n, :n], K, H, R)
+        return d2
 
     def _apply(self, d2: float, dof: int) -> None:
         """Error-state reset after a fused measurement (multiplicative attitude, additive rest)."""
@@ -677,6 +742,7 @@ class AttitudeFilter:
 
 
 _ZERO3 = np.zeros(3)
+_ZERO33 = np.zeros((3, 3))   # H_b of the sun and gyro rows (consider block)
 
 
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

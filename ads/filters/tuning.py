@@ -39,6 +39,15 @@ class FilterTuning:
         bias combined (the bias is not a state: it is treated as noise), T; divided by |B| per
         sample it gives the direction sigma in rad.
         ``q_dy_rad2_s3``: PSD of ``J^-1 d_tau`` (module docstring).
+    Magnetometer bias (Schmidt "consider" treatment, :mod:`ads.filters.equations`)
+        ``consider_mag_bias``: carry the residual hard-iron bias as a consider block of the
+        covariance (never estimated) instead of folding it into ``mag_sigma_T``.
+        ``mag_bias_sigma_T``: its 1-sigma per axis, body frame, T (the prior ``P_bb``); 0 turns
+        the consider block off even when ``consider_mag_bias`` is set. With the consider block,
+        ``mag_sigma_T`` should be the white noise alone (:meth:`from_suite` does so); a combined
+        value would count the bias twice (conservative, not wrong).
+        Default off for now: the study's batched mirror (:mod:`ads.study.batched`) has no
+        consider block and is tested against these filters with the default tuning.
     Initial covariance
         ``p0_att_rad``, ``p0_bias_rad_s``, ``p0_domega_rad_s`` (1-sigma per axis; ``p0_domega``
         applies when the rate is given, not derived from the gyro).
@@ -68,6 +77,8 @@ class FilterTuning:
     sun_sigma_rad: float
     mag_sigma_T: float
     q_dy_rad2_s3: float = Q_DY_DEFAULT
+    consider_mag_bias: bool = False
+    mag_bias_sigma_T: float = 0.0
     p0_att_rad: float = 5.0 * DEG
     p0_bias_rad_s: float = 0.05 * DEG
     p0_domega_rad_s: float = 0.5 * DEG
@@ -92,7 +103,7 @@ class FilterTuning:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"FilterTuning.{name} must be a positive finite number, got {v!r}")
-        for name in ("gyro_rrw_rad_s_sqrt_s", "q_dy_rad2_s3"):
+        for name in ("gyro_rrw_rad_s_sqrt_s", "q_dy_rad2_s3", "mag_bias_sigma_T"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FilterTuning.{name} must be finite and >= 0, got {v!r}")
@@ -101,18 +112,25 @@ class FilterTuning:
 
     @classmethod
     def from_suite(cls, suite: SensorSuite = SUITE_DEFAULT, q_dy: float | None = None,
-                   **overrides) -> "FilterTuning":
+                   consider_mag_bias: bool = False, **overrides) -> "FilterTuning":
         """Tuning matched to a sensor suite of :mod:`ads.config` (the grade the log was made with).
 
         ``q_dy``: PSD of ``J^-1 d_tau`` in rad^2/s^3 (None: :data:`Q_DY_DEFAULT`).
+        ``consider_mag_bias``: the magnetometer's residual bias (``suite.mag.bias_sigma_T``) as a
+        consider block, R of the white noise alone; off: bias and noise combined in R (treated as
+        white, which makes the filter overconfident; docs/filters.md).
         """
         g = suite.gyro
+        m = suite.mag
+        consider = bool(consider_mag_bias) and m.bias_sigma_T > 0.0
         t = cls(
             gyro_arw_rad_sqrt_s=g.arw_rad_sqrt_s,
             gyro_rrw_rad_s_sqrt_s=g.rrw_rad_s_sqrt_s,
             gyro_dyn_sigma_rad_s=g.white_sigma_rad_s(),
             sun_sigma_rad=suite.sun.noise_rad,
-            mag_sigma_T=math.hypot(suite.mag.noise_T, suite.mag.bias_sigma_T),
+            mag_sigma_T=m.noise_T if consider else math.hypot(m.noise_T, m.bias_sigma_T),
+            consider_mag_bias=consider,
+            mag_bias_sigma_T=m.bias_sigma_T,
             q_dy_rad2_s3=Q_DY_DEFAULT if q_dy is None else float(q_dy),
             p0_bias_rad_s=max(g.bias_init_sigma_rad_s, 1e-6),
         )

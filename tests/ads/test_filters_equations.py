@@ -239,3 +239,115 @@ def test_equations_broadcast_over_runs():
         single["nis"] = eq.nis(refs[i] * 1e-2, Si)
         for k, v in single.items():
             np.testing.assert_allclose(batched[k][i], v, rtol=1e-12, atol=1e-300, err_msg=k)
+
+
+# --- Schmidt consider treatment of the magnetometer bias -----------------------------------
+
+
+@given(seeds)
+def test_mag_bias_jacobian_against_finite_differences_of_the_residual(seed):
+    """H_b = d y / d b_mag for a body-frame field bias: the residual of the normalised biased field
+    ``(C_bi m_I + b_mag) / |.|`` against the prediction, differenced in b_mag (T)."""
+    rng = np.random.default_rng(seed)
+    q = r.random_quat(rng)
+    mag_I = rng.normal(size=3)
+    mag_I *= rng.uniform(2e-5, 5e-5) / np.linalg.norm(mag_I)
+    pred = eq.vector_predict(q, mag_I)
+    field_B = r.rotate_inverse(q, mag_I)
+    for noise in (np.zeros(3), rng.normal(size=3) * 5e-7):   # at the prediction, and off it
+
+        def y(db):
+            m = field_B + noise + db
+            return eq.vector_residual(m / np.linalg.norm(m), pred)
+
+        fd = central_diff(y, 3, 1e-9)
+        norm = np.linalg.norm(field_B + noise)
+        H_b = eq.mag_bias_jacobian(pred, norm)
+        # exact at the prediction; off it, first order in the residual (|noise| / |B| ~ 3 %).
+        # A sign error would be off by 2 / |B| per entry, far outside either tolerance.
+        rel = 0.1 if noise.any() else 1e-6
+        np.testing.assert_allclose(H_b, fd, atol=rel / norm)
+
+
+def test_consider_update_equals_the_schmidt_block_formulas():
+    """consider_gain + joseph on the augmented matrix = the textbook Schmidt-Kalman update."""
+    rng = np.random.default_rng(7)
+    n = 9
+    D = np.r_[np.ones(n), np.full(3, 2e-5)]
+    Pa = random_spd(rng, n + 3) * np.outer(D, D)
+    P, C, Pbb = Pa[:n, :n], Pa[:n, n:], Pa[n:, n:]
+    H = rng.normal(size=(3, n))
+    Hb = rng.normal(size=(3, 3)) * 3e4
+    R = np.diag([1e-4, 2e-4, 3e-4])
+    Ha = eq.augment_jacobian(H, Hb)
+    K, S = eq.consider_gain(Pa, Ha, R, n)
+    S_ref = H @ P @ H.T + H @ C @ Hb.T + Hb @ C.T @ H.T + Hb @ Pbb @ Hb.T + R
+    K_ref = (P @ H.T + C @ Hb.T) @ np.linalg.inv(S_ref)
+    np.testing.assert_allclose(S, S_ref, rtol=1e-12)
+    np.testing.assert_allclose(K[:n], K_ref, rtol=1e-9, atol=1e-20)
+    np.testing.assert_array_equal(K[n:], 0.0)              # consider: never estimated
+    new = eq.joseph(Pa, K, Ha, R)
+    A, G = np.eye(n) - K_ref @ H, K_ref @ Hb
+    C_ref = A @ C - G @ Pbb
+    P_ref = A @ P @ A.T - A @ C @ G.T - G @ C.T @ A.T + G @ Pbb @ G.T + K_ref @ R @ K_ref.T
+    np.testing.assert_allclose(new[:n, :n], P_ref, rtol=1e-8, atol=1e-16)
+    np.testing.assert_allclose(new[:n, n:], C_ref, rtol=1e-8, atol=1e-20)
+    np.testing.assert_array_equal(new[n:, n:], Pbb)
+    # the consider update is no more confident than the optimal estimate of the augmented state
+    Ko, _ = eq.kalman_gain(Pa, Ha, R)
+    opt = eq.joseph(Pa, Ko, Ha, R)
+    assert np.all(np.linalg.eigvalsh(new[:n, :n] - opt[:n, :n]) > -1e-15)
+    # and with H_b = 0 and C = 0 it is the plain update of the state
+    Pa0 = Pa.copy()
+    Pa0[:n, n:] = Pa0[n:, :n] = 0.0
+    K0, _ = eq.consider_gain(Pa0, eq.augment_jacobian(H), R, n)
+    Kp, _ = eq.kalman_gain(P, H, R)
+    np.testing.assert_allclose(K0[:n], Kp, rtol=1e-12)
+    np.testing.assert_allclose(eq.joseph(Pa0, K0, eq.augment_jacobian(H), R)[:n, :n],
+                               eq.joseph(P, Kp, H, R), rtol=1e-12, atol=1e-20)
+
+
+def test_consider_propagation_and_switch_are_the_linear_maps_they_claim():
+    rng = np.random.default_rng(8)
+    D = np.r_[np.ones(6), np.full(3, 2e-5)]
+    Pa6 = random_spd(rng, 9) * np.outer(D, D)
+    Phi = eq.transition_conventional(rng.normal(size=3) * 0.3, 0.1)
+    Q = eq.process_noise_conventional(0.1, 1e-7, 1e-10)
+    Phi_a = np.eye(9)
+    Phi_a[:6, :6] = Phi
+    Q_a = np.zeros((9, 9))
+    Q_a[:6, :6] = Q
+    np.testing.assert_allclose(eq.consider_propagate(Pa6, Phi, Q), Phi_a @ Pa6 @ Phi_a.T + Q_a,
+                               rtol=1e-12, atol=1e-24)
+    # 6 -> 9: domega = dbias + n, n independent of b_mag
+    C9 = eq.augment_cross_dynamics(Pa6[:6, 6:])
+    T = np.zeros((12, 9))
+    T[:6, :6] = np.eye(6)
+    T[DOMEGA, BIAS] = np.eye(3)
+    T[9:, 6:] = np.eye(3)
+    np.testing.assert_array_equal(C9, (T @ Pa6 @ T.T)[:9, 9:])
+
+
+def test_consider_equations_broadcast_over_runs():
+    rng = np.random.default_rng(9)
+    N, n = 4, 9
+    D = np.r_[np.ones(n), np.full(3, 2e-5)]
+    Pa = np.stack([random_spd(rng, n + 3) * np.outer(D, D) for _ in range(N)])
+    q = r.random_quat(rng, N)
+    refs = rng.normal(size=(N, 3))
+    pred = eq.vector_predict(q, refs)
+    norms = rng.uniform(2e-5, 5e-5, N)
+    Ha = eq.augment_jacobian(eq.vector_jacobian(pred, n), eq.mag_bias_jacobian(pred, norms))
+    R = np.broadcast_to(1e-4 * np.eye(3), (N, 3, 3))
+    K, S = eq.consider_gain(Pa, Ha, R, n)
+    Pj = eq.joseph(Pa, K, Ha, R)
+    Phi = eq.transition_dynamics(rng.normal(size=(N, 3)) * 0.3, np.full(N, 0.1), J)
+    Pp = eq.consider_propagate(Pa, Phi, eq.process_noise_dynamics(np.full(N, 0.1), 1e-10, 1e-8))
+    for i in range(N):
+        Hi = eq.augment_jacobian(eq.vector_jacobian(pred[i], n), eq.mag_bias_jacobian(pred[i], norms[i]))
+        Ki, Si = eq.consider_gain(Pa[i], Hi, R[i], n)
+        np.testing.assert_allclose(Ha[i], Hi, rtol=1e-14)
+        np.testing.assert_allclose(K[i], Ki, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(Pj[i], eq.joseph(Pa[i], Ki, Hi, R[i]), rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(Pp[i], eq.consider_propagate(Pa[i], Phi[i], eq.process_noise_dynamics(
+            0.1, 1e-10, 1e-8)), rtol=1e-12, atol=1e-300)
