@@ -136,6 +136,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
                 raise DemoError(f"the flight loop did not finish within {budget:.0f} s: see {logs}")
             if not ground.running:
                 raise DemoError(f"ads ground exited early ({ground.poll()}): see {ground.log}")
+            if not sim.running and sim.poll() != 0:
+                raise DemoError(f"ads sim failed ({sim.poll()}): see {sim.log}\n{sim.text()[-800:]}")
             time.sleep(0.2)
         if fly.poll() != 0:
             raise DemoError(f"ads fly failed ({fly.poll()}): see {fly.log}\n{fly.text()[-800:]}")
