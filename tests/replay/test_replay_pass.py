@@ -123,3 +123,21 @@ def test_samples_csv_bad_row_names_file_and_line(tmp_path):
     p.write_text("\n".join(text) + "\n")
     with pytest.raises(readers.RawLogError, match=rf"samples_0000.csv:{bad + 1}:"):
         readers.read_samples_csv([p])
+
+
+def test_contract_csv_rerun_is_ads_estimate(tmp_path, capsys):
+    """A sensor-log CSV is re-run exactly as ``ads estimate`` runs it (same rows, same file)."""
+    log = tmp_path / "sim.csv"
+    assert ads_main(["simulate", "--scenario", "paper-1000s", "--duration", "120", "--seed", "3",
+                     "--out", str(log), "--quiet"]) == 0
+    assert ads_main(["estimate", str(log), "--filter", "dynamics", "--q-dy", "1e-7",
+                     "--out", str(tmp_path / "est.csv")]) == 0
+    assert ads_main(["replay", "sensors", str(log), "--filter", "dynamics", "--q-dy", "1e-7",
+                     "--out", str(tmp_path / "r"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["replay"]["sun_rms_deg"] is not None      # the CSV's own truth columns
+
+    def rows(p):
+        return [ln for ln in Path(p).read_text().splitlines() if not ln.startswith("#")]
+
+    assert rows(tmp_path / "est.csv") == rows(tmp_path / "r" / "estimates.csv")
