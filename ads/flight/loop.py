@@ -178,6 +178,7 @@ class FlightLoop:
         self._lat_max = 0.0
         self.stop_requested = False
         self._silence_changed = False
+        self._log_errors_told = 0
         self.last_estimate = None
         self._last_nis = (math.nan, 0)
 
@@ -534,6 +535,9 @@ class FlightLoop:
                 self._next_cmd_wall = now + 0.02
         if self.rawlog is not None:
             self.rawlog.tick(now)
+            if self.rawlog.errors != self._log_errors_told:
+                self._log_errors_told = self.rawlog.errors
+                self._text(f"raw log write error ({self.rawlog.errors} so far)", SEV_WARNING)
 
     # ========================================================================== commands
     def handle_command(self, cmd: codec.Command) -> bool:

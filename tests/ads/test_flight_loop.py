@@ -254,3 +254,19 @@ def test_commands_act(samples, scn):
     assert loop.fstatus.resets >= 1
     acks = link.of("COMMAND_ACK")
     assert [a.result for a in acks] == [0, 0, 0, 2, 2]  # ACCEPTED x3, DENIED x2
+
+
+def test_raw_log_errors_are_reported_and_flight_goes_on(samples, scn, tmp_path):
+    from ads.flight.rawlog import RawLog
+
+    link = Capture()
+    reader = StreamReader(samples)
+    loop = make_loop(reader, scn, link=link)
+    loop.rawlog = RawLog(tmp_path, "", rotate_bytes=1 << 20)
+    loop.run(duration_s=5.0)
+    loop.rawlog.samples.f.close()            # the file goes away under the logger
+    loop.run(duration_s=10.0)
+    loop.rawlog.close()
+    assert loop.rawlog.errors == 1 and loop.lstatus.steps > 190
+    assert any(t.startswith("raw log write error") for t in link.texts())
+    assert len(loop.rawlog.files_of("samples")) == 2    # logging went on in the next file
