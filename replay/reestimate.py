@@ -12,15 +12,17 @@ that, at each gyro propagation, first writes the state of the step before (all o
 vector updates included: what the flight loop sends as telemetry) with the filter's own
 ``write_row`` — the 19-value row of the estimate CSV (DESIGN.md).
 
-Comparisons (:func:`compare`)
-    * against the onboard estimates of the pass's ``.tlog`` (``ADS_ESTIMATE``, float32 on the
-      wire, ~1e-7 rad): matched by onboard time to the microsecond (``time_usec``);
-    * against truth (the ``ads sim --truth`` log): matched to the nearest truth row within half a
-      gyro period. Statistics split by the truth's ``eclipse`` flag.
+Comparisons
+    * :func:`onboard_difference`: against the onboard estimates of the pass's ``.tlog``
+      (``ADS_ESTIMATE``, float32 on the wire, ~1e-7 rad), matched by onboard time to the
+      microsecond (``time_usec``);
+    * :func:`truth_errors` / :func:`error_stats`: against truth (the ``ads sim --truth`` log),
+      matched to the nearest truth row within half a gyro period, split by its ``eclipse`` flag.
 
 Settling: the error statistics leave out the first ``settle_s`` (default 20 s, or a fifth of
-the log when that is shorter) after the filter first initialises (its TRIAD start has a few degrees of error by construction; what the pass is
-about is the tracking that follows). The PNG and the CSV keep every step.
+the log when that is shorter) after the filter first initialises: its TRIAD start has a few
+degrees of error by construction, and what a pass is about is the tracking that follows. The PNG
+and the CSV keep every step.
 """
 
 from __future__ import annotations
@@ -130,8 +132,8 @@ class ReplayReader:
 @dataclass
 class RunResult:
     """The re-run's estimates: ``t_s`` (K,), ``rows`` (K, 19) as ``write_row``; the settings.
-    ``step`` (K,): gyro propagations before each row (the flight loop's step count; -1 when the
-    run has none, as for a contract CSV)."""
+    ``step`` (K,): gyro propagations before each row (the flight loop's step count, as in
+    ``ADS_ESTIMATE.step``); None for a contract CSV."""
 
     t_s: np.ndarray
     rows: np.ndarray
