@@ -56,7 +56,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="python-can interface string, e.g. slcan:/dev/ttyACM0@115200, "
                         "virtual:chan0, socketcan:vcan0, slcan:pty (a 'can:' prefix is optional)")
     p.add_argument("--serial", metavar="PORT", default=None,
-                   help="serial port or pyserial URL[@BAUD], or 'pty'")
+                   help="serial port or pyserial URL[@BAUD], or 'pty' (a loop:// port blocks "
+                        "once full: nothing reads it)")
     p.add_argument("--route", default=None,
                    help="which sensor kinds go where, e.g. gyro=can,mag=can,sun=serial")
     p.add_argument("--truth", metavar="FILE", default=None,
@@ -100,6 +101,10 @@ def _routes(args) -> dict[str, str]:
     if len(have) == 2:
         return {"gyro": "can", "mag": "can", "sun": "serial"}
     return {k: have[0] for k in KINDS}
+
+
+class _Stopped(Exception):
+    """SIGTERM: stop sending, close the transports and the side channels."""
 
 
 def run(args) -> int:
@@ -176,11 +181,18 @@ def run(args) -> int:
             import time
 
             time.sleep(args.start_delay)
-        stop = {"now": False}
-        signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
-        stats = run_heads(sample_stream(scn, args.seed, truth=truth is not None), layout,
-                          writers, speed=args.speed, faults=faults, truth=truth, sent_log=sent,
-                          should_stop=lambda: stop["now"])
+        def _on_term(*_):
+            raise _Stopped()      # interrupts a blocking write too, then the finally cleans up
+
+        signal.signal(signal.SIGTERM, _on_term)
+        try:
+            stats = run_heads(sample_stream(scn, args.seed, truth=truth is not None), layout,
+                              writers, speed=args.speed, faults=faults, truth=truth,
+                              sent_log=sent)
+        except _Stopped:
+            if not args.quiet:
+                print("ads sim: stopped (SIGTERM)", file=sys.stderr)
+            return 0
         if not args.quiet:
             print(f"ads sim: {args.scenario} seed {args.seed}: {stats.samples} samples to "
                   f"t={stats.t_last_s:.2f} s in {stats.wall_s:.2f} s wall, {stats.sent} sent, "
