@@ -169,6 +169,7 @@ def run(args) -> int:
                 writers[SensorKind(kind)] = w
         meta = scn.meta(args.seed)
         meta.update({"heads": " ".join(f"{k}={v}" for k, v in routes.items()),
+                     "layout": " ".join(f"{c.name}@{c.rate_hz:g}Hz" for c in layout.sensors),
                      "faults": fcfg.describe()})
         n_sun = sum(1 for c in layout.sensors if c.kind is SensorKind.SUN)
         truth = TruthWriter(args.truth, n_sun, meta) if args.truth else None

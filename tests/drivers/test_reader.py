@@ -373,3 +373,19 @@ def test_a_step_of_every_clock_is_reacquired_after_the_quiet_time():
     # about the quiet time (2 s) of the whole bus, 80 samples/s, plus one per sensor
     assert 2.0 * 80 <= lost <= 2.6 * 80 + 7
     assert sum(d.get("time_resyncs", 0) for d in h.values()) >= 7
+
+
+from hypothesis import given, strategies as st  # noqa: E402
+
+
+@given(t_true=st.floats(0.0, 1e6), offset=st.floats(-20.9, 20.9),
+       wrap=st.sampled_from([((1 << 22), 1e-5), ((1 << 32), 1e-6)]))
+def test_timebase_unwraps_any_time_within_half_a_wrap_of_the_prediction(t_true, offset, wrap):
+    from drivers.base import RawReading, TimeBase
+
+    t_mod, tick = wrap
+    tb = TimeBase(t0_s=t_true + offset)
+    ticks = round(t_true / tick)
+    raw = RawReading(SensorKind.GYRO, 0, 0, 256, ticks % t_mod, t_mod, tick, (0.0, 0.0, 0.0))
+    t_s, agrees = tb.place(raw)
+    assert t_s == pytest.approx(ticks * tick, abs=1e-6) and agrees
