@@ -11,6 +11,8 @@ import can
 import numpy as np
 import pytest
 import serial
+from hypothesis import given
+from hypothesis import strategies as st
 
 from ads.samples import Sample, SensorKind
 from ads.sim.truth import sample_stream
@@ -373,9 +375,6 @@ def test_a_step_of_every_clock_is_reacquired_after_the_quiet_time():
     # about the quiet time (2 s) of the whole bus, 80 samples/s, plus one per sensor
     assert 2.0 * 80 <= lost <= 2.6 * 80 + 7
     assert sum(d.get("time_resyncs", 0) for d in h.values()) >= 7
-
-
-from hypothesis import given, strategies as st  # noqa: E402
 
 
 @given(t_true=st.floats(0.0, 1e6), offset=st.floats(-20.9, 20.9),
