@@ -134,3 +134,36 @@ def test_can_with_one_percent_of_frames_malformed(tmp_path):
     assert sum(d["crc_errors"] + d["decode_errors"] for d in per) > 0
     assert health["bus"]["unknown_id"] > 0
     assert sum(d["time_jumps"] for d in per) > 0
+
+
+def _vcan_available(channel="vcan0") -> str | None:
+    import can
+
+    try:
+        can.Bus(interface="socketcan", channel=channel).shutdown()
+        return None
+    except (OSError, can.CanError) as exc:
+        return f"socketcan {channel} unavailable here ({exc}); on a board: ip link add dev " \
+               f"vcan0 type vcan && ip link set vcan0 up"
+
+
+@pytest.mark.skipif(_vcan_available() is not None, reason=str(_vcan_available()))
+def test_socketcan_vcan_between_processes(tmp_path):
+    """What the board runs: socketcan. Needs a vcan0 interface (absent in this container)."""
+    sent_path = tmp_path / "sent.csv"
+    layout = SensorLayout.from_scenario(SCENARIO)
+    reader = open_sensors("can:socketcan:vcan0", layout=layout)
+    proc = subprocess.Popen([sys.executable, "-m", "ads", "sim", "--scenario", SCENARIO,
+                             "--duration", "10", "--speed", "5", "--can", "socketcan:vcan0",
+                             "--sent-log", str(sent_path), "--quiet"])
+    got = []
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        got += reader.poll(0.05)          # read while it sends: the socket buffer is small
+    got += reader.poll(0.2)
+    reader.close()
+    assert proc.wait(10) == 0
+    with open(sent_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    n_clean, n_rec, bad = check_against_sent(got, rows)
+    assert bad == [] and n_rec == n_clean == len(rows)
