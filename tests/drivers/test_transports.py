@@ -131,6 +131,9 @@ def test_can_with_one_percent_of_frames_malformed(tmp_path):
     assert bad == []
     assert n_rec >= 0.99 * n_clean
     per = [d for k, d in health.items() if not k.startswith("bus")]
+    print("sensors:", {c: sum(d[c] for d in per) for c in (
+        "frames", "samples", "crc_errors", "decode_errors", "unpaired", "dropouts", "time_jumps",
+        "stale", "out_of_range")})
     assert sum(d["crc_errors"] + d["decode_errors"] for d in per) > 0
     assert health["bus"]["unknown_id"] > 0
     assert sum(d["time_jumps"] for d in per) > 0
