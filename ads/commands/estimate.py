@@ -20,6 +20,13 @@ Errors (when the truth columns ``q_*`` are present): the rotation angle of q_tru
 max and RMS over the whole log (rows after initialisation) and over the rows where the sun is
 invalid (``eclipse`` = 1 where that column exists, else no valid sun sample for over 2 s).
 
+Magnetometer bias (--consider-mag-bias, the default here; --no-consider-mag-bias): the residual
+hard-iron bias of the grade (ads.config MagSpec.bias_sigma_T) is carried as a Schmidt "consider"
+block of the covariance (never estimated; ads.filters.equations), R of the white noise alone. It
+is on by default because it is the consistent filter: with the bias folded into R as white noise
+the attitude sigma is several times too small (docs/filters.md: 3-sigma coverage and NEES).
+The study's paper-form filters keep it off (its batched mirror has no consider block).
+
 Q_dy (--q-dy) is a continuous power spectral density of the unmodelled angular acceleration
 J^-1 d_tau, in rad^2/s^3 per axis; ||Q_dy|| is its spectral norm (the paper's sweep spans 1e-11
 .. 1e-1).
@@ -49,6 +56,13 @@ def add_arguments(p) -> None:
     p.add_argument("--epoch", default=None,
                    help="UTC epoch (ISO 8601) of t = 0 for the onboard models when the log has no "
                         "reference columns and no '# epoch' line")
+    p.add_argument("--consider-mag-bias", dest="consider_mag_bias", action="store_true",
+                   default=True,
+                   help="carry the magnetometer's residual bias as a Schmidt consider block of "
+                        "the covariance, R of the white noise (default: on, the consistent filter)")
+    p.add_argument("--no-consider-mag-bias", dest="consider_mag_bias", action="store_false",
+                   help="fold the magnetometer bias into R as white noise (the paper's form; "
+                        "overconfident attitude sigma)")
     p.add_argument("--out", default=None, help="write the estimate CSV here")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
@@ -209,7 +223,8 @@ def run(args) -> int:
     grade = args.grade or log.meta.get("grade", "default")
     try:
         rates = _rates_from(log.meta, log.t)
-        tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=args.q_dy)
+        tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=args.q_dy,
+                                         consider_mag_bias=getattr(args, "consider_mag_bias", True))
         sun_I, mag_I = _references(log, args.epoch)
     except ValueError as exc:
         print(f"ads estimate: {args.log}: {exc}")
@@ -222,10 +237,12 @@ def run(args) -> int:
         write_estimates(args.out, log.t, rows, {
             "generator": "ads estimate", "log": args.log, "filter": args.filter, "grade": grade,
             "q_dy_rad2_s3": tuning.q_dy_rad2_s3, "gyro_hz": rates.get("gyro", float("nan")),
+            "consider_mag_bias": tuning.consider_mag_bias,
         })
     c = filt.counters
     stats = error_stats(log, rows)
-    result = {"filter": args.filter, "grade": grade, "q_dy": tuning.q_dy_rad2_s3}
+    result = {"filter": args.filter, "grade": grade, "q_dy": tuning.q_dy_rad2_s3,
+              "consider_mag_bias": tuning.consider_mag_bias}
     keys = ("max_deg", "rms_deg", "max_deg_sun_invalid", "rms_deg_sun_invalid")
     for k in keys:
         v = stats[k] if stats else float("nan")
@@ -242,7 +259,9 @@ def run(args) -> int:
         print(json.dumps(result))
         return 0
     print(f"{args.log}: {len(log)} rows, filter {args.filter}, grade {grade}, "
-          f"Q_dy {tuning.q_dy_rad2_s3:.3g} rad^2/s^3; read {t_read:.2f} s, filter {t_run:.2f} s")
+          f"Q_dy {tuning.q_dy_rad2_s3:.3g} rad^2/s^3, magnetometer bias "
+          f"{'considered' if tuning.consider_mag_bias else 'in R'}; "
+          f"read {t_read:.2f} s, filter {t_run:.2f} s")
     if stats is None:
         print("no truth columns: no error statistics")
     else:

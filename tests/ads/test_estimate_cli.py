@@ -197,3 +197,17 @@ def test_without_truth_columns_no_statistics(capsys, tmp_path, log_path):
     assert res["steps"] == 3999
     assert main(["estimate", str(bare)]) == 0
     assert "no truth columns" in capsys.readouterr().out
+
+
+def test_consider_mag_bias_flag(capsys, tmp_path, log_path):
+    """On by default (the consistent filter); --no-consider-mag-bias folds the bias into R."""
+    sig = {}
+    for flag, want in (([], True), (["--no-consider-mag-bias"], False), (["--consider-mag-bias"], True)):
+        out = tmp_path / f"est_{want}_{len(flag)}.csv"
+        res = run_json(capsys, log_path, "--filter", "conventional", "--out", out, *flag)
+        assert res["consider_mag_bias"] is want
+        assert f"# consider_mag_bias: {want}" in out.read_text()
+        rows = [ln.split(",") for ln in out.read_text().splitlines()[1:] if not ln.startswith(("#", "t,"))]
+        sig[want] = np.median([float(r[14]) for r in rows if r[14]])
+    # the consider block adds the bias's share of the attitude uncertainty (200 nT on ~25 uT)
+    assert sig[True] > 2.0 * sig[False], sig

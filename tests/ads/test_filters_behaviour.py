@@ -295,3 +295,74 @@ def test_bad_configuration_raises():
         FilterTuning.from_suite(q_dy=-1.0)
     with pytest.raises(ValueError, match="forced mode"):
         make_filter("hybrid").force_mode("night")
+
+
+def _nees_runs(sim, tu, check, name="conventional"):
+    """Mean NEES of ``[dtheta, dbias]`` at the rows ``check`` over the runs of a batch, fed the
+    simulator's magnetometer as measured (residual hard-iron bias included)."""
+
+    class View:
+        pass
+
+    out = {k: [] for k in check}
+    for i in range(sim.gyro_B.shape[0]):
+        v = View()
+        v.t, v.sun_row, v.mag_row = sim.t, sim.sun_row, sim.mag_row
+        v.gyro_B, v.sun_B, v.mag_B = sim.gyro_B[i], sim.sun_B[i], sim.mag_B[i]
+        v.sun_I, v.mag_I = sim.sun_I[i], sim.mag_I[i]
+
+        def on_row(k, f, i=i):
+            if k in out:
+                dx = np.concatenate([r.small_angle_error(sim.q_ib[i, k], f.q_ib),
+                                     sim.bias_B[i, k] - f.bias_B])
+                out[k].append(float(dx @ np.linalg.solve(f.P[:6, :6], dx)))
+
+        feed(f := make_filter(name, tu), v, on_row=on_row)
+        assert f.estimate().P.shape == (6, 6)     # the consider block stays internal
+    return {k: float(np.mean(x)) for k, x in out.items()}
+
+
+def test_nees_with_the_magnetometer_bias_consistent_only_with_the_consider_block():
+    """50 runs in sunlight with the simulator's residual magnetometer bias (200 nT per axis).
+
+    Consider block on: mean NEES (6 dof) inside the chi-square 95 % band, averaged over the
+    check times (measured 5.04, 5.30, 5.40 at 100, 150, 200 s against [5.08, 7.00]: at the low
+    edge, slightly conservative), and at no check time overconfident. Off (bias folded into R
+    as white noise, the paper's form): 55-65, an order of magnitude outside the band.
+    """
+    N = 50
+    sim = simulate_batch(get_scenario("paper-1000s", duration_s=200.0), list(range(100, 100 + N)))
+    assert np.all(np.abs(sim.mag_bias_B) > 0)
+    check = (1000, 1500, 1999)
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 6 * N) / N
+    su = suite("default", **RATES)
+    on = _nees_runs(sim, FilterTuning.from_suite(su, consider_mag_bias=True), check)
+    assert lo <= np.mean(list(on.values())) <= hi, (on, (lo, hi))
+    for k, m in on.items():
+        assert 0.9 * lo <= m <= hi, (k, m, (lo, hi), on)
+    off = _nees_runs(sim, FilterTuning.from_suite(su), check)
+    for k, m in off.items():
+        assert m > 3 * hi, (k, m, (lo, hi), off)
+
+
+def test_attitude_within_its_own_3_sigma_per_axis_on_a_pass_with_the_consider_block():
+    """The ``pass`` scenario (900 s, eclipse after 120 s, physical torques, 200 nT residual
+    magnetometer bias): every attitude axis within 3 sigma of truth on >= 99 % of the rows with
+    the consider block (measured 100 %); without it 17-53 % per axis (overconfident)."""
+    sim = simulate(get_scenario("pass"), seed=1, keep_heads=False)
+    scn = sim.scenario
+    su = suite("default", gyro=scn.gyro_hz, mag=scn.mag_hz, sun=scn.sun_hz)
+    cover = {}
+    for consider in (True, False):
+        f = make_filter("hybrid", FilterTuning.from_suite(su, consider_mag_bias=consider))
+        inside = []
+
+        def on_row(k, f):
+            if f.initialized:
+                d = r.small_angle_error(sim.q_ib[k], f.q_ib)
+                inside.append(np.abs(d) <= 3 * np.sqrt(np.diag(f.P)[:3]))
+
+        feed(f, sim, on_row=on_row)
+        cover[consider] = np.mean(inside, axis=0)
+    assert np.all(cover[True] >= 0.99), cover
+    assert np.min(cover[False]) < 0.6, cover
