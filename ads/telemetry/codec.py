@@ -15,13 +15,13 @@ Dialect
     custom messages too.
 Flight side (encode)
     :func:`estimate_messages` (Estimate -> ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV,
-    ADS_ESTIMATE, ADS_COVARIANCE), :func:`filter_status_message`, :func:`sensor_status_message`,
-    :func:`loop_status_message`, :func:`heartbeat_message`, :func:`statustext_message`,
-    :func:`command_ack_message`.
+    ADS_ESTIMATE, ADS_COVARIANCE), :func:`vectors_message` (ADS_VECTORS from a :class:`VectorsMsg`),
+    :func:`filter_status_message`, :func:`sensor_status_message`, :func:`loop_status_message`,
+    :func:`heartbeat_message`, :func:`statustext_message`, :func:`command_ack_message`.
 Ground side (decode)
     :func:`decode` takes any received message and returns a dataclass (:class:`EstimateMsg`,
-    :class:`CovarianceMsg`, :class:`FilterStatus`, :class:`SensorStatus`, :class:`LoopStatus`,
-    :class:`Command`) or ``None`` for messages this codec does not interpret (HEARTBEAT,
+    :class:`CovarianceMsg`, :class:`VectorsMsg`, :class:`FilterStatus`, :class:`SensorStatus`,
+    :class:`LoopStatus`, :class:`Command`) or ``None`` for messages this codec does not interpret (HEARTBEAT,
     STATUSTEXT, ATTITUDE_QUATERNION ... are read from the pymavlink message directly).
     :func:`to_dict` turns any of those into a plain dict of floats/lists (for Rerun, CSV, JSON).
     :func:`estimate_from_messages` rebuilds an :class:`ads.samples.Estimate` from an
@@ -59,11 +59,13 @@ __all__ = [
     "time_usec",
     "EstimateMsg",
     "CovarianceMsg",
+    "VectorsMsg",
     "FilterStatus",
     "SensorStatus",
     "LoopStatus",
     "Command",
     "estimate_messages",
+    "vectors_message",
     "filter_status_message",
     "sensor_status_message",
     "loop_status_message",
@@ -225,6 +227,36 @@ class CovarianceMsg:
         return self.P.shape[0]
 
 
+def _nan3() -> np.ndarray:
+    return np.full(3, np.nan)
+
+
+@dataclass(slots=True)
+class VectorsMsg:
+    """ADS_VECTORS: the vector pairs behind the estimate at ``t_s`` (see the dialect).
+
+    ``sun_B`` (unit, body) and ``mag_B`` (T, body): the last valid sun and magnetometer
+    measurements offered to the filter (``sun_B`` NaN while the sun is invalid); ``sun_I`` (unit,
+    ECI) and ``mag_I`` (T, ECI): the onboard models' references; ``sun_age_s``/``mag_age_s``:
+    ``t_s`` minus the samples' times (NaN if none yet). ``eclipse``: the onboard eclipse model;
+    ``sun_rejected``/``mag_rejected``: that measurement was gated out. The flight loop keeps one
+    and updates its arrays in place; :func:`decode` returns a new one (float64 arrays).
+    """
+
+    t_s: float = 0.0
+    sun_B: np.ndarray = field(default_factory=_nan3)
+    mag_B: np.ndarray = field(default_factory=_nan3)
+    sun_I: np.ndarray = field(default_factory=_nan3)
+    mag_I: np.ndarray = field(default_factory=_nan3)
+    sun_age_s: float = float("nan")
+    mag_age_s: float = float("nan")
+    eclipse: bool = False
+    sun_rejected: bool = False
+    mag_rejected: bool = False
+    sun_id: int = 0
+    step: int = 0
+
+
 @dataclass(slots=True)
 class FilterStatus:
     """ADS_FILTER_STATUS. The flight loop keeps one and updates it in place; decode returns one."""
@@ -335,6 +367,16 @@ def estimate_messages(mav, est: Estimate, step: int = 0) -> list:
     ]
 
 
+def vectors_message(mav, v: VectorsMsg):
+    """ADS_VECTORS from a :class:`VectorsMsg` (float32 on the wire; NaN passes through)."""
+    flags = ((mavlink.ADS_VECTORS_FLAGS_ECLIPSE if v.eclipse else 0)
+             | (mavlink.ADS_VECTORS_FLAGS_SUN_REJECTED if v.sun_rejected else 0)
+             | (mavlink.ADS_VECTORS_FLAGS_MAG_REJECTED if v.mag_rejected else 0))
+    return mav.ads_vectors_encode(
+        time_usec(v.t_s), v.sun_B.tolist(), v.mag_B.tolist(), v.sun_I.tolist(), v.mag_I.tolist(),
+        _f(v.sun_age_s), _f(v.mag_age_s), flags, v.sun_id & _UINT8, int(v.step) & _UINT32)
+
+
 def filter_status_message(mav, s: FilterStatus):
     """ADS_FILTER_STATUS from a :class:`FilterStatus`; counters saturate at the field width."""
     return mav.ads_filter_status_encode(
@@ -424,6 +466,17 @@ def _decode_covariance(m) -> CovarianceMsg:
     return CovarianceMsg(_t(m), unpack_upper(m.p_upper, m.n_states))
 
 
+def _decode_vectors(m) -> VectorsMsg:
+    fl = m.flags
+    return VectorsMsg(
+        t_s=_t(m), sun_B=_arr(m.sun_b), mag_B=_arr(m.mag_b), sun_I=_arr(m.sun_i),
+        mag_I=_arr(m.mag_i), sun_age_s=float(m.sun_age), mag_age_s=float(m.mag_age),
+        eclipse=bool(fl & mavlink.ADS_VECTORS_FLAGS_ECLIPSE),
+        sun_rejected=bool(fl & mavlink.ADS_VECTORS_FLAGS_SUN_REJECTED),
+        mag_rejected=bool(fl & mavlink.ADS_VECTORS_FLAGS_MAG_REJECTED),
+        sun_id=m.sun_id, step=getattr(m, "step", 0))
+
+
 def _decode_filter_status(m) -> FilterStatus:
     return FilterStatus(
         t_s=_t(m), mode=MODE_NAMES.get(m.mode, "other"),
@@ -468,6 +521,7 @@ def _decode_command(m) -> Command | None:
 _DECODERS = {
     "ADS_ESTIMATE": _decode_estimate,
     "ADS_COVARIANCE": _decode_covariance,
+    "ADS_VECTORS": _decode_vectors,
     "ADS_FILTER_STATUS": _decode_filter_status,
     "ADS_SENSOR_STATUS": _decode_sensor_status,
     "ADS_LOOP_STATUS": _decode_loop_status,

@@ -102,6 +102,18 @@
         <description>The filter carries the dynamics state d_omega_dy (9-state covariance).</description>
       </entry>
     </enum>
+    <enum name="ADS_VECTORS_FLAGS" bitmask="true">
+      <description>Flags in ADS_VECTORS.flags.</description>
+      <entry value="1" name="ADS_VECTORS_FLAGS_ECLIPSE">
+        <description>The onboard eclipse model puts the spacecraft in Earth's shadow at the time of the last reference evaluation.</description>
+      </entry>
+      <entry value="2" name="ADS_VECTORS_FLAGS_SUN_REJECTED">
+        <description>The sun measurement in sun_b was gated out by the filter (offered, not fused).</description>
+      </entry>
+      <entry value="4" name="ADS_VECTORS_FLAGS_MAG_REJECTED">
+        <description>The magnetometer measurement in mag_b was gated out by the filter (offered, not fused).</description>
+      </entry>
+    </enum>
     <enum name="MAV_CMD">
       <description>Commands of the attitude determination system, sent as COMMAND_LONG to the flight loop's system id, component 1; answered with COMMAND_ACK. While signing is on they are acted on only when correctly signed.</description>
       <entry value="47000" name="MAV_CMD_ADS_RESET_FILTER" hasLocation="false" isDestination="false">
@@ -198,6 +210,20 @@
       <field type="uint16_t" name="log_files">Raw-log files started (rotations + 1).</field>
       <extensions/>
       <field type="uint32_t" name="tx_dropped">Telemetry messages that could not be sent (link error).</field>
+    </message>
+    <message id="47005" name="ADS_VECTORS">
+      <description>The vector pairs behind the estimate of the same time_usec: the last sun and magnetometer measurements offered to the filter (body frame) and the onboard models' reference vectors (ECI), for drawing the sun and field on the spacecraft and checking them against the estimate (q_ib rotates the body vectors onto the references when the estimate is right).</description>
+      <field type="uint64_t" name="time_usec" units="us">Mission time of the estimate these vectors belong to (sensor clock), equal to ADS_ESTIMATE.time_usec.</field>
+      <field type="float[3]" name="sun_b">Last valid sun measurement offered to the filter: unit vector, body frame. NaN when no head gave a valid sample within the sun-validity window (the filter is told the sun is invalid; eclipse or blind zone).</field>
+      <field type="float[3]" name="mag_b">Last magnetometer measurement offered to the filter, body frame, in T (tesla). NaN before the first.</field>
+      <field type="float[3]" name="sun_i">Onboard sun ephemeris: unit vector to the sun, ECI, at the last reference evaluation (the time of the last sun or magnetometer sample; the sun moves 2e-7 rad/s in ECI, so this is the reference of sun_b to float32 precision). NaN before the first.</field>
+      <field type="float[3]" name="mag_i">Onboard field model in ECI, in T (tesla), at the time of the magnetometer sample in mag_b: the reference it was fused with. NaN before the first.</field>
+      <field type="float" name="sun_age" units="s">time_usec minus the time of the sun sample in sun_b (the last valid one, also while sun_b is NaN); NaN if none yet.</field>
+      <field type="float" name="mag_age" units="s">time_usec minus the time of the magnetometer sample in mag_b; NaN if none yet.</field>
+      <field type="uint8_t" name="flags" enum="ADS_VECTORS_FLAGS" display="bitmask">Flags.</field>
+      <field type="uint8_t" name="sun_id">Sun-sensor head that gave sun_b (ADS_SENSOR_STATUS.sensor_id).</field>
+      <extensions/>
+      <field type="uint32_t" name="step">Filter step counter, equal to ADS_ESTIMATE.step of the same estimate.</field>
     </message>
   </messages>
 </mavlink>

@@ -161,3 +161,40 @@ def test_heartbeat_and_statustext():
     assert hb.custom_mode == codec.mavlink.ADS_FILTER_MODE_ECLIPSE
     assert hb.system_status == codec.mavlink.MAV_STATE_CRITICAL
     assert st_.text.startswith("mode sun -> eclipse") and len(st_.text) == 50
+
+
+@pytest.mark.parametrize("sun_valid", [True, False])
+def test_vectors_round_trip(sun_valid):
+    rng = np.random.default_rng(5)
+    sun_B = rng.normal(size=3)
+    sun_B /= np.linalg.norm(sun_B)
+    v = codec.VectorsMsg(t_s=321.4, sun_B=sun_B if sun_valid else np.full(3, np.nan),
+                         mag_B=rng.normal(size=3) * 3e-5, sun_I=np.array([0.0, 0.6, 0.8]),
+                         mag_I=rng.normal(size=3) * 3e-5, sun_age_s=0.05 if sun_valid else 612.3,
+                         mag_age_s=0.0, eclipse=not sun_valid, sun_rejected=sun_valid,
+                         mag_rejected=False, sun_id=3, step=77)
+    (m,) = _wire([codec.vectors_message(codec.new_mav(None), v)])
+    assert m.get_type() == "ADS_VECTORS" and m.get_msgId() == 47005
+    back = codec.decode(m)
+    assert isinstance(back, codec.VectorsMsg)
+    assert back.t_s == pytest.approx(321.4, abs=1e-6) and back.step == 77 and back.sun_id == 3
+    assert (back.eclipse, back.sun_rejected, back.mag_rejected) == (not sun_valid, sun_valid, False)
+    if sun_valid:
+        np.testing.assert_allclose(back.sun_B, sun_B, rtol=1e-6)
+    else:
+        assert np.all(np.isnan(back.sun_B))
+    # float32 on the wire: ~1e-7 relative, also for fields of 3e-5 T
+    np.testing.assert_allclose(back.mag_B, v.mag_B, rtol=1e-6)
+    np.testing.assert_allclose(back.mag_I, v.mag_I, rtol=1e-6)
+    np.testing.assert_allclose(back.sun_I, v.sun_I, rtol=1e-6)
+    assert back.sun_age_s == pytest.approx(v.sun_age_s, rel=1e-6) and back.mag_age_s == 0.0
+    d = codec.to_dict(back)
+    assert d["sun_id"] == 3 and len(d["mag_I"]) == 3
+
+
+def test_default_vectors_record_is_all_nan_and_encodes():
+    (m,) = _wire([codec.vectors_message(codec.new_mav(None), codec.VectorsMsg())])
+    back = codec.decode(m)
+    for a in (back.sun_B, back.mag_B, back.sun_I, back.mag_I):
+        assert np.all(np.isnan(a))
+    assert math.isnan(back.sun_age_s) and math.isnan(back.mag_age_s)

@@ -430,6 +430,18 @@ enums["ADS_STATUS_FLAGS"][64] = EnumEntry("ADS_STATUS_FLAGS_DYNAMICS", """The fi
 ADS_STATUS_FLAGS_ENUM_END = 65
 enums["ADS_STATUS_FLAGS"][65] = EnumEntry("ADS_STATUS_FLAGS_ENUM_END", """""")
 
+# ADS_VECTORS_FLAGS
+enums["ADS_VECTORS_FLAGS"] = Enum()
+enums["ADS_VECTORS_FLAGS"].bitmask = True
+ADS_VECTORS_FLAGS_ECLIPSE = 1
+enums["ADS_VECTORS_FLAGS"][1] = EnumEntry("ADS_VECTORS_FLAGS_ECLIPSE", """The onboard eclipse model puts the spacecraft in Earth's shadow at the time of the last reference evaluation.""")
+ADS_VECTORS_FLAGS_SUN_REJECTED = 2
+enums["ADS_VECTORS_FLAGS"][2] = EnumEntry("ADS_VECTORS_FLAGS_SUN_REJECTED", """The sun measurement in sun_b was gated out by the filter (offered, not fused).""")
+ADS_VECTORS_FLAGS_MAG_REJECTED = 4
+enums["ADS_VECTORS_FLAGS"][4] = EnumEntry("ADS_VECTORS_FLAGS_MAG_REJECTED", """The magnetometer measurement in mag_b was gated out by the filter (offered, not fused).""")
+ADS_VECTORS_FLAGS_ENUM_END = 5
+enums["ADS_VECTORS_FLAGS"][5] = EnumEntry("ADS_VECTORS_FLAGS_ENUM_END", """""")
+
 # MAV_CMD
 enums["MAV_CMD"] = Enum()
 enums["MAV_CMD"].bitmask = False
@@ -6423,6 +6435,7 @@ MAVLINK_MSG_ID_ADS_COVARIANCE = 47001
 MAVLINK_MSG_ID_ADS_FILTER_STATUS = 47002
 MAVLINK_MSG_ID_ADS_SENSOR_STATUS = 47003
 MAVLINK_MSG_ID_ADS_LOOP_STATUS = 47004
+MAVLINK_MSG_ID_ADS_VECTORS = 47005
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6887,6 +6900,58 @@ class MAVLink_ads_loop_status_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_ads_loop_status_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_ads_vectors_message(MAVLink_message):
+    """
+    The vector pairs behind the estimate of the same time_usec: the
+    last sun and magnetometer measurements offered to the filter (body
+    frame) and the onboard models' reference vectors (ECI), for
+    drawing the sun and field on the spacecraft and checking them
+    against the estimate (q_ib rotates the body vectors onto the
+    references when the estimate is right).
+    """
+
+    id = MAVLINK_MSG_ID_ADS_VECTORS
+    msgname = "ADS_VECTORS"
+    fieldnames = ["time_usec", "sun_b", "mag_b", "sun_i", "mag_i", "sun_age", "mag_age", "flags", "sun_id", "step"]
+    ordered_fieldnames = ["time_usec", "sun_b", "mag_b", "sun_i", "mag_i", "sun_age", "mag_age", "flags", "sun_id", "step"]
+    fieldtypes = ["uint64_t", "float", "float", "float", "float", "float", "float", "uint8_t", "uint8_t", "uint32_t"]
+    fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
+    fieldenums_by_name: Dict[str, str] = {"flags": "ADS_VECTORS_FLAGS"}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "sun_age": "s", "mag_age": "s"}
+    native_format = bytearray(b"<QffffffBBI")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+    lengths = [1, 3, 3, 3, 3, 1, 1, 1, 1, 1]
+    array_lengths = [0, 3, 3, 3, 3, 0, 0, 0, 0, 0]
+    crc_extra = 167
+    unpacker = struct.Struct("<Q3f3f3f3fffBBI")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, sun_b: Sequence[float], mag_b: Sequence[float], sun_i: Sequence[float], mag_i: Sequence[float], sun_age: float, mag_age: float, flags: int, sun_id: int, step: int = 0):
+        MAVLink_message.__init__(self, MAVLink_ads_vectors_message.id, MAVLink_ads_vectors_message.msgname)
+        self._fieldnames = MAVLink_ads_vectors_message.fieldnames
+        self._instance_field = MAVLink_ads_vectors_message.instance_field
+        self._instance_offset = MAVLink_ads_vectors_message.instance_offset
+        self.time_usec = time_usec
+        self.sun_b = sun_b
+        self.mag_b = mag_b
+        self.sun_i = sun_i
+        self.mag_i = mag_i
+        self.sun_age = sun_age
+        self.mag_age = mag_age
+        self.flags = flags
+        self.sun_id = sun_id
+        self.step = step
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.sun_b[0], self.sun_b[1], self.sun_b[2], self.mag_b[0], self.mag_b[1], self.mag_b[2], self.sun_i[0], self.sun_i[1], self.sun_i[2], self.mag_i[0], self.mag_i[1], self.mag_i[2], self.sun_age, self.mag_age, self.flags, self.sun_id, self.step), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_ads_vectors_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16967,6 +17032,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_ADS_FILTER_STATUS: MAVLink_ads_filter_status_message,
     MAVLINK_MSG_ID_ADS_SENSOR_STATUS: MAVLink_ads_sensor_status_message,
     MAVLINK_MSG_ID_ADS_LOOP_STATUS: MAVLink_ads_loop_status_message,
+    MAVLINK_MSG_ID_ADS_VECTORS: MAVLink_ads_vectors_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17792,6 +17858,52 @@ class MAVLink(object):
 
         """
         self.send(self.ads_loop_status_encode(time_usec, time_slip, speed, cpu_load, latency_max, steps, missed_samples, late, out_of_order, overruns, log_bytes, log_errors, log_files, tx_dropped), force_mavlink1=force_mavlink1)
+
+    def ads_vectors_encode(self, time_usec: int, sun_b: Sequence[float], mag_b: Sequence[float], sun_i: Sequence[float], mag_i: Sequence[float], sun_age: float, mag_age: float, flags: int, sun_id: int, step: int = 0) -> MAVLink_ads_vectors_message:
+        """
+        The vector pairs behind the estimate of the same time_usec: the last
+        sun and magnetometer measurements offered to the filter (body
+        frame) and the onboard models' reference vectors (ECI), for
+        drawing the sun and field on the spacecraft and checking them
+        against the estimate (q_ib rotates the body vectors onto the
+        references when the estimate is right).
+
+        time_usec                 : Mission time of the estimate these vectors belong to (sensor clock), equal to ADS_ESTIMATE.time_usec. [us] (type:uint64_t)
+        sun_b                     : Last valid sun measurement offered to the filter: unit vector, body frame. NaN when no head gave a valid sample within the sun-validity window (the filter is told the sun is invalid; eclipse or blind zone). (type:float)
+        mag_b                     : Last magnetometer measurement offered to the filter, body frame, in T (tesla). NaN before the first. (type:float)
+        sun_i                     : Onboard sun ephemeris: unit vector to the sun, ECI, at the last reference evaluation (the time of the last sun or magnetometer sample; the sun moves 2e-7 rad/s in ECI, so this is the reference of sun_b to float32 precision). NaN before the first. (type:float)
+        mag_i                     : Onboard field model in ECI, in T (tesla), at the time of the magnetometer sample in mag_b: the reference it was fused with. NaN before the first. (type:float)
+        sun_age                   : time_usec minus the time of the sun sample in sun_b (the last valid one, also while sun_b is NaN); NaN if none yet. [s] (type:float)
+        mag_age                   : time_usec minus the time of the magnetometer sample in mag_b; NaN if none yet. [s] (type:float)
+        flags                     : Flags. (type:uint8_t, values:ADS_VECTORS_FLAGS)
+        sun_id                    : Sun-sensor head that gave sun_b (ADS_SENSOR_STATUS.sensor_id). (type:uint8_t)
+        step                      : Filter step counter, equal to ADS_ESTIMATE.step of the same estimate. (type:uint32_t)
+
+        """
+        return MAVLink_ads_vectors_message(time_usec, sun_b, mag_b, sun_i, mag_i, sun_age, mag_age, flags, sun_id, step)
+
+    def ads_vectors_send(self, time_usec: int, sun_b: Sequence[float], mag_b: Sequence[float], sun_i: Sequence[float], mag_i: Sequence[float], sun_age: float, mag_age: float, flags: int, sun_id: int, step: int = 0, force_mavlink1: bool = False) -> None:
+        """
+        The vector pairs behind the estimate of the same time_usec: the last
+        sun and magnetometer measurements offered to the filter (body
+        frame) and the onboard models' reference vectors (ECI), for
+        drawing the sun and field on the spacecraft and checking them
+        against the estimate (q_ib rotates the body vectors onto the
+        references when the estimate is right).
+
+        time_usec                 : Mission time of the estimate these vectors belong to (sensor clock), equal to ADS_ESTIMATE.time_usec. [us] (type:uint64_t)
+        sun_b                     : Last valid sun measurement offered to the filter: unit vector, body frame. NaN when no head gave a valid sample within the sun-validity window (the filter is told the sun is invalid; eclipse or blind zone). (type:float)
+        mag_b                     : Last magnetometer measurement offered to the filter, body frame, in T (tesla). NaN before the first. (type:float)
+        sun_i                     : Onboard sun ephemeris: unit vector to the sun, ECI, at the last reference evaluation (the time of the last sun or magnetometer sample; the sun moves 2e-7 rad/s in ECI, so this is the reference of sun_b to float32 precision). NaN before the first. (type:float)
+        mag_i                     : Onboard field model in ECI, in T (tesla), at the time of the magnetometer sample in mag_b: the reference it was fused with. NaN before the first. (type:float)
+        sun_age                   : time_usec minus the time of the sun sample in sun_b (the last valid one, also while sun_b is NaN); NaN if none yet. [s] (type:float)
+        mag_age                   : time_usec minus the time of the magnetometer sample in mag_b; NaN if none yet. [s] (type:float)
+        flags                     : Flags. (type:uint8_t, values:ADS_VECTORS_FLAGS)
+        sun_id                    : Sun-sensor head that gave sun_b (ADS_SENSOR_STATUS.sensor_id). (type:uint8_t)
+        step                      : Filter step counter, equal to ADS_ESTIMATE.step of the same estimate. (type:uint32_t)
+
+        """
+        self.send(self.ads_vectors_encode(time_usec, sun_b, mag_b, sun_i, mag_i, sun_age, mag_age, flags, sun_id, step), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """
