@@ -137,6 +137,10 @@ class RatesConfig:
     estimate: float = _f(10.0, "Hz", gt=0, le=1000)
     status: float = _f(1.0, "Hz", gt=0, le=100)
     heartbeat: float = _f(1.0, "Hz", gt=0, le=10)
+    # ADS_VECTORS goes out with an estimate (same time_usec), so at most at the estimate rate;
+    # the default sends it with every one, which is what the ground's 3D view needs to move the
+    # sun and field arrows with the box.
+    vectors: float = _f(10.0, "Hz", gt=0, le=1000)
 
 
 @dataclass(frozen=True)
@@ -339,9 +343,11 @@ def _validate(cfg: FlightConfig) -> None:
     if clash:
         k, v = next(iter(clash.items()))
         raise ConfigError(f"[sensors] CAN id 0x{k:X} used by {' and '.join(v)}")
-    if cfg.link.rates_hz.status > cfg.link.rates_hz.estimate:
-        raise ConfigError(f"[link.rates_hz] status = {cfg.link.rates_hz.status} faster than "
-                          f"estimate = {cfg.link.rates_hz.estimate}")
+    r = cfg.link.rates_hz
+    for name in ("status", "vectors"):
+        if getattr(r, name) > r.estimate:
+            raise ConfigError(f"[link.rates_hz] {name} = {getattr(r, name)} faster than "
+                              f"estimate = {r.estimate}")
 
 
 def from_dict(table: dict, source: str = "<dict>") -> FlightConfig:

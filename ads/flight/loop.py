@@ -29,7 +29,9 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    silent the filter is not propagated and vector samples are not fused (they would be fused at
    a stale filter time); they are counted in ``ADS_SENSOR_STATUS.invalid``.
 4. **Telemetry**: the estimate at ``link.rates_hz.estimate`` and the status at ``status``, both in
-   sensor time (every simulated second is covered equally at any speed-up); HEARTBEAT at
+   sensor time (every simulated second is covered equally at any speed-up); ADS_VECTORS (the
+   last sun and magnetometer measurements offered to the filter and their onboard references)
+   right after an estimate, on its own ``vectors`` grid, with that estimate's time; HEARTBEAT at
    ``heartbeat`` in wall time (it says the process is alive); STATUSTEXT and an immediate status
    on every mode change, watchdog and command.
 5. **Commands** from the ground (:mod:`ads.flight.link`): reset the filter, set Q_dy, force a
@@ -153,6 +155,13 @@ class FlightLoop:
         self._ref_t = math.nan
         self._sun_I = _NAN3
         self._mag_I = _NAN3
+        self._eclipse = False
+        # ADS_VECTORS: the last measurements offered to the filter and their references,
+        # copied in place (no allocation per sample)
+        self.vectors = codec.VectorsMsg()
+        self._sun_B_last = np.full(3, np.nan)
+        self._vec_sun_t = math.nan
+        self._vec_mag_t = math.nan
         # filter counters carried over resets
         self._base = {"fused": 0, "sun": 0, "mag": 0, "gyro": 0, "resets": 0}
         self._cmd_resets = 0
@@ -162,7 +171,9 @@ class FlightLoop:
         self._est_period = 1.0 / rates.estimate
         self._status_period = 1.0 / rates.status
         self._hb_period = 1.0 / rates.heartbeat
+        self._vec_period = 1.0 / rates.vectors
         self._next_est = -math.inf
+        self._next_vec = -math.inf
         self._next_status = -math.inf
         self._next_hb_wall = -math.inf
         self._next_cmd_wall = -math.inf
@@ -310,8 +321,14 @@ class FlightLoop:
                 self._ref(t)
                 before = f.counters["rejected"]["mag"]
                 f.update_mag(t, s.value, self._mag_I)
-                if f.counters["rejected"]["mag"] != before:
+                gated = f.counters["rejected"]["mag"] != before
+                if gated:
                     st.rejected += 1
+                v = self.vectors
+                v.mag_B[:] = s.value
+                v.mag_I[:] = self._mag_I
+                v.mag_rejected = gated
+                self._vec_mag_t = t
             else:
                 st.invalid += 1
         else:  # sun head
@@ -319,11 +336,16 @@ class FlightLoop:
                 self._ref(t)
                 before = f.counters["rejected"]["sun"]
                 f.update_sun(t, s.value, self._sun_I, True)
-                if f.counters["rejected"]["sun"] != before:
+                gated = f.counters["rejected"]["sun"] != before
+                if gated:
                     st.rejected += 1
                 else:
                     self._last_valid_sun_t = t
                     self._sun_invalid_told = False
+                self._sun_B_last[:] = s.value
+                self.vectors.sun_rejected = gated
+                self.vectors.sun_id = s.sensor_id
+                self._vec_sun_t = t
             else:
                 st.invalid += 1
                 if t - self._last_valid_sun_t > self._sun_window and not self._sun_invalid_told:
@@ -365,7 +387,7 @@ class FlightLoop:
 
     def _ref(self, t: float) -> None:
         if t != self._ref_t:
-            self._sun_I, self._mag_I, _ = self.reference.at(t)
+            self._sun_I, self._mag_I, self._eclipse = self.reference.at(t)
             self._ref_t = t
 
     # ========================================================================= watchdog
@@ -444,6 +466,28 @@ class FlightLoop:
         if self.link is not None and est.mode != "init":
             self.link.send_all(codec.estimate_messages(self.link.mav, est, self.step))
             self.estimates_sent += 1
+            t = est.t_s
+            if t >= self._next_vec - 1e-6:
+                self.link.send(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
+                self._next_vec = (math.floor(t / self._vec_period + 1e-6) + 1) * self._vec_period
+
+    def _fill_vectors(self, t: float) -> codec.VectorsMsg:
+        """The ADS_VECTORS record at estimate time ``t``. The sun vector is the last *valid* one
+        offered to the filter and is NaN once it is older than ``sensors.sun.valid_window_s``,
+        the same window that decides sun mode, so the ground never draws a stale sun in eclipse;
+        its age keeps counting (the operator sees how long the sun has been gone)."""
+        v = self.vectors
+        v.t_s = t
+        v.step = self.step
+        v.sun_age_s = t - self._vec_sun_t        # NaN until the first (NaN propagates)
+        v.mag_age_s = t - self._vec_mag_t
+        if v.sun_age_s <= self._sun_window:
+            v.sun_B[:] = self._sun_B_last
+        else:
+            v.sun_B[:] = math.nan
+        v.sun_I[:] = self._sun_I
+        v.eclipse = bool(self._eclipse)
+        return v
 
     def _fill_filter_status(self, t: float) -> None:
         f = self.filter

@@ -19,6 +19,7 @@ def test_shipped_example_is_what_loads_with_no_argument():
     assert cfg.sensors.gyro.rate_hz == 20.0 and cfg.sensors.mag.rate_hz == 10.0
     assert [h.id for h in cfg.sensors.sun.heads] == [0, 1, 2, 3, 4]
     assert cfg.link.url == "udpout:127.0.0.1:14550" and cfg.link.rates_hz.estimate == 10.0
+    assert cfg.link.rates_hz.vectors == 10.0
     assert cfg.filter.name == "hybrid" and cfg.uses("can") and cfg.uses("serial")
 
 
@@ -45,6 +46,8 @@ def test_resolved_config_round_trips_through_toml():
     (lambda t: t["sensors"]["mag"].update(can_id=256), r"CAN id 0x100 used by gyro and mag"),
     (lambda t: t["log"].update(flush_interval_s=5.0), r"\[log\] flush_interval_s = 5.0 out of range"),
     (lambda t: t["link"]["rates_hz"].update(status=20.0), r"status = 20.0 faster than estimate"),
+    (lambda t: t["link"]["rates_hz"].update(vectors=20.0), r"vectors = 20.0 faster than estimate"),
+    (lambda t: t["link"]["rates_hz"].update(vectors=0.0), r"\[link.rates_hz\] vectors = 0.0 out of range \(> 0\)"),
 ])
 def test_mistakes_name_table_and_key(mutate, message):
     table = _example_table()

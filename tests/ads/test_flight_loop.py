@@ -270,3 +270,59 @@ def test_raw_log_errors_are_reported_and_flight_goes_on(samples, scn, tmp_path):
     assert loop.rawlog.errors == 1 and loop.lstatus.steps > 190
     assert any(t.startswith("raw log write error") for t in link.texts())
     assert len(loop.rawlog.files_of("samples")) == 2    # logging went on in the next file
+
+
+def _angle_deg(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def test_vectors_go_with_every_estimate_and_agree_with_it(samples, scn):
+    from ads.rotations import rotate_inverse
+
+    link = Capture()
+    loop, reader = _run(samples, scn, link=link)
+    est = {m.time_usec: codec.decode(m) for m in link.of("ADS_ESTIMATE")}
+    vec = [codec.decode(m) for m in link.of("ADS_VECTORS")]
+    # one per estimate (default rate = estimate rate), at the estimate's time and step
+    assert len(vec) == len(est) > 300
+    sent = link.sent
+    for i, m in enumerate(sent):
+        if m.get_type() == "ADS_VECTORS":       # right after the ADS_COVARIANCE of its step
+            assert sent[i - 1].get_type() == "ADS_COVARIANCE" and sent[i - 1].time_usec == m.time_usec
+    for v in vec:
+        e = est[codec.time_usec(v.t_s)]
+        assert v.step == e.step
+        assert 0.0 <= v.mag_age_s < 0.1 + 1e-6       # magnetometer at 10 Hz
+        assert np.linalg.norm(v.mag_I) == pytest.approx(np.linalg.norm(v.mag_B), rel=0.05)
+        if np.all(np.isfinite(v.sun_B)):
+            assert 0.0 <= v.sun_age_s <= 0.5 + 1e-6 and abs(np.linalg.norm(v.sun_B) - 1) < 1e-5
+    # the estimate rotates the references onto the measurements (after convergence)
+    late = [v for v in vec if v.t_s > 20.0]
+    mag_err = [_angle_deg(rotate_inverse(est[codec.time_usec(v.t_s)].q_ib, v.mag_I), v.mag_B)
+               for v in late]
+    assert max(mag_err) < 3.0
+    sunlit = [v for v in late if np.all(np.isfinite(v.sun_B))]
+    assert sunlit, "the orbit scenario has the sun in view"
+    sun_err = [_angle_deg(rotate_inverse(est[codec.time_usec(v.t_s)].q_ib, v.sun_I), v.sun_B)
+               for v in sunlit]
+    assert max(sun_err) < 3.0
+    # and the truth does so to the sensors' noise
+    q_true = reader.truth[round(sunlit[-1].t_s - sunlit[-1].sun_age_s, 6)].q_ib
+    assert _angle_deg(rotate_inverse(q_true, sunlit[-1].sun_I), sunlit[-1].sun_B) < 1.0
+
+
+def test_vectors_rate_and_no_stale_sun(samples, scn):
+    link = Capture()
+    loop, _ = _run(samples, scn, link=link, overrides=["link.rates_hz.vectors=2.0"], speed=10.0,
+                   drop=lambda s: s.kind is SensorKind.SUN and s.t_s >= 20.0)
+    vec = [codec.decode(m) for m in link.of("ADS_VECTORS")]
+    est_t = {m.time_usec for m in link.of("ADS_ESTIMATE")}
+    t = np.array([v.t_s for v in vec])
+    assert all(codec.time_usec(x) in est_t for x in t)
+    np.testing.assert_allclose(np.diff(t), 0.5, atol=1e-6)        # 2 Hz, on estimate times
+    after = [v for v in vec if v.t_s > 20.6]
+    assert after and all(np.all(np.isnan(v.sun_B)) for v in after)   # sun gone: no stale arrow
+    assert all(v.sun_age_s > v.t_s - 20.01 for v in after)           # its age keeps counting
+    assert all(np.all(np.isfinite(v.sun_I)) and np.all(np.isfinite(v.mag_B)) for v in after)
