@@ -10,6 +10,8 @@ What is timed, per step, through the filters' public API:
 * 9-state (dynamics-aided): ``propagate(t, gyro)`` (RK4 of Euler's equation, kinematics, Phi and
   Qd of the 9-state, covariance) including its eq.-(7) gyro-minus-dynamics update (3 rows,
   gate, Joseph, reset).
+* ``+consider``: the same steps with the magnetometer-bias consider block on
+  (``FilterTuning.consider_mag_bias``: 3 more columns of covariance propagated and updated).
 * filterpy ``ExtendedKalmanFilter(dim_x, 3)``: ``predict()`` + ``update(z, HJacobian, Hx)`` with
   F, Q, R, H precomputed constants (so filterpy does *less* work: no Jacobian evaluation, no
   nonlinear propagation, no gate).
@@ -38,13 +40,14 @@ def time_calls(fn, n: int) -> list[float]:
     return out
 
 
-def ours(name: str, fast: bool):
+def ours(name: str, fast: bool, consider: bool = False):
     from ads.config import suite
     from ads.filters import FilterTuning, make_filter
     from ads.rotations import random_quat, rotate_inverse
 
     rng = np.random.default_rng(0)
-    f = make_filter(name, FilterTuning.from_suite(suite("default", gyro=10)), fast=fast)
+    f = make_filter(name, FilterTuning.from_suite(suite("default", gyro=10), consider_mag_bias=consider),
+                    fast=fast)
     q0 = random_quat(rng)
     f.propagate(0.0, np.array([0.01, -0.02, 0.015]))
     f.initialize(0.0, q0)
@@ -119,6 +122,8 @@ def main(argv=None) -> int:
     cases = {
         "6-state": (ours("conventional", fast), filterpy_step(6)),
         "9-state": (ours("dynamics", fast), filterpy_step(9)),
+        "6+consider": (ours("conventional", fast, True), filterpy_step(6)),
+        "9+consider": (ours("dynamics", fast, True), filterpy_step(9)),
     }
     helper = sun_vector_cost(fast)
     blocks = 5
@@ -136,11 +141,11 @@ def main(argv=None) -> int:
     h = statistics.median(helper_t)
     print(f"path: {'compiled kernels (numba)' if fast else 'numpy equations'}; "
           f"{args.n} steps each, median microseconds per predict+update step")
-    print(f"{'':10s}{'ours':>10s}{'filterpy EKF':>15s}{'ratio':>9s}")
+    print(f"{'':12s}{'ours':>10s}{'filterpy EKF':>15s}{'ratio':>9s}")
     for name, (a, b) in res.items():
-        ma = statistics.median(a) - (h if name == "6-state" else 0.0)
+        ma = statistics.median(a) - (h if name.startswith("6") else 0.0)
         mb = statistics.median(b)
-        print(f"{name:10s}{ma:10.2f}{mb:15.2f}{mb / ma:8.1f}x")
+        print(f"{name:12s}{ma:10.2f}{mb:15.2f}{mb / ma:8.1f}x")
     print(f"(6-state: the benchmark's own sun-vector synthesis, {h:.2f} us, is subtracted)")
     return 0
 

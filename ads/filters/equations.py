@@ -161,19 +161,25 @@ def so3_coefficients(angle: np.ndarray):
 
 def phi_att(omega_B: np.ndarray, dt_s) -> np.ndarray:
     """``exp(-[omega dt x])``: the attitude-error transition over one step; (..., 3, 3)."""
-    phi = np.asarray(omega_B, dtype=float) * np.asarray(dt_s, dtype=float)[..., None]
-    s, c, _ = so3_coefficients(np.linalg.norm(phi, axis=-1))
-    A = skew(phi)
-    return _I3 - s[..., None, None] * A + c[..., None, None] * (A @ A)
+    return _so3_blocks(omega_B, dt_s)[0]
 
 
 def right_jacobian_dt(omega_B: np.ndarray, dt_s) -> np.ndarray:
     """``J_r(omega dt) dt``: how a rate error over the step becomes an attitude error; (..., 3, 3), s."""
+    return _so3_blocks(omega_B, dt_s)[1]
+
+
+def _so3_blocks(omega_B: np.ndarray, dt_s):
+    """``(phi_att, right_jacobian_dt)`` from one evaluation of the angle, skew matrix and
+    coefficients (the transition matrices need both; computing them once halves the numpy calls
+    of the single-run path without compiled kernels)."""
     dt = np.asarray(dt_s, dtype=float)
     phi = np.asarray(omega_B, dtype=float) * dt[..., None]
-    _, c, d = so3_coefficients(np.linalg.norm(phi, axis=-1))
+    s, c, d = so3_coefficients(np.linalg.norm(phi, axis=-1))
     A = skew(phi)
-    return (_I3 - c[..., None, None] * A + d[..., None, None] * (A @ A)) * dt[..., None, None]
+    A2 = A @ A
+    s, c, d = s[..., None, None], c[..., None, None], d[..., None, None]
+    return _I3 - s * A + c * A2, (_I3 - c * A + d * A2) * dt[..., None, None]
 
 
 def propagate_quat(q_ib: np.ndarray, omega_B: np.ndarray, dt_s) -> np.ndarray:
@@ -194,8 +200,8 @@ def transition_conventional(omega_mid_B: np.ndarray, dt_s) -> np.ndarray:
     """
     w = np.asarray(omega_mid_B, dtype=float)
     out = np.zeros(w.shape[:-1] + (6, 6))
-    out[..., ATT, ATT] = phi_att(w, dt_s)
-    out[..., ATT, BIAS] = -right_jacobian_dt(w, dt_s)
+    out[..., ATT, ATT], Jr = _so3_blocks(w, dt_s)
+    out[..., ATT, BIAS] = -Jr
     out[..., BIAS, BIAS] = _I3
     return out
 
@@ -210,8 +216,8 @@ def transition_dynamics(omega_mid_B: np.ndarray, dt_s, J_diag: np.ndarray) -> np
     Fdt = f33(w, J_diag) * dt[..., None, None]
     phi33 = _I3 + Fdt + 0.5 * (Fdt @ Fdt)
     out = np.zeros(w.shape[:-1] + (9, 9))
-    out[..., ATT, ATT] = phi_att(w, dt)
-    out[..., ATT, DOMEGA] = -0.5 * (right_jacobian_dt(w, dt) @ (_I3 + phi33))
+    out[..., ATT, ATT], Jr = _so3_blocks(w, dt)
+    out[..., ATT, DOMEGA] = -0.5 * (Jr @ (_I3 + phi33))
     out[..., BIAS, BIAS] = _I3
     out[..., DOMEGA, DOMEGA] = phi33
     return out
