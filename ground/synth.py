@@ -3,9 +3,12 @@
 Not a simulator (that is :mod:`ads.sim`): a smooth, known stream encoded with the project's codec
 exactly as the flight link sends it (docs/telemetry.md), so ground code can be tested without
 the flight side. Per estimate step (10 Hz): ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV,
-ADS_ESTIMATE, ADS_COVARIANCE; per second: HEARTBEAT, ADS_FILTER_STATUS, one ADS_SENSOR_STATUS per
-head (gyro, magnetometer, five sun heads), ADS_LOOP_STATUS and a HIGHRES_IMU with the measured
-magnetic field; STATUSTEXT at each mode change. That is 50 + 1 messages per second.
+ADS_ESTIMATE, ADS_COVARIANCE, ADS_VECTORS; per second: HEARTBEAT, ADS_FILTER_STATUS, one
+ADS_SENSOR_STATUS per head (gyro, magnetometer, five sun heads), ADS_LOOP_STATUS and a HIGHRES_IMU
+with the measured magnetic field; STATUSTEXT at each mode change. That is 60 + 1 messages per
+second. The vectors are exact (the sun and field of ``SUN_I``/``MAG_I_T`` turned into the body by
+the pass's attitude), so the angle the ground computes between them and the estimate is ~0; the
+sun vector is NaN in eclipse.
 
 The pass: a slow tumble (0.5 deg/s about a fixed axis), the sun sensor lost from 1/3 to 2/3 of
 the duration (eclipse mode, attitude 1-sigma growing from 0.3 deg to ``eclipse_sigma_deg``),
@@ -28,9 +31,10 @@ from ads.telemetry import codec
 ESTIMATE_HZ = 10.0
 STATUS_HZ = 1.0
 HEADS = [(SensorKind.GYRO, 0), (SensorKind.MAG, 0)] + [(SensorKind.SUN, i) for i in range(5)]
-NOMINAL_MSG_PER_S = 4 * ESTIMATE_HZ + STATUS_HZ * (1 + 1 + len(HEADS) + 1 + 1)
+NOMINAL_MSG_PER_S = 5 * ESTIMATE_HZ + STATUS_HZ * (1 + 1 + len(HEADS) + 1 + 1)
 DEG = math.pi / 180.0
 MAG_I_T = np.array([2.0e-5, -1.0e-5, 3.0e-5])   # a plausible LEO field, ECI, T
+SUN_I = np.array([0.9, 0.4, 0.17]) / np.linalg.norm([0.9, 0.4, 0.17])   # unit, ECI
 
 
 @dataclass(frozen=True)
@@ -43,8 +47,10 @@ class SynthPacket:
 
 
 def synth_stream(duration_s: float, *, seed: int = 1, key: bytes | None = None, sysid: int = 1,
-                 eclipse_sigma_deg: float = 4.0, imu: bool = True) -> Iterator[SynthPacket]:
-    """Packets of a ``duration_s`` pass in send order (mission time from 0)."""
+                 eclipse_sigma_deg: float = 4.0, imu: bool = True,
+                 vectors: bool = True) -> Iterator[SynthPacket]:
+    """Packets of a ``duration_s`` pass in send order (mission time from 0); ``imu``/``vectors``
+    False leave out HIGHRES_IMU / ADS_VECTORS (a sender without them)."""
     rng = np.random.default_rng(seed)
     mav = codec.new_mav(None, sysid=sysid, compid=1)
     if key is not None:
@@ -72,6 +78,12 @@ def synth_stream(duration_s: float, *, seed: int = 1, key: bytes | None = None, 
                        domega_B=rng.normal(0.0, 0.001 * DEG, 3), P=P, mode=new_mode,
                        nis=float(rng.chisquare(dof)), nis_dof=dof, fused=2 if eclipse else 3)
         out = codec.estimate_messages(mav, est, step=k)
+        if vectors:
+            sun_t = min(t, e0) if t < e1 else t          # the last valid sun sample
+            out.append(codec.vectors_message(mav, codec.VectorsMsg(
+                t_s=t, sun_B=np.full(3, np.nan) if eclipse else rotate_inverse(q, SUN_I),
+                mag_B=rotate_inverse(q, MAG_I_T), sun_I=SUN_I, mag_I=MAG_I_T,
+                sun_age_s=t - sun_t + 0.02, mag_age_s=0.0, eclipse=eclipse, sun_id=k % 5, step=k)))
         if new_mode != mode:
             if mode is not None:
                 out.append(codec.statustext_message(mav, f"mode {mode} -> {new_mode}"))

@@ -26,8 +26,11 @@ world/eci_axes                 Arrows3D   static ECI axes X_I, Y_I, Z_I
 world/sat                      Transform  q_ib (body -> ECI) per estimate
 world/sat/box                  Boxes3D    static CubeSat, 20 x 10 x 10 cm along body x, y, z
 world/sat/axes                 Arrows3D   static body axes x_B, y_B, z_B
-world/sat/mag_B                Arrows3D   measured magnetic field direction (body), HIGHRES_IMU
-world/sat/sun_B                Arrows3D   measured sun direction (body), from log_vectors()
+world/sat/sun_B                Arrows3D   measured sun direction (body), ADS_VECTORS (or log_vectors)
+world/sat/mag_B                Arrows3D   measured magnetic field direction (body), ADS_VECTORS
+                                          (HIGHRES_IMU for a sender without it, or log_vectors)
+world/sun_I, world/mag_I       Arrows3D   the onboard models' sun and field (ECI), ADS_VECTORS:
+                                          where the body arrows point when the estimate is right
 attitude/q                     Scalars    q_ib w, x, y, z
 attitude/euler_deg             Scalars    roll, pitch, yaw (deg, z-y-x, display only)
 rates/omega_dps                Scalars    estimated body rate (deg/s)
@@ -41,6 +44,11 @@ nis/chi2_lower, nis/chi2_upper Scalars    two-sided 95 % chi-square bounds for i
 filter/mode                    Scalars    0 init, 1 sun, 2 eclipse, 3 other
 filter/rejected                Scalars    sun, mag, dyn measurements gated out (cumulative)
 sensors/<kind><id>/age_s       Scalars    time since that head's last sample (s)
+vectors/sun_B                  Scalars    measured sun unit vector x, y, z (body), when valid
+vectors/mag_B_uT               Scalars    measured magnetic field x, y, z (body, uT)
+vectors/angle_deg/sun, /mag    Scalars    angle between the measurement and the reference turned
+                                          into the body by the estimate of the same step (deg)
+vectors/age_s/sun, /mag        Scalars    age of the measurement at the estimate's time (s)
 loop/time_slip_s, loop/cpu_load, loop/latency_ms   Scalars   flight-loop health
 link/rate_hz                   Scalars    decoded packets per second (recv_time; onboard_time
                                           at the latest onboard time received)
@@ -71,7 +79,7 @@ import time
 import numpy as np
 
 from ads.config import SNUSAT1, SpacecraftSpec
-from ads.rotations import euler_zyx_from_quat, to_xyzw
+from ads.rotations import euler_zyx_from_quat, rotate_inverse, to_xyzw
 from ground.decode import BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, decode, nis_bounds, onboard_time_s, sensor_name, sigma
 
 ONBOARD = "onboard_time"
@@ -102,8 +110,29 @@ SERIES = {
     "link/loss_pct": ["loss"],
     "link/errors": ["crc", "forged", "unsigned", "unknown"],
     "alarms/active": ["active"],
+    "vectors/sun_B": ["sun x", "sun y", "sun z"],
+    "vectors/mag_B_uT": ["B x", "B y", "B z"],
+    "vectors/angle_deg/sun": ["sun"],
+    "vectors/angle_deg/mag": ["field"],
+    "vectors/age_s/sun": ["sun"],
+    "vectors/age_s/mag": ["field"],
 }
 XYZ_COLORS = [[230, 60, 60], [60, 180, 60], [60, 110, 230]]
+SUN_COLOR = [255, 200, 40]
+MAG_COLOR = [230, 80, 230]
+# path -> (label, colour, radius m): measured arrows solid, references fainter and thinner
+ARROWS = {
+    "world/sat/sun_B": ("sun (measured)", SUN_COLOR, 0.006),
+    "world/sat/mag_B": ("B (measured)", MAG_COLOR, 0.006),
+    "world/sun_I": ("sun (model)", SUN_COLOR + [110], 0.003),
+    "world/mag_I": ("B (model)", MAG_COLOR + [110], 0.003),
+}
+ARROW_LENGTH_M = 0.3
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two vectors (any length), in degrees (atan2 form: accurate near 0)."""
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
 
 
 def _ns(t_s: list[float]) -> np.ndarray:
@@ -155,6 +184,8 @@ def default_blueprint():
                 ts(name="NIS and χ² 95 % bounds", origin="/nis"),
                 ts(name="Filter mode (1 sun, 2 eclipse)", origin="/filter/mode"),
                 ts(name="Sensor age (s)", origin="/sensors"),
+                ts(name="Measured vs estimate: sun, field (deg)", origin="/vectors/angle_deg"),
+                ts(name="Field, body (µT)", origin="/vectors/mag_B_uT"),
                 grid_columns=2,
             ),
             column_shares=[2, 3],
@@ -194,6 +225,8 @@ class TelemetryView:
         self._rows = 0
         self._last_flush = time.monotonic()
         self._have_estimate = False
+        self._have_vectors = False
+        self._est_q: tuple[float, np.ndarray] | None = None   # (onboard s, q_ib) of the last estimate
         self._pending_std: list = []
         self._mode: str | None = None
         self._health: dict[str, str] = {}
@@ -206,6 +239,7 @@ class TelemetryView:
             "ADS_FILTER_STATUS": self._on_filter_status,
             "ADS_SENSOR_STATUS": self._on_sensor_status,
             "ADS_LOOP_STATUS": self._on_loop_status,
+            "ADS_VECTORS": self._on_vectors,
             "ATTITUDE_QUATERNION": self._on_attitude,
             "ATTITUDE_QUATERNION_COV": self._on_attitude,
             "HIGHRES_IMU": self._on_imu,
@@ -230,6 +264,9 @@ class TelemetryView:
                                         fill_mode="solid", labels=["CubeSat"]), static=True)
         log("world/sat/axes", rr.Arrows3D(vectors=np.diag(size / 2.0 + 0.06), colors=XYZ_COLORS,
                                           labels=["x_B", "y_B", "z_B"], radii=0.003), static=True)
+        for path, (label, color, radius) in ARROWS.items():
+            log(path, rr.Arrows3D.from_fields(colors=[color], radii=[radius], labels=[label],
+                                              show_labels=True), static=True)
         for path, names in SERIES.items():
             log(path, rr.SeriesLines(names=names), static=True)
         log("nis/chi2_lower", rr.SeriesLines(names=SERIES["nis/chi2_lower"], colors=[[150, 150, 150]]),
@@ -350,6 +387,7 @@ class TelemetryView:
     def _on_estimate(self, e, t_on, t_rx) -> None:      # ADS_ESTIMATE (codec.EstimateMsg)
         self._have_estimate = True
         self._pending_std.clear()
+        self._est_q = (t_on, e.q_ib) if t_on is not None else None
         self._attitude(e.q_ib, t_on, t_rx)
         self._scalars("rates/omega_dps", t_on, t_rx, e.omega_B * RAD2DEG)
         self._scalars("gyro_bias/bias_dps", t_on, t_rx, e.bias_B * RAD2DEG)
@@ -416,17 +454,44 @@ class TelemetryView:
                     break
 
     def _on_imu(self, m, t_on, t_rx) -> None:             # HIGHRES_IMU
-        self._vector("world/sat/mag_B", m.mag_B, t_on, t_rx)
+        # The field for a sender without ADS_VECTORS (which carries the one the filter used).
+        if not self._have_vectors:
+            self._vector("world/sat/mag_B", m.mag_B, t_on, t_rx)
 
-    def _vector(self, path: str, v_B, t_on, t_rx, length_m: float = 0.3) -> None:
-        n = float(np.linalg.norm(v_B))
+    def _on_vectors(self, v, t_on, t_rx) -> None:          # ADS_VECTORS (codec.VectorsMsg)
+        self._have_vectors = True
+        if t_on is None:
+            return
+        # The estimate of the same step (sent just before) turns the references into the body.
+        q = None
+        if self._est_q is not None and abs(self._est_q[0] - t_on) < 1e-3:
+            q = self._est_q[1]
+        for name, m_B, r_I, age in (("sun", v.sun_B, v.sun_I, v.sun_age_s),
+                                    ("mag", v.mag_B, v.mag_I, v.mag_age_s)):
+            ok = bool(np.all(np.isfinite(m_B))) and float(np.linalg.norm(m_B)) > 0.0
+            if ok:
+                self._vector(f"world/sat/{name}_B", m_B, t_on, t_rx)
+                if q is not None and np.all(np.isfinite(r_I)):
+                    self._scalars(f"vectors/angle_deg/{name}", t_on, t_rx,
+                                  [_angle_deg(m_B, rotate_inverse(q, r_I))])
+            self._vector(f"world/{name}_I", r_I, t_on, t_rx)
+            if math.isfinite(age):
+                self._scalars(f"vectors/age_s/{name}", t_on, t_rx, [age])
+        if np.all(np.isfinite(v.sun_B)):
+            self._scalars("vectors/sun_B", t_on, t_rx, v.sun_B)
+        if np.all(np.isfinite(v.mag_B)):
+            self._scalars("vectors/mag_B_uT", t_on, t_rx, v.mag_B * 1e6)
+
+    def _vector(self, path: str, v, t_on, t_rx, length_m: float = ARROW_LENGTH_M) -> None:
+        """One arrow of ``length_m`` along ``v`` (any scale); nothing for a zero or NaN vector."""
+        n = float(np.linalg.norm(v))
         if t_on is not None and math.isfinite(n) and n > 0.0:
-            self._add(path, "arrow", t_on, t_rx, np.asarray(v_B) * (length_m / n))
+            self._add(path, "arrow", t_on, t_rx, np.asarray(v) * (length_m / n))
 
     def log_vectors(self, onboard_s: float, recv_time_s: float, *, sun_B=None, mag_B=None) -> None:
-        """Measured sun direction and magnetic field (body frame, any scale) as unit arrows on
-        the CubeSat. For callers that have the measurements (replay of raw sensor logs); the
-        telemetry dialect does not carry them."""
+        """Measured sun direction and magnetic field (body frame, any scale) as arrows on the
+        CubeSat, for callers that have the measurements outside the telemetry (replay of raw
+        sensor logs); telemetry brings them in ADS_VECTORS."""
         if sun_B is not None:
             self._vector("world/sat/sun_B", sun_B, onboard_s, recv_time_s)
         if mag_B is not None:

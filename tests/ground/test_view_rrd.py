@@ -24,6 +24,7 @@ from .conftest import UdpSender, free_udp_port, run_receiver
 DURATION_S = 12.0          # 120 estimate steps, 12 status rounds; eclipse from 4 s to 8 s
 N_EST = 120
 N_STATUS = 12
+N_SUNLIT = 80              # steps with a valid sun vector (not 4 s <= t < 8 s)
 
 
 def read_rrd(path):
@@ -87,12 +88,19 @@ def test_entity_paths_and_sample_counts(live_pass):
     per_step = ["/world/sat", "/attitude/q", "/attitude/euler_deg", "/rates/omega_dps",
                 "/gyro_bias/bias_dps", "/gyro_bias/sigma3_dps", "/domega_dy/domega_dps",
                 "/domega_dy/sigma3_dps", "/sigma3/att_deg", "/nis/value", "/nis/chi2_lower",
-                "/nis/chi2_upper"]
+                "/nis/chi2_upper",
+                # ADS_VECTORS, one per step: the field always (HIGHRES_IMU then no longer draws
+                # it), the models' arrows, the field's angle to the estimate, both ages
+                "/world/sat/mag_B", "/world/sun_I", "/world/mag_I", "/vectors/mag_B_uT",
+                "/vectors/angle_deg/mag", "/vectors/age_s/sun", "/vectors/age_s/mag"]
     for path in per_step:
         assert rows[path] == N_EST, path
         assert {"onboard_time", "recv_time"} <= timelines[path], path
-    per_status = ["/filter/rejected", "/loop/time_slip_s", "/loop/cpu_load", "/loop/latency_ms",
-                  "/world/sat/mag_B"] + [f"/sensors/{k.value}{i}/age_s" for k, i in HEADS]
+    # the sun only while it is valid (NaN in ADS_VECTORS during the eclipse)
+    for path in ("/world/sat/sun_B", "/vectors/sun_B", "/vectors/angle_deg/sun"):
+        assert rows[path] == N_SUNLIT, path
+    per_status = ["/filter/rejected", "/loop/time_slip_s", "/loop/cpu_load",
+                  "/loop/latency_ms"] + [f"/sensors/{k.value}{i}/age_s" for k, i in HEADS]
     for path in per_status:
         assert rows[path] == N_STATUS, path
     assert rows["/filter/mode"] == N_EST + N_STATUS
@@ -105,7 +113,7 @@ def test_entity_paths_and_sample_counts(live_pass):
     assert rows["/events/link"] == 3
     assert set(rows) <= {p for p in rows if p.startswith(("/world", "/attitude", "/rates", "/gyro_bias",
                          "/domega_dy", "/sigma3", "/nis", "/filter", "/sensors", "/loop", "/link",
-                         "/events", "/alarms"))}
+                         "/events", "/alarms", "/vectors"))}
 
 
 def test_values_and_timelines(live_pass):
@@ -129,6 +137,37 @@ def test_values_and_timelines(live_pass):
         texts += list(zip([t.value * 1e-9 for t in rb.column("onboard_time").to_pylist()],
                           [x[0] for x in rb.column("TextLog:text").to_pylist()]))
     assert sorted(texts) == [(0.0, "mode sun"), (4.0, "mode sun -> eclipse"), (8.0, "mode eclipse -> sun")]
+
+
+def _column(batches, path, component):
+    """(onboard_time s, value) rows of one component of an entity, in time order."""
+    out = []
+    for rb in batches[path]:
+        t = [x.value * 1e-9 for x in rb.column("onboard_time").to_pylist()]
+        out += zip(t, rb.column(component).to_pylist())
+    return sorted(out, key=lambda r: r[0])
+
+
+def test_vectors_on_the_box_turn_onto_the_models_with_the_estimate(live_pass):
+    """The body-frame arrows are drawn under world/sat (rotated by q_ib): turned into ECI by
+    the logged transform they must land on the model arrows. The angle series say the same."""
+    from ads.rotations import from_xyzw, rotate
+
+    _, _, batches = read_rrd(live_pass["rrd"])
+    q = dict(_column(batches, "/world/sat", "Transform3D:quaternion"))
+    for name in ("sun", "mag"):
+        body = _column(batches, f"/world/sat/{name}_B", "Arrows3D:vectors")
+        model = dict(_column(batches, f"/world/{name}_I", "Arrows3D:vectors"))
+        assert body
+        for t, v in body:
+            v_I = rotate(from_xyzw(np.asarray(q[t][0])), np.asarray(v[0]))
+            np.testing.assert_allclose(v_I, model[t][0], atol=1e-5)
+            assert np.linalg.norm(v[0]) == pytest.approx(0.3, rel=1e-6)
+        angles = [a[0] for _, a in _column(batches, f"/vectors/angle_deg/{name}", "Scalars:scalars")]
+        assert max(angles) < 0.01
+    # the sun's age grows through the eclipse (4 s .. 8 s) and is back to 0.02 s after it
+    ages = {round(t, 3): a[0] for t, a in _column(batches, "/vectors/age_s/sun", "Scalars:scalars")}
+    assert ages[7.9] == pytest.approx(3.92, abs=1e-3) and ages[8.0] == pytest.approx(0.02, abs=1e-6)
 
 
 def test_bad_packets_counted_not_shown_and_tlog_readable(live_pass):
@@ -224,3 +263,24 @@ def test_packet_loss_over_udp_raises_the_loss_alarm():
     assert s.loss_pct_total == pytest.approx(12.5, abs=0.1)
     raised = [e for e in pipe.alarm_events if e.kind == "raise"]
     assert "packet_loss" in {e.rule for e in raised}
+
+
+def test_without_ads_vectors_the_field_comes_from_highres_imu(tmp_path):
+    """A sender with the standard HIGHRES_IMU and no ADS_VECTORS still gets its field arrow
+    (once a second here); with both, only ADS_VECTORS draws it (see the live pass: N_EST rows)."""
+    from ads.telemetry import codec
+
+    rec = rr.RecordingStream("cubesat-ads-test")
+    rrd = tmp_path / "imu.rrd"
+    rec.save(str(rrd))
+    view = TelemetryView(rec)
+    mav = codec.new_mav()
+    for p in synth_stream(5.0, seed=2, vectors=False):
+        for m in mav.parse_buffer(p.data):
+            view.handle(m, 1e9 + p.t_s)
+    view.close()
+    rec.flush()
+    rec.disconnect()
+    rows, _, _ = read_rrd(rrd)
+    assert rows["/world/sat/mag_B"] == 5
+    assert not any(p.startswith(("/vectors", "/world/sun_I", "/world/sat/sun_B")) for p in rows)
