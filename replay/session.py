@@ -51,8 +51,10 @@ def _bus_only(h: dict) -> dict:
 
 
 def _find_truth(log: Path) -> Path | None:
-    base = log if log.is_dir() else log.parent
-    for d in (base, base.parent):
+    """``truth.csv`` in the log's directory, its parent or grandparent (the demo's layout:
+    ``DIR/truth.csv`` beside ``DIR/rawlog/<session>/``)."""
+    base = (log if log.is_dir() else log.parent).resolve()
+    for d in (base, base.parent, base.parent.parent):
         p = d / "truth.csv"
         if p.is_file():
             return p

@@ -10,7 +10,8 @@
       processed samples, or with --source raw its CAN log and serial capture decoded by the
       drivers), one of its files, or a sensor-log CSV. Settings default to the session's own
       config.toml; --filter/--q-dy change them. With --tlog, compares with the onboard estimates;
-      with truth (--truth, a truth.csv next to the log, or the CSV's own q_* columns), against
+      with truth (--truth, a truth.csv up to two directories above the log, or the CSV's own
+      q_* columns), against
       truth, split into sun and eclipse. Writes DIR/estimates.csv (DESIGN.md estimate CSV),
       DIR/replay.rrd and DIR/errors.png; prints a table (--json: one JSON object).
 
@@ -87,7 +88,8 @@ def add_arguments(p) -> None:
                    help="Q_dy, rad^2/s^3 per axis (default: the onboard value)")
     s.add_argument("--tlog", metavar="PASS.tlog", help="compare with the onboard estimates")
     s.add_argument("--truth", metavar="TRUTH.csv",
-                   help="truth log (default: truth.csv beside the log, or the CSV's q_* columns)")
+                   help="truth log (default: truth.csv in the log's directory, its parent or "
+                        "grandparent, or the CSV's q_* columns)")
     s.add_argument("--config", metavar="FILE",
                    help="flight configuration (default: the session's config.toml)")
     s.add_argument("--source", choices=("auto", "samples", "raw"), default="auto",
