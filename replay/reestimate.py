@@ -218,15 +218,18 @@ def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
 
 
 def rerun_contract(log, filter_name: str = "hybrid", q_dy: float | None = None,
-                   grade: str | None = None, epoch: str | None = None) -> RunResult:
-    """Re-run a sensor-log CSV (contract) exactly as ``ads estimate`` does."""
+                   grade: str | None = None, epoch: str | None = None,
+                   consider_mag_bias: bool = True) -> RunResult:
+    """Re-run a sensor-log CSV (contract) exactly as ``ads estimate`` does (its defaults too:
+    ``consider_mag_bias`` on; ``tests/replay`` compares the two outputs row for row)."""
     from ads.commands.estimate import _rates_from, _references, run_filter
     from ads.config import suite
     from ads.filters import FilterTuning, make_filter
 
     grade = grade or log.meta.get("grade", "default")
     rates = _rates_from(log.meta, log.t)
-    tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=q_dy)
+    tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=q_dy,
+                                     consider_mag_bias=consider_mag_bias)
     sun_I, mag_I = _references(log, epoch)
     filt = make_filter(filter_name, tuning)
     rows = run_filter(log, filt, sun_I, mag_I)
