@@ -33,6 +33,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
+from ads.telemetry.signing import KEY_BYTES, load_key, signing_timestamp
+
+# The key-file reader is the flight side's own (ads.telemetry.signing); ``read_key`` is the name
+# the ground's callers have used (``ads replay --key``).
+read_key = load_key
+
 log = logging.getLogger("ground.receiver")
 
 MAGIC_V1 = 0xFE
@@ -80,14 +86,13 @@ def _attach(conn, key: bytes | None, *, live: bool = True) -> None:
     codec.attach(conn, 255, 190)      # a GCS's usual system id, a ground-station component id
     conn.mav.robust_parsing = True
     if key is not None:
-        if len(key) != 32:
-            raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
+        if len(key) != KEY_BYTES:
+            raise ValueError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
         sig = conn.mav.signing
         sig.secret_key = key
         sig.sign_outgoing = False
         sig.allow_unsigned_callback = None   # reject every unsigned packet
-        # Signing time counts 10 us units since 2015-01-01 00:00 UTC.
-        sig.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 1e5) if live else 0
+        sig.timestamp = signing_timestamp(time.time()) if live else 0
         conn.mav.check_signature = types.MethodType(_check_signature, conn.mav)
 
 
@@ -167,31 +172,6 @@ def _raw_bytes(msg) -> bytes:
     if msg.get_type() == "BAD_DATA":
         return bytes(msg.data)
     return bytes(msg.get_msgbuf())
-
-
-def read_key(path: str | Path) -> bytes:
-    """The 32-byte MAVLink 2 signing key from a key file, in the flight side's format
-    (docs/telemetry.md): 64 hexadecimal characters, or any other text, whose SHA-256 is the key
-    (as MAVProxy's ``signing setup <passphrase>``). Whitespace around it is ignored. A missing or
-    empty file is bad configuration: ``ValueError`` naming the file.
-
-    The same rule as ``ads.flight.link.load_key``; the ground may not import ``ads.flight``
-    (DESIGN.md), so the two agree by this docstring and ``tests/ground`` until the reader moves
-    into ``ads.telemetry``.
-    """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8").strip()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"signing key file {p}: cannot read: {exc}") from None
-    if not text:
-        raise ValueError(f"signing key file {p} is empty")
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 class LinkError(RuntimeError):

@@ -27,6 +27,7 @@ import numpy as np
 from ads.rotations import quat_from_rotvec, rotate_inverse
 from ads.samples import Estimate, SensorKind
 from ads.telemetry import codec
+from ads.telemetry.signing import signing_timestamp
 
 ESTIMATE_HZ = 10.0
 STATUS_HZ = 1.0
@@ -57,7 +58,7 @@ def synth_stream(duration_s: float, *, seed: int = 1, key: bytes | None = None, 
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True
         mav.signing.link_id = 1
-        mav.signing.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 1e5)
+        mav.signing.timestamp = signing_timestamp(time.time())
     axis = np.array([0.3, 0.5, 0.81])
     axis /= np.linalg.norm(axis)
     rate = 0.5 * DEG

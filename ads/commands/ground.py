@@ -45,7 +45,8 @@ def run(args) -> int:
 
     from ground.alarms import AlarmTable
     from ground.app import GroundStation, Pipeline, open_recording
-    from ground.receiver import LinkError, Receiver, read_key
+    from ads.telemetry.signing import load_key
+    from ground.receiver import LinkError, Receiver
     from ground.recorder import TlogWriter
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -55,7 +56,7 @@ def run(args) -> int:
         logger.warning("no --tlog, --rrd, --spawn, --serve or --export: packets are counted, not kept")
     try:
         alarms = AlarmTable.from_file(args.alarms) if args.alarms else None
-        key = read_key(args.key) if args.key else None
+        key = load_key(args.key) if args.key else None
         receiver = Receiver(args.link, key=key, baud=args.baud, link_timeout_s=args.link_timeout)
     except (LinkError, ValueError, OSError) as exc:     # bad configuration: say what, exit 2
         print(f"ads ground: {exc}", file=sys.stderr)

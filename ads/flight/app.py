@@ -186,7 +186,8 @@ class _Reader:
 def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
     """Open everything for ``cfg`` and return a :class:`Flight` (``link=False``: no telemetry)."""
     from ads.filters import make_filter
-    from ads.flight.link import TelemetryLink, load_key
+    from ads.flight.link import TelemetryLink
+    from ads.telemetry.signing import load_key
     from ads.flight.loop import FlightLoop
     from ads.flight.rawlog import RawLog
 

@@ -5,7 +5,8 @@ Any pymavlink connection string works (``udpout:127.0.0.1:14550``, ``udpin:0.0.0
 speaks the ``cubesat_ads`` dialect in MAVLink 2 (:func:`ads.telemetry.codec.attach`) as system
 ``sysid``, component 1 (what QGroundControl needs to create a vehicle).
 
-Signing (optional): with a key, every outgoing packet is signed and an incoming command
+Signing (optional; the key file is read by :func:`ads.telemetry.signing.load_key`, the same
+reader the ground uses): with a key, every outgoing packet is signed and an incoming command
 (COMMAND_LONG, COMMAND_INT, SETUP_SIGNING) is acted on only if correctly signed. pymavlink calls
 ``allow_unsigned_callback`` for each packet that is unsigned *or* failed the signature check;
 :meth:`TelemetryLink._allow_unsigned` tells the two apart by pymavlink's ``badsig_count`` (it is
@@ -26,44 +27,17 @@ errors); the ground counts losses from MAVLink sequence numbers.
 
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 from ads.telemetry import codec
+from ads.telemetry.signing import KEY_BYTES, signing_timestamp
 
 mavlink = codec.mavlink
 
 # Message ids that command the vehicle: never accepted unsigned while signing is on.
 COMMAND_MSG_IDS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
                              mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
-# MAVLink 2 signing timestamps count 10 us units since 2015-01-01 00:00 UTC.
-SIGNING_EPOCH_UNIX_S = 1420070400
-
-
-class KeyFileError(ValueError):
-    """The signing key file is missing or unusable."""
-
-
-def load_key(path: str | Path) -> bytes:
-    """The 32-byte signing key from ``path``: 64 hex characters, or a passphrase (SHA-256 of it,
-    as MAVProxy's ``signing setup``). Surrounding whitespace is ignored."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8").strip()
-    except OSError as exc:
-        raise KeyFileError(f"signing key file {p}: cannot read: {exc.strerror or exc}") from None
-    if not text:
-        raise KeyFileError(f"signing key file {p} is empty")
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    return hashlib.sha256(text.encode("utf-8")).digest()
-
-
 @dataclass(slots=True)
 class LinkCounters:
     """Receive-side accounting of the link (the flight status reports these)."""
@@ -102,12 +76,12 @@ class TelemetryLink:
         self.signing = key is not None
         self._seen_badsig = 0
         if key is not None:
-            if len(key) != 32:
-                raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
-            ts = int((max(time.time(), SIGNING_EPOCH_UNIX_S) - SIGNING_EPOCH_UNIX_S) * 1e5)
+            if len(key) != KEY_BYTES:
+                raise ValueError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
             self.conn.setup_signing(key, sign_outgoing=True,
                                     allow_unsigned_callback=self._allow_unsigned,
-                                    initial_timestamp=ts, link_id=link_id)
+                                    initial_timestamp=signing_timestamp(time.time()),
+                                    link_id=link_id)
 
     # -------------------------------------------------------------------------- sending
     def write(self, buf: bytes) -> None:

@@ -7,7 +7,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from ads.flight.link import KeyFileError, TelemetryLink, load_key
+from ads.flight.link import TelemetryLink
 from ads.telemetry import codec
 
 KEY = bytes(range(32))
@@ -135,21 +135,6 @@ def test_signing_unsigned_and_forged_are_counted_and_ignored_signed_acts(pair):
     finally:
         replay.close()
     assert link.counters.rx_bad_data >= 3
-
-
-def test_key_file(tmp_path):
-    hexfile = tmp_path / "k.hex"
-    hexfile.write_text(KEY.hex() + "\n")
-    assert load_key(hexfile) == KEY
-    phrase = tmp_path / "k.txt"
-    phrase.write_text("correct horse battery staple")
-    key = load_key(phrase)
-    assert len(key) == 32 and key != KEY
-    with pytest.raises(KeyFileError, match="cannot read"):
-        load_key(tmp_path / "none")
-    (tmp_path / "empty").write_text("  \n")
-    with pytest.raises(KeyFileError, match="empty"):
-        load_key(tmp_path / "empty")
 
 
 def _free_tcp_port() -> int:

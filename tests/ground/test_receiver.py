@@ -7,12 +7,10 @@ import socket
 import threading
 import time
 
-import pytest
-
 from ads.flight.link import TelemetryLink
 from ads.telemetry import codec
 from ground.app import Pipeline
-from ground.receiver import PacketKind, Receiver, read_key
+from ground.receiver import PacketKind, Receiver
 from ground.recorder import TlogWriter
 from ground.receiver import packets_from_tlog
 from ground.synth import synth_stream
@@ -75,21 +73,6 @@ def test_forged_and_unsigned_are_counted_and_kept_out_of_the_tlog(tmp_path):
     assert back == good
     # Replay with the key verifies the recorded signatures again (it restarts the timestamps).
     assert all(p.kind is PacketKind.OK for p in packets_from_tlog(tmp_path / "s.tlog", key=KEY))
-
-
-def test_key_file_formats(tmp_path):
-    (tmp_path / "hex").write_text(KEY.hex() + "\n")
-    (tmp_path / "pass").write_text("correct horse battery staple\n")
-    (tmp_path / "empty").write_text("  \n")
-    assert read_key(tmp_path / "hex") == KEY
-    import hashlib
-    assert read_key(tmp_path / "pass") == hashlib.sha256(b"correct horse battery staple").digest()
-    from ads.flight.link import load_key     # the flight side reads the same files the same way
-    assert load_key(tmp_path / "pass") == read_key(tmp_path / "pass")
-    with pytest.raises(ValueError, match="empty"):
-        read_key(tmp_path / "empty")
-    with pytest.raises(ValueError, match="cannot read"):
-        read_key(tmp_path / "missing")
 
 
 def test_link_lost_and_restored_on_udp():
