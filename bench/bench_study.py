@@ -19,9 +19,17 @@ Rows printed (one run of this script):
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import numpy as np
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its reaped children (the pool workers)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
 
 
 def main(argv=None) -> int:
@@ -32,7 +40,7 @@ def main(argv=None) -> int:
 
     from ads.sim.truth import simulate_batch
     from ads.study import batched as B
-    from ads.study.campaign import RunSeed, Task, chunks, run_tasks
+    from ads.study.campaign import RunSeed, Task, run_tasks
     from ads.study.sweep import sweep_task
 
     scn = {"name": "paper-1000s", "tau_Nm": 5e-7, "duration_s": args.duration, "grade": "default"}
@@ -44,37 +52,57 @@ def main(argv=None) -> int:
     tuning = B.tuning_for(scn, q_dy_rad2_s3=1e-7)
     rows = []
 
+    from ads.filters import make_filter
+
     for fast, label in ((True, "single-run, compiled kernels (dynamics)"),
                         (False, "single-run, numpy equations (dynamics)")):
         n_single = 3 if fast else 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         for r in range(n_single):
-            B.run_single("dynamics", tuning, sim, r, fast=fast)
-        rows.append((label, n_single * K, time.perf_counter() - t0))
+            f = make_filter("dynamics", tuning, fast=fast)
+            g, mb, mi, sb, si = (sim.gyro_B[r], sim.mag_B[r], sim.mag_I[r], sim.sun_B[r],
+                                 sim.sun_I[r])
+            for k in range(K):      # the sample flow of ads.study.batched._feed, nothing recorded
+                t = float(sim.t[k])
+                f.propagate(t, g[k])
+                if sim.mag_row[k]:
+                    f.update_mag(t, mb[k], mi[k])
+                if sim.sun_row[k]:
+                    f.update_sun(t, sb[k], si[k], valid=bool(np.isfinite(sb[k, 0])))
+        rows.append((label, n_single * K, time.perf_counter() - t0, _cpu_s() - c0))
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     B.evaluate(scn, 1, range(args.runs), specs, sim=sim)
     rows.append((f"batched, filters only ({n_cfg} configs x {args.runs} runs)", n_cfg * args.runs * K,
-                 time.perf_counter() - t0))
+                 time.perf_counter() - t0, _cpu_s() - c0))
 
-    tasks = [Task(sweep_task, dict(tau_Nm=5e-7, seed_root=1, run_indices=tuple(block), specs=specs,
-                                   scenario=scn), cost=n_cfg * len(block) * K)
-             for block in chunks(tuple(range(args.runs)), 2)]
+    # Four tasks of the sweep's batch size, so two workers each get two and the process start-up
+    # (about a second: spawn, import numpy and ads) is a small part.
+    tasks = [Task(sweep_task, dict(tau_Nm=tau, seed_root=1, run_indices=tuple(range(args.runs)),
+                                   specs=specs, scenario=scn), cost=n_cfg * args.runs * K)
+             for tau in (1e-7, 5e-7, 1e-6, 2e-6)]
     steps = sum(t.cost for t in tasks)
     for workers in (1, 2):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         run_tasks(tasks, workers=workers, progress=False)
         rows.append((f"batched end to end (sim + filters), --workers {workers}", steps,
-                     time.perf_counter() - t0))
+                     time.perf_counter() - t0, _cpu_s() - c0))
 
     print(f"paper-1000s, {args.duration:g} s runs ({K} gyro steps), {args.runs} runs per batch")
-    print(f"{'':58}{'filter-steps':>14}{'seconds':>10}{'steps/s':>12}")
-    for label, n, el in rows:
-        print(f"{label:58}{n:>14,}{el:>10.2f}{n / el:>12,.0f}")
+    print(f"{'':58}{'filter-steps':>14}{'wall s':>9}{'steps/s':>11}{'CPU s':>9}"
+          f"{'steps/CPU-s':>13}")
+    for label, n, el, cpu in rows:
+        print(f"{label:58}{n:>14,}{el:>9.2f}{n / el:>11,.0f}{cpu:>9.2f}{n / cpu:>13,.0f}")
+    import os
+
+    print(f"(load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; the "
+          f"wall-clock rates are shared with whatever else runs)")
     full = 11 * 3 * 100 * 10000
     rate2 = rows[-1][1] / rows[-1][2]
+    rate_cpu = rows[-1][1] / rows[-1][3]
     print(f"\nthe default sweep's dynamics-aided part is {full:,} filter-steps: "
-          f"{full / rate2:.0f} s at the --workers 2 rate above")
+          f"{full / rate2:.0f} s at the --workers 2 wall rate above, {full / rate_cpu / 2:.0f} s "
+          f"on two otherwise idle cores at its CPU rate")
     return 0
 
 
