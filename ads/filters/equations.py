@@ -150,13 +150,25 @@ def so3_coefficients(angle: np.ndarray):
     Series below ``_SMALL_ANGLE`` (the truncation error there is below 1e-13).
     """
     t = np.asarray(angle, dtype=float)
-    t2 = t * t
     small = t < _SMALL_ANGLE
-    ts = np.where(small, 1.0, t)
-    s = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
-    c = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
-    d = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (ts - np.sin(ts)) / (ts * ts * ts))
-    return s, c, d
+
+    def series(t):
+        t2 = t * t
+        return (1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0,
+                1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0)
+
+    def closed(t):
+        sn, t2 = np.sin(t), t * t
+        return sn / t, (1.0 - np.cos(t)) / t2, (t - sn) / (t2 * t)
+
+    # one branch when every angle falls on the same side (always so for a single run): half the
+    # numpy calls of evaluating both
+    if not small.any():
+        return closed(t)
+    if small.all():
+        return series(t)
+    ser, clo = series(t), closed(np.where(small, 1.0, t))
+    return tuple(np.where(small, a, b) for a, b in zip(ser, clo))
 
 
 def phi_att(omega_B: np.ndarray, dt_s) -> np.ndarray:

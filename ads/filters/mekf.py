@@ -655,7 +655,8 @@ class AttitudeFilter:
         path: numpy equations; the normal update is one iteration).
         """
         nc = self._nc
-        P0 = self._P_prior[np.ix_(self._ia[n], self._ia[n])] if nc else self._P_prior[:n, :n]
+        ia = self._ia[n]
+        P0 = self._P_prior[np.ix_(ia, ia)] if nc else self._P_prior[:n, :n]
         R = sigma * sigma * _I3
         delta = self._dx[:n].copy()
         for _ in range(self.tuning.iekf_max_iter):
@@ -680,11 +681,17 @@ class AttitudeFilter:
         self.counters["iterated_updates"] += 1
 
     def _aug(self, n: int) -> np.ndarray:
-        """The augmented covariance ``[[P, C], [C^T, P_bb]]`` of the active state (a copy)."""
+        """The augmented covariance ``[[P, C], [C^T, P_bb]]`` of the active state (read only: the
+        storage itself with 9 states, a copy with 6)."""
+        if n == 9:
+            return self._Pa
         ia = self._ia[n]
         return self._Pa[np.ix_(ia, ia)]
 
     def _set_aug(self, n: int, Pa: np.ndarray) -> None:
+        if n == 9:
+            self._Pa[:, :] = Pa
+            return
         ia = self._ia[n]
         self._Pa[np.ix_(ia, ia)] = Pa
 
