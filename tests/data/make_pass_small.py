@@ -10,6 +10,7 @@ pass again with this script and commit the new files.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -19,6 +20,18 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 DEST = HERE / "pass_small"
+ROOT = HERE.parent.parent
+# The code that turns the logged samples into estimates (fingerprinted in code.sha256, so the
+# replay test can tell "the replay is wrong" from "the pass predates a change of this code").
+ESTIMATION_PATH = ("ads/filters/*.py", "ads/flight/loop.py", "ads/flight/app.py",
+                   "ads/flight/config.py", "ads/flight/flight.toml", "ads/models/*.py",
+                   "ads/config.py", "ads/rotations.py", "ads/telemetry/codec.py",
+                   "ground/view.py", "ground/app.py", "ground/decode.py")
+
+
+def fingerprint() -> dict:
+    files = sorted({p for pat in ESTIMATION_PATH for p in ROOT.glob(pat)})
+    return {str(p.relative_to(ROOT)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
 def main() -> int:
@@ -39,6 +52,7 @@ def main() -> int:
         live = rrd_entities(out / "pass.rrd")
         (DEST / "live_entities.json").write_text(
             json.dumps({k: sorted(v) for k, v in sorted(live.items())}, indent=1) + "\n")
+        (DEST / "code.sha256").write_text(json.dumps(fingerprint(), indent=1) + "\n")
     print(f"wrote {DEST}")
     return 0
 
