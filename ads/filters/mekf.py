@@ -136,6 +136,7 @@ class AttitudeFilter:
         self.n = 6
         self._dx = np.zeros(9)
         self._P_prior = np.zeros((12, 12))
+        self._qd_cache: dict = {}   # numpy path: (dt, Qd) of the last step of each mode
         self._iekf_threshold2 = tuning.iekf_threshold_rad ** 2
         self.initialized = False
         self.forced_mode: str | None = None
@@ -537,14 +538,30 @@ class AttitudeFilter:
             return
         self.q_ib[:] = eq.propagate_quat(self.q_ib, w_mid, dt)
         Phi = eq.transition_conventional(w_mid, dt)
-        Q = eq.process_noise_conventional(dt, self._arw2, self._rrw2)
-        for i in range(3):
-            if self.stuck_axes[i]:
-                Q[i, i] += stuck_var
+        Q = self._qd("conv", dt)
+        if stuck_var:
+            Q = Q.copy()
+            for i in range(3):
+                if self.stuck_axes[i]:
+                    Q[i, i] += stuck_var
         if self._nc:
             self._set_aug(6, eq.consider_propagate(self._aug(6), Phi, Q))
         else:
             self.P[:6, :6] = eq.symmetrize(Phi @ self.P[:6, :6] @ Phi.T + Q)
+
+    def _qd(self, kind: str, dt: float) -> np.ndarray:
+        """Qd of the step (read only), kept for the last ``dt`` of each kind: the gyro period is
+        nearly always the same, and rebuilding Qd is a tenth of the numpy path's step."""
+        hit = self._qd_cache.get(kind)
+        if hit is not None and hit[0] == dt:
+            return hit[1]
+        if kind == "conv":
+            Q = eq.process_noise_conventional(dt, self._arw2, self._rrw2)
+        else:
+            Q = eq.process_noise_dynamics(dt, self._rrw2, self.tuning.q_dy_rad2_s3)
+        Q.setflags(write=False)
+        self._qd_cache[kind] = (dt, Q)
+        return Q
 
     def _prop_dyn(self, dt: float, tau) -> None:
         nsub = max(1, int(math.ceil(dt / self.tuning.max_substep_s)))
@@ -561,7 +578,7 @@ class AttitudeFilter:
             w_mid = 0.5 * (w0 + w1)
             self.q_ib[:] = eq.propagate_quat(self.q_ib, w_mid, h)
             Phi = eq.transition_dynamics(w_mid, h, self.J_diag)
-            Q = eq.process_noise_dynamics(h, self._rrw2, self.tuning.q_dy_rad2_s3)
+            Q = self._qd("dyn", h)
             if self._nc:
                 self._Pa[:, :] = eq.consider_propagate(self._Pa, Phi, Q)
             else:
