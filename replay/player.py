@@ -186,7 +186,7 @@ class CanPlayback:
     frames: int = 0
     errors: int = 0          # frames the bus refused (counted, the playback goes on)
     skipped: int = 0         # error/remote frames of the log not sent
-    log_span_s: float = 0.0
+    log_span_s: float = 0.0      # receive-time span of the log, s
     wall_s: float = 0.0
 
 
@@ -253,7 +253,9 @@ def play_can_log(path: str | Path, bus, *, speed: float = 1.0,
             out.frames += 1
         except can.CanError:
             out.errors += 1
-    out.log_span_s = 0.0 if t_first is None else float(t_last - t_first)
+    # the timestamps seen here are compressed by ``speed`` (when paced): the log's own span
+    scale = 1.0 if math.isinf(speed) else speed
+    out.log_span_s = 0.0 if t_first is None else float(t_last - t_first) * scale
     out.wall_s = time.monotonic() - w0
     return out
 
