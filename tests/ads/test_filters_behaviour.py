@@ -260,9 +260,11 @@ def test_stuck_gyro_axis_is_detected_and_the_hybrid_falls_back(sunlit):
     assert res["conventional"][2] < 3.0, res
 
 
-def test_divergence_is_detected_and_reinitialised_by_triad(sunlit):
+@pytest.mark.parametrize("consider", [False, True], ids=["plain", "consider"])
+def test_divergence_is_detected_and_reinitialised_by_triad(sunlit, consider):
     sim = sunlit
-    f = make_filter("conventional", TUNING)
+    f = make_filter("conventional", FilterTuning.from_suite(suite("default", **RATES),
+                                                            consider_mag_bias=consider))
     # an initial attitude 150 deg off with a confident covariance: every measurement gates out
     q0 = r.quat_mul(sim.q_ib[0], r.quat_from_rotvec(np.array([0.0, 150 * DEG, 0.0])))
     f.initialize(0.0, q0)
@@ -366,3 +368,27 @@ def test_attitude_within_its_own_3_sigma_per_axis_on_a_pass_with_the_consider_bl
         cover[consider] = np.mean(inside, axis=0)
     assert np.all(cover[True] >= 0.99), cover
     assert np.min(cover[False]) < 0.6, cover
+
+
+def test_hybrid_carries_the_consider_cross_covariance_across_the_switch(sunlit):
+    sim = sunlit
+    f = make_filter("hybrid", FilterTuning.from_suite(suite("default", **RATES), consider_mag_bias=True))
+    feed(f, sim, 0, 1200)
+    C6 = f._Pa[:6, 9:].copy()
+    Pbb = f._Pa[9:, 9:].copy()
+    assert np.abs(C6[:3]).max() > 0.0
+    np.testing.assert_array_equal(Pbb, suite("default").mag.bias_sigma_T ** 2 * np.eye(3))
+    f.force_mode("eclipse")
+    f._enter_dynamics(None)                     # the 6 -> 9 switch alone
+    np.testing.assert_array_equal(f._Pa[:6, 9:], C6)
+    np.testing.assert_array_equal(f._Pa[6:9, 9:], C6[3:6])   # C_domega = C_bias
+    np.testing.assert_array_equal(f._Pa[9:, :9], f._Pa[:9, 9:].T)
+    assert np.all(np.linalg.eigvalsh(f._Pa) > 0)
+    feed(f, sim, 1200, 1400)
+    f.force_mode(None)
+    feed(f, sim, 1400, 1420)
+    assert f.n == 6
+    np.testing.assert_array_equal(f._Pa[6:9, :], 0.0)      # 9 -> 6 drops the DOMEGA rows
+    np.testing.assert_array_equal(f._Pa[9:, 9:], Pbb)      # never estimated
+    assert np.all(np.linalg.eigvalsh(f._Pa[np.ix_(f._ia[6], f._ia[6])]) > 0)
+    assert f.estimate().P.shape == (6, 6)
