@@ -85,12 +85,16 @@ def filter_tuning(cfg: FlightConfig):
 
     s = cfg.sensors
     sun_noise = s.sun.noise_rad if s.sun is not None else 1.0
+    consider = cfg.filter.consider_mag_bias
     return FilterTuning(
         gyro_arw_rad_sqrt_s=s.gyro.arw_rad_sqrt_s,
         gyro_rrw_rad_s_sqrt_s=s.gyro.rrw_rad_s_sqrt_s,
         gyro_dyn_sigma_rad_s=s.gyro.arw_rad_sqrt_s * math.sqrt(s.gyro.rate_hz),
         sun_sigma_rad=sun_noise,
-        mag_sigma_T=math.hypot(s.mag.noise_T, s.mag.bias_sigma_T),
+        # With consider states the bias has its own block; without, it is folded into R.
+        mag_sigma_T=s.mag.noise_T if consider else math.hypot(s.mag.noise_T, s.mag.bias_sigma_T),
+        consider_mag_bias=consider,
+        mag_bias_sigma_T=s.mag.bias_sigma_T if consider else 0.0,
         q_dy_rad2_s3=cfg.filter.q_dy_rad2_s3,
         p0_bias_rad_s=s.gyro.bias_init_sigma_rad_s,
         gate_prob=cfg.filter.gate_prob,

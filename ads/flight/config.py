@@ -162,12 +162,16 @@ class FilterConfig:
     """Filter choice and tuning (``ads.filters``). ``q_dy_rad2_s3``: the dynamics process noise
     Q_dy = q_dy I, as the filters take it: the continuous PSD of ``J^-1 d_tau`` in rad^2/s^3
     (``ads.filters.tuning``; its default 2.8e-8 is Table 3's torque over the smallest moment).
-    ``gate_prob``: chi-square innovation gate probability."""
+    ``gate_prob``: chi-square innovation gate probability. ``consider_mag_bias``: carry the
+    magnetometer's residual bias ([sensors.mag] bias_sigma_T) as Schmidt consider states, so the
+    reported covariance covers it (docs/filters.md); off folds it into the white noise instead,
+    which makes the filter overconfident (3-sigma holds only 20-50 % of the time)."""
 
     name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided"))
     q_dy_rad2_s3: float = _f(2.8e-8, "rad^2/s^3", gt=0)
     gate_prob: float = _f(0.999, "", gt=0.5, lt=1.0)
     sun_timeout_s: float = _f(2.0, "s", gt=0)
+    consider_mag_bias: bool = _f(True)
 
 
 @dataclass(frozen=True)
