@@ -54,7 +54,7 @@ def run(args) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="ads fly: %(message)s", stream=sys.stderr)
     from ads.flight.app import build
-    from ads.flight.link import KeyFileError
+    from ads.telemetry.signing import KeyFileError
 
     try:
         flight = build(cfg, log_dir=args.log_dir)
