@@ -236,11 +236,9 @@ def test_attitude_error_stays_within_the_mission_requirement(flight_run):
     assert err[late].max() < 10.0
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "the filters' covariance is overconfident on this scenario: the magnetometer's constant "
-    "hard-iron bias (200 nT/axis in the simulator) is fused as white noise, so sigma_att "
-    "shrinks to ~0.02-0.1 deg while the error stays ~0.3-0.6 deg (ads.filters.tuning)"))
 def test_attitude_within_its_own_3_sigma_of_truth(flight_run):
+    """The filter's own 3-sigma holds the truth on each axis 99 % of the time (the magnetometer
+    bias is carried as consider states: [filter] consider_mag_bias, on by default)."""
     t, d, sig, ecl = _errors(flight_run)
     inside = np.abs(d) <= 3.0 * sig
     frac = inside.mean(axis=0)
