@@ -46,7 +46,9 @@ def test_demo_json_through_an_eclipse(tmp_path):
     for run in ("onboard", "replay"):
         for k in KEYS:
             assert isinstance(s[run][k], float), (run, k, s[run])
-        assert s[run]["sun_rms_deg"] < 2.0 and s[run]["eclipse_rms_deg"] < 5.0
+    # the flight filter holds the paper's 10-deg requirement with margin; the re-run's Q_dy is
+    # deliberately off (its numbers only need to exist)
+    assert s["onboard"]["sun_max_deg"] < 5.0 and s["onboard"]["eclipse_max_deg"] < 5.0
     assert s["replay"]["q_dy"] == pytest.approx(1e-10) and s["onboard"]["q_dy"] == pytest.approx(2.8e-8)
     r = s["replay_onboard_settings"]
     assert r["matched"] == r["of"] == s["estimates_received"] > 0
