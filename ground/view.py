@@ -120,14 +120,15 @@ SERIES = {
 XYZ_COLORS = [[230, 60, 60], [60, 180, 60], [60, 110, 230]]
 SUN_COLOR = [255, 200, 40]
 MAG_COLOR = [230, 80, 230]
-# path -> (label, colour, radius m): measured arrows solid, references fainter and thinner
+# path -> (label, colour, radius m, length m): measured arrows (on the box, body frame) solid;
+# the models' (ECI) fainter, thinner and longer, so that when the estimate is right the measured
+# arrow lies along the model's and both tips and labels stay visible.
 ARROWS = {
-    "world/sat/sun_B": ("sun (measured)", SUN_COLOR, 0.006),
-    "world/sat/mag_B": ("B (measured)", MAG_COLOR, 0.006),
-    "world/sun_I": ("sun (model)", SUN_COLOR + [110], 0.003),
-    "world/mag_I": ("B (model)", MAG_COLOR + [110], 0.003),
+    "world/sat/sun_B": ("sun_B", SUN_COLOR, 0.006, 0.3),
+    "world/sat/mag_B": ("mag_B", MAG_COLOR, 0.006, 0.3),
+    "world/sun_I": ("sun_I (model)", SUN_COLOR + [120], 0.0025, 0.42),
+    "world/mag_I": ("mag_I (model)", MAG_COLOR + [120], 0.0025, 0.42),
 }
-ARROW_LENGTH_M = 0.3
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -170,7 +171,12 @@ def default_blueprint():
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(name="CubeSat in ECI (estimate)", origin="/world"),
+                rrb.Spatial3DView(name="CubeSat in ECI (estimate)", origin="/world",
+                                  # close to the 20 cm box, from -Y_I and above: the sun near
+                                  # an equinox (+X_I) and the field arrows run across the view
+                                  eye_controls=rrb.EyeControls3D(
+                                      kind=rrb.Eye3DKind.Orbital, position=[0.13, -0.5, 0.25],
+                                      look_target=[0.0, 0.0, 0.0], eye_up=[0.0, 0.0, 1.0])),
                 rrb.TextLogView(name="Mode, alarms, link events", origin="/events"),
                 ts(name="Link: rate (Hz), loss (%), errors", origin="/link"),
                 row_shares=[5, 3, 2],
@@ -261,10 +267,10 @@ class TelemetryView:
                                           labels=["X_I", "Y_I", "Z_I"], radii=0.002), static=True)
         size = np.asarray(sc.size_m, dtype=float)
         log("world/sat/box", rr.Boxes3D(half_sizes=[size / 2.0], colors=[[200, 200, 210]],
-                                        fill_mode="solid", labels=["CubeSat"]), static=True)
+                                        fill_mode="solid"), static=True)
         log("world/sat/axes", rr.Arrows3D(vectors=np.diag(size / 2.0 + 0.06), colors=XYZ_COLORS,
                                           labels=["x_B", "y_B", "z_B"], radii=0.003), static=True)
-        for path, (label, color, radius) in ARROWS.items():
+        for path, (label, color, radius, _) in ARROWS.items():
             log(path, rr.Arrows3D.from_fields(colors=[color], radii=[radius], labels=[label],
                                               show_labels=True), static=True)
         for path, names in SERIES.items():
@@ -482,11 +488,12 @@ class TelemetryView:
         if np.all(np.isfinite(v.mag_B)):
             self._scalars("vectors/mag_B_uT", t_on, t_rx, v.mag_B * 1e6)
 
-    def _vector(self, path: str, v, t_on, t_rx, length_m: float = ARROW_LENGTH_M) -> None:
-        """One arrow of ``length_m`` along ``v`` (any scale); nothing for a zero or NaN vector."""
+    def _vector(self, path: str, v, t_on, t_rx) -> None:
+        """One arrow along ``v`` (any scale), of its path's length in :data:`ARROWS`; nothing for
+        a zero or NaN vector."""
         n = float(np.linalg.norm(v))
         if t_on is not None and math.isfinite(n) and n > 0.0:
-            self._add(path, "arrow", t_on, t_rx, np.asarray(v) * (length_m / n))
+            self._add(path, "arrow", t_on, t_rx, np.asarray(v) * (ARROWS[path][3] / n))
 
     def log_vectors(self, onboard_s: float, recv_time_s: float, *, sun_B=None, mag_B=None) -> None:
         """Measured sun direction and magnetic field (body frame, any scale) as arrows on the

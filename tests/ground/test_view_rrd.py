@@ -161,8 +161,10 @@ def test_vectors_on_the_box_turn_onto_the_models_with_the_estimate(live_pass):
         assert body
         for t, v in body:
             v_I = rotate(from_xyzw(np.asarray(q[t][0])), np.asarray(v[0]))
-            np.testing.assert_allclose(v_I, model[t][0], atol=1e-5)
-            assert np.linalg.norm(v[0]) == pytest.approx(0.3, rel=1e-6)
+            m_I = np.asarray(model[t][0])
+            np.testing.assert_allclose(v_I / np.linalg.norm(v_I), m_I / np.linalg.norm(m_I), atol=1e-5)
+            assert np.linalg.norm(v[0]) == pytest.approx(0.3, rel=1e-6)     # measured: 0.3 m
+            assert np.linalg.norm(m_I) == pytest.approx(0.42, rel=1e-6)     # model: longer
         angles = [a[0] for _, a in _column(batches, f"/vectors/angle_deg/{name}", "Scalars:scalars")]
         assert max(angles) < 0.01
     # the sun's age grows through the eclipse (4 s .. 8 s) and is back to 0.02 s after it
