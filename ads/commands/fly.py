@@ -10,7 +10,8 @@ bare word taken as a string); precedence: defaults < file < --set. Examples:
           --set serial.port=/dev/pts/7 --set link.url=udpout:127.0.0.1:14550
 
 Telemetry (docs/telemetry.md): HEARTBEAT 1 Hz from component 1, ATTITUDE_QUATERNION(_COV),
-STATUSTEXT, and the cubesat_ads dialect (estimate, covariance, filter/sensor/loop status).
+STATUSTEXT, and the cubesat_ads dialect (estimate, covariance, sun and field vectors,
+filter/sensor/loop status).
 Stops on SIGINT/SIGTERM, after --duration seconds of sensor time, or after --idle-exit seconds
 without any sensor data. Exit status: 0 done, 2 configuration error.
 """
