@@ -3,7 +3,7 @@
     python bench/bench_ground.py [--minutes 30] [--repeat 3]
 
 Generates a pass of ``--minutes`` at the flight loop's nominal telemetry rates (ground.synth:
-51 messages/s, the rates of docs/telemetry.md) as a .tlog, then times, ``--repeat`` times each:
+61 messages/s, the rates of docs/telemetry.md) as a .tlog, then times, ``--repeat`` times each:
 
 * ``parse``: read the tlog through pymavlink (``mavutil.mavlogfile``, the reader mavlogdump
   uses) with the project's dialect and classify every packet (ground.receiver.packets_from_tlog);
