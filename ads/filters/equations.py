@@ -322,13 +322,54 @@ def kalman_gain(P: np.ndarray, H: np.ndarray, R: np.ndarray):
     """
     PHt = P @ np.swapaxes(H, -1, -2)
     S = H @ PHt + R
-    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
+    K = PHt @ spd_inverse(S)
     return K, S
+
+
+def spd_inverse(S: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric positive-definite ``(..., m, m)`` innovation covariances.
+
+    For m <= 3 (every measurement here: a gyro triple, a projected 2-dof vector, one scalar) the
+    adjugate formula, elementwise over the stack: on a stack of 550 runs it is ~10x cheaper than
+    ``np.linalg.solve``, which calls LAPACK once per matrix (bench/bench_study.py; the study's
+    sweep spent a sixth of its time there). S = H P H^T + R with R > 0 is well conditioned, so
+    the adjugate loses nothing measurable (tests/ads/test_filters_equations.py compares it with
+    a solve). Larger m falls back to ``np.linalg.inv``.
+    """
+    m = S.shape[-1]
+    if m == 1:
+        return 1.0 / S
+    if m == 2:
+        a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+        det = a * d - b * c
+        out = np.empty_like(S)
+        out[..., 0, 0] = d
+        out[..., 0, 1] = -b
+        out[..., 1, 0] = -c
+        out[..., 1, 1] = a
+        return out / det[..., None, None]
+    if m == 3:
+        a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+        d, e, f = S[..., 1, 0], S[..., 1, 1], S[..., 1, 2]
+        g, h, i = S[..., 2, 0], S[..., 2, 1], S[..., 2, 2]
+        out = np.empty_like(S)
+        out[..., 0, 0] = e * i - f * h
+        out[..., 0, 1] = c * h - b * i
+        out[..., 0, 2] = b * f - c * e
+        out[..., 1, 0] = f * g - d * i
+        out[..., 1, 1] = a * i - c * g
+        out[..., 1, 2] = c * d - a * f
+        out[..., 2, 0] = d * h - e * g
+        out[..., 2, 1] = b * g - a * h
+        out[..., 2, 2] = a * e - b * d
+        det = a * out[..., 0, 0] + b * out[..., 1, 0] + c * out[..., 2, 0]
+        return out / det[..., None, None]
+    return np.linalg.inv(S)
 
 
 def nis(y: np.ndarray, S: np.ndarray) -> np.ndarray:
     """Normalised innovation squared ``y^T S^-1 y`` (...,), chi-square with m dof when consistent."""
-    return np.einsum("...i,...i->...", y, np.linalg.solve(S, y[..., None])[..., 0])
+    return np.einsum("...i,...ij,...j->...", y, spd_inverse(S), y)
 
 
 def joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -351,3 +351,17 @@ def test_consider_equations_broadcast_over_runs():
         np.testing.assert_allclose(Pj[i], eq.joseph(Pa[i], Ki, Hi, R[i]), rtol=1e-12, atol=1e-300)
         np.testing.assert_allclose(Pp[i], eq.consider_propagate(Pa[i], Phi[i], eq.process_noise_dynamics(
             0.1, 1e-10, 1e-8)), rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+def test_spd_inverse_matches_a_solve(m):
+    """The adjugate inverse of the small innovation covariances equals LAPACK's, over a stack."""
+    rng = np.random.default_rng(m)
+    A = rng.normal(size=(200, m, m))
+    S = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(m)
+    want = np.linalg.solve(S, np.broadcast_to(np.eye(m), S.shape))
+    got = eq.spd_inverse(S)
+    np.testing.assert_allclose(got @ S, np.broadcast_to(np.eye(m), S.shape), atol=1e-8)
+    np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9 * np.abs(want).max())
+    # single matrix too
+    np.testing.assert_allclose(eq.spd_inverse(S[0]), want[0], rtol=1e-7, atol=1e-9 * np.abs(want[0]).max())
