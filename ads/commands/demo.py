@@ -20,8 +20,8 @@ errors.png) against truth; the re-run with the onboard settings against the onbo
 the tlog replayed into Rerun (``ads replay``: DIR/replay_tlog.rrd) and its entities compared with
 the live DIR/pass.rrd. A table (or, with --json, one JSON object) says how it went.
 
-Defaults: 360 s of mission time (120 s of sun, then eclipse) at 12x, about 30 s of flying; the
-whole demo takes about a minute on a 2-core machine. Ctrl-C stops every child (SIGINT, then
+Defaults: 360 s of mission time (120 s of sun, then eclipse) at 12x: 30-45 s of flying; the whole
+demo took 46 s from a fresh clone on the project's 2-core machine (82 s while it was busy). Ctrl-C stops every child (SIGINT, then
 SIGTERM, then SIGKILL to each process group) and keeps the files written so far.
 """
 
