@@ -235,6 +235,8 @@ class Receiver:
                 raise LinkError(f"cannot open link {self.link!r}: {exc}") from exc
             raise
         _attach(conn, self.key)
+        if isinstance(conn, mavutil.mavudp):
+            _enlarge_receive_buffer(conn.port)
         self.conn = conn
         self._stream = isinstance(conn, mavutil.mavtcp)
         if not first:
@@ -350,3 +352,21 @@ def packets_from_tlog(path: str | Path, *, key: bytes | None = None) -> Iterator
             yield classify(m, _raw_bytes(m), float(m._timestamp))
     finally:
         conn.close()
+
+
+UDP_RCVBUF_BYTES = 8 * 1024 * 1024
+
+
+def _enlarge_receive_buffer(sock) -> None:
+    """Ask for an 8 MiB UDP receive buffer (the kernel caps it at net.core.rmem_max).
+
+    The default (~200 KB) holds well under a second of a sped-up pass (~600 datagrams/s in the
+    demo at 12x); while the station is busy logging to Rerun the kernel then drops datagrams
+    on loopback. The loss it leaves is still counted from the MAVLink sequence numbers.
+    """
+    import socket
+
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+    except OSError as exc:  # not fatal: the link works with the default buffer
+        log.warning("cannot enlarge the UDP receive buffer: %s", exc)

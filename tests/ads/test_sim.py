@@ -131,13 +131,11 @@ def test_kinematics_sign_spin_about_a_principal_axis():
     np.testing.assert_allclose(c["q_ib"][0], q_expect, atol=1e-12)
 
 
-def test_speed_of_a_100_run_batch():
-    t0, c0 = time.perf_counter(), time.process_time()
+def test_a_100_run_batch():
+    """The study's batch shape (its speed: bench/bench_sim_io.py)."""
     b = simulate_batch("paper-1000s", list(range(100)))
-    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-    print(f"100 runs x 1000 s at 10 Hz: {dt:.2f} s wall, {cpu:.2f} s CPU")
     assert b.gyro_B.shape == (100, 10000, 3)
-    assert cpu < 8.0      # CPU time: not inflated by other jobs sharing the machine
+    assert np.isfinite(b.gyro_B).all()
 
 
 def test_scenarios_overrides_and_errors():

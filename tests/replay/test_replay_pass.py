@@ -89,11 +89,11 @@ def test_reestimate_with_onboard_settings_matches_onboard_estimates():
     assert len(onboard) > 150
     assert v["matched"] == len(onboard)            # every onboard estimate has its replay step
     # float32 on the wire is ~1e-7 rad. A larger difference means the filter or the flight
-    # loop's sample handling differs from the code that flew the pass. With that code unchanged
-    # (code.sha256) it is a failure; after a change it says the pass must be flown again
-    # (tests/data/make_pass_small.py); tests/test_demo.py checks the same on a fresh pass.
+    # loop's sample handling differs from the code that flew the pass: a change indicator. It
+    # fails (never xfails), naming the changed files, so a change of filter output cannot land
+    # unseen; fly the pass again with tests/data/make_pass_small.py and commit it with the change.
     if v["max_rad"] >= 1e-6 and _code_changed():
-        pytest.xfail(f"replay differs from the committed onboard estimates by {v['max_rad']:.2g} "
+        pytest.fail(f"replay differs from the committed onboard estimates by {v['max_rad']:.2g} "
                      f"rad after changes to {_code_changed()}: fly the pass again with "
                      f"tests/data/make_pass_small.py")
     assert v["max_rad"] < 1e-6, v
