@@ -33,11 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-from ads.telemetry.signing import KEY_BYTES, load_key, signing_timestamp
-
-# The key-file reader is the flight side's own (ads.telemetry.signing); ``read_key`` is the name
-# the ground's callers have used (``ads replay --key``).
-read_key = load_key
+from ads.telemetry.signing import KEY_BYTES, signing_timestamp
 
 log = logging.getLogger("ground.receiver")
 

@@ -139,9 +139,9 @@ def _run_tlog(args) -> int:
         alarms = AlarmTable.from_file(args.alarms)
     key = None
     if args.key:
-        from ground.receiver import read_key
+        from ads.telemetry.signing import load_key
 
-        key = read_key(args.key)
+        key = load_key(args.key)
     if not (args.rrd or args.spawn or args.serve or args.export):
         print("ads replay: no --rrd, --spawn, --serve or --export: counting packets only")
     r = replay_tlog(args.tlog, rrd=args.rrd, spawn=args.spawn, serve=args.serve, speed=speed,

@@ -39,12 +39,6 @@ def test_a_bad_key_file_is_a_clear_error_naming_it(tmp_path, content, message):
     assert isinstance(exc.value, ValueError)     # callers that catch ValueError still do
 
 
-def test_the_ground_reads_key_files_with_this_reader():
-    from ground import receiver
-
-    assert receiver.read_key is load_key
-
-
 def test_signing_timestamp_counts_10_us_from_2015():
     assert signing_timestamp(SIGNING_EPOCH_UNIX_S) == 0
     assert signing_timestamp(SIGNING_EPOCH_UNIX_S + 1.5) == 150_000
