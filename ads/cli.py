@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "fly": "fly",
     "ground": "ground",
     "replay": "replay",
+    "dialect": "dialect",
 }
 
 

@@ -49,7 +49,6 @@ import numpy as np
 
 from ground.decode import nis_bounds, sensor_name, sigma
 
-DEG = 180.0 / math.pi
 SEVERITY_LEVEL = {"warning": "WARN", "critical": "ERROR"}
 _KEYS = {"name", "signal", "above", "below", "for_s", "clear", "severity", "text"}
 
@@ -146,11 +145,11 @@ def signals_from(msg_type: str, d) -> dict[str, float]:
     """Alarm signals from one decoded message (:func:`ground.decode.decode`)."""
     if msg_type == "ADS_ESTIMATE":
         hi = nis_bounds(d.nis_dof)[1]
-        return {"estimate.sigma3_att_deg_max": 3.0 * DEG * float(np.max(d.sigma_att)),
+        return {"estimate.sigma3_att_deg_max": math.degrees(3.0 * float(np.max(d.sigma_att))),
                 "estimate.nis": d.nis, "estimate.rejected": float(d.rejected),
                 "estimate.nis_over_upper": d.nis / hi if math.isfinite(d.nis) else math.nan}
     if msg_type == "ATTITUDE_QUATERNION_COV" and d.P_att is not None:
-        return {"estimate.sigma3_att_deg_max": 3.0 * DEG * float(np.max(sigma(d.P_att)))}
+        return {"estimate.sigma3_att_deg_max": math.degrees(3.0 * float(np.max(sigma(d.P_att))))}
     if msg_type == "ADS_FILTER_STATUS":
         return {"filter.sun_valid": float(d.flags & 1), "filter.resets": float(d.resets),
                 "filter.cmd_rejected": float(d.cmd_rejected_unsigned + d.cmd_rejected_badsig)}

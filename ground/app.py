@@ -8,7 +8,9 @@ feeds it :func:`ground.receiver.packets_from_tlog`, so it shows and raises exact
 pass did.
 
 Rerun sinks (:func:`open_recording`): an ``.rrd`` file, a spawned viewer, or a served gRPC
-stream. ``rerun.serve_grpc`` of the SDK binds every interface (0.0.0.0, checked with ``ss
+stream. The file is one recording stream and the viewers another, with the same recording id, so
+that the file gets large chunks cut by the data alone and a viewer small ones every 0.25 s
+(:mod:`ground.view`). ``rerun.serve_grpc`` of the SDK binds every interface (0.0.0.0, checked with ``ss
 -ltn`` on rerun-sdk 0.41.0) and has no bind option, so ``--serve`` instead starts the ``rerun``
 CLI as a server-only proxy (``rerun --serve-grpc --bind ADDR --port PORT``) on 127.0.0.1 unless
 an address is given, and the recording streams to it. A viewer that is not there (nothing
@@ -31,6 +33,7 @@ from ground.alarms import AlarmTable, link_signals, signals_from
 from ground.decode import DecodeError, decode, onboard_time_s
 from ground.linkstats import LinkStats
 from ground.receiver import LinkEvent, Packet, PacketKind
+from ground.recorder import tlog_time_s
 
 log = logging.getLogger("ground")
 
@@ -59,10 +62,15 @@ class Pipeline:
     _next_report_s: float | None = None
     _bad_since_report: dict = field(default_factory=dict)
     _next_bad_report_s: float = 0.0
+    _silent_since_start: bool = False
 
     def handle_packet(self, p: Packet) -> None:
         if self.recorder is not None and p.recordable:
             self.recorder.write(p.raw, p.recv_time_s)
+        # Every other sink sees the receive time as the .tlog keeps it (4 us steps, pymavlink's
+        # arithmetic), so replaying the .tlog gives them the very same times as live (a time
+        # read from the .tlog is left as it is).
+        p.recv_time_s = tlog_time_s(p.recv_time_s)
         self.stats.update(p)
         t = p.recv_time_s
         if p.kind is PacketKind.OK:
@@ -143,6 +151,15 @@ class Pipeline:
             self._alarm_events(self.alarms.evaluate(link_signals(snap), t, t, None))
 
     def handle_link_event(self, ev: LinkEvent) -> None:
+        # A silence before the first packet (the station started before the spacecraft came
+        # up) is no loss of a pass: the receiver logs it, the sinks do not get it, so the
+        # recording starts with the first packet, as a replay of the .tlog does.
+        if ev.kind == "lost" and not any(self.stats.counts.values()):
+            self._silent_since_start = True
+            return
+        if ev.kind == "restored" and self._silent_since_start:
+            self._silent_since_start = False
+            return
         level = "INFO" if ev.kind in ("restored", "reopened") else "WARN"
         if self.view is not None:
             self.view.log_event("link", ev.text, level, ev.recv_time_s)
@@ -151,7 +168,17 @@ class Pipeline:
             # packets; a replay shows the silence as the gap before the next report).
             self.report_link(ev.recv_time_s)
 
+    def idle(self) -> None:
+        """No packet in the last poll: bring a live viewer up to date (the file's chunks and
+        every other sink are untouched: they follow packet times only)."""
+        if self.view is not None:
+            self.view.idle()
+
     def close(self) -> None:
+        """End of the pass: the final link statistics at the last receive time (live and replay
+        alike), then close the sinks."""
+        if any(self.stats.counts.values()):
+            self.report_link(self.stats.last_recv_s)
         if self.view is not None:
             self.view.close()
         if self.recorder is not None:
@@ -207,21 +234,27 @@ def parse_addr(addr: str | None) -> tuple[str, int]:
 
 @dataclass
 class RerunSinks:
-    """The recording and what it streams to; ``close`` tears down what was started here."""
+    """The recording streams and what they stream to; ``close`` tears down what was started
+    here. ``recording`` writes the ``.rrd`` file (None without one), ``live`` streams to the
+    viewers (None without one); ``TelemetryView(sinks.recording, live=sinks.live)``."""
 
     recording: object
+    live: object = None
     server: subprocess.Popen | None = None
     url: str | None = None
 
     def close(self, timeout_s: float = 2.0) -> None:
-        try:
-            self.recording.flush(timeout_sec=timeout_s)
-        except RuntimeError as exc:   # a viewer that is not there: the file sink is done anyway
-            log.warning("rerun flush: %s", exc)
-        try:
-            self.recording.disconnect()
-        except RuntimeError as exc:
-            log.warning("rerun disconnect: %s", exc)
+        for stream in (self.recording, self.live):
+            if stream is None:
+                continue
+            try:
+                stream.flush(timeout_sec=timeout_s)
+            except RuntimeError as exc:  # a viewer that is not there: the file is done anyway
+                log.warning("rerun flush: %s", exc)
+            try:
+                stream.disconnect()
+            except RuntimeError as exc:
+                log.warning("rerun disconnect: %s", exc)
         if self.server is not None:
             self.server.terminate()
             try:
@@ -232,18 +265,31 @@ class RerunSinks:
 
 def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
                    serve: str | None = None, recording_id: str | None = None) -> RerunSinks | None:
-    """A RecordingStream with the requested sinks (None if none was requested)."""
+    """The recording streams for the requested sinks (None if none was requested).
+
+    Both streams are made without Rerun's default recording properties (whose start time is the
+    wall clock of this call): the view sends the first packet's receive time as the start time,
+    so a replay of the ``.tlog`` makes the same recording as the live pass.
+    """
     if rrd is None and not spawn and serve is None:
         return None
+    import uuid
+
     import rerun as rr
 
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    recording_id = recording_id or str(uuid.uuid4())
+
+    def stream():
+        return rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
+
+    rec = None
     sinks = []
     server = None
     url = None
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(rrd)))
+        rec = stream()
+        rec.set_sinks(rr.FileSink(str(rrd)))
     if serve is not None:
         host, port = parse_addr(serve)
         exe = rerun_executable()
@@ -279,8 +325,11 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
         if not _port_open("127.0.0.1", port):
             log.warning("no Rerun viewer is listening on 127.0.0.1:%d (no display?); "
                         "still recording to the tlog%s", port, " and the rrd" if rrd else "")
-    rec.set_sinks(*sinks)
-    return RerunSinks(rec, server, url)
+    live = None
+    if sinks:
+        live = stream()
+        live.set_sinks(*sinks)
+    return RerunSinks(rec, live, server, url)
 
 
 # -- the station ---------------------------------------------------------------------------
@@ -308,6 +357,8 @@ class GroundStation:
             rec = self.pipeline.recorder
             while not self._stop and (end is None or time.monotonic() < end):
                 packets, events = self.receiver.poll(poll_s)
+                if not packets:
+                    self.pipeline.idle()
                 for p in packets:
                     self.pipeline.handle_packet(p)
                 for ev in events:

@@ -29,8 +29,21 @@ _TS = struct.Struct(">Q")
 
 
 def tlog_timestamp_us(recv_time_s: float) -> int:
-    """The 8-byte ``.tlog`` timestamp of a packet received at UNIX time ``recv_time_s`` (s)."""
-    return int(recv_time_s * 1.0e6) & ~3
+    """The 8-byte ``.tlog`` timestamp of a packet received at UNIX time ``recv_time_s`` (s):
+    microseconds, rounded, with the two low bits cleared.
+
+    Rounding (mavutil truncates) makes it idempotent: a time read back from a ``.tlog``
+    (:func:`tlog_time_s`, a float within 0.24 us of the recorded microsecond at today's UNIX
+    times) maps to the same timestamp again, where truncation could drop it by one 4 us step.
+    """
+    return int(recv_time_s * 1.0e6 + 0.5) & ~3
+
+
+def tlog_time_s(recv_time_s: float) -> float:
+    """``recv_time_s`` as a reader of the ``.tlog`` gets it back: the recorded timestamp, in
+    seconds by pymavlink's own arithmetic (``tusec * 1.0e-6``, ``mavutil.mavlogfile``), so that
+    live and replayed times are the same floats."""
+    return tlog_timestamp_us(recv_time_s) * 1.0e-6
 
 
 class TlogWriter:

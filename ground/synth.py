@@ -24,6 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ads.config import DEG
 from ads.rotations import quat_from_rotvec, rotate_inverse
 from ads.samples import Estimate, SensorKind
 from ads.telemetry import codec
@@ -33,7 +34,6 @@ ESTIMATE_HZ = 10.0
 STATUS_HZ = 1.0
 HEADS = [(SensorKind.GYRO, 0), (SensorKind.MAG, 0)] + [(SensorKind.SUN, i) for i in range(5)]
 NOMINAL_MSG_PER_S = 5 * ESTIMATE_HZ + STATUS_HZ * (1 + 1 + len(HEADS) + 1 + 1)
-DEG = math.pi / 180.0
 MAG_I_T = np.array([2.0e-5, -1.0e-5, 3.0e-5])   # a plausible LEO field, ECI, T
 SUN_I = np.array([0.9, 0.4, 0.17]) / np.linalg.norm([0.9, 0.4, 0.17])   # unit, ECI
 

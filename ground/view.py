@@ -64,17 +64,31 @@ events/sensors                 TextLog    sensor health changes
 
 Quaternions go to Rerun through :func:`ads.rotations.to_xyzw` only.
 
-Speed: time series are buffered per entity and sent with ``send_columns`` (Rerun's column API,
-its ``imu_signals`` example) every ``flush_period_s`` of wall time or ``max_rows`` rows,
-whichever first; a row-per-message ``log`` costs about 50 us per entity, the column form about
-0.5 us per row, which is what lets a 30-minute ``.tlog`` replay in seconds. The live latency this
-adds is ``flush_period_s`` (0.25 s). Text events are rare and go out at once with ``log``.
+Chunks: every row (time series, arrows, transforms and text events alike) is buffered per entity
+and sent with ``send_columns`` (Rerun's column API, its ``imu_signals`` example); a row-per-message
+``log`` costs about 50 us per entity, the column form about 0.5 us per row, which is what lets a
+30-minute ``.tlog`` replay in seconds. Two streams may be fed, each with its own policy:
+
+* ``recording`` (the archive: the ``.rrd`` file) gets each entity's rows in chunks of
+  ``chunk_rows`` (4096, the row limit of Rerun's own compaction, ``rerun rrd optimize``) or of
+  ``chunk_span_s`` (300 s) of receive time, whichever comes first, and the rest at :meth:`close`.
+  The boundaries depend on the rows alone, never on a clock, so a replay of the ``.tlog`` cuts the
+  same chunks as the live pass did and ``rerun rrd compare`` finds the two recordings equal; and
+  the live file needs no ``rerun rrd optimize`` (within 2x of its chunk count). A crash loses the
+  rows not yet written (at most ``chunk_span_s``); the ``.tlog`` has them, and ``ads replay``
+  rebuilds the same ``.rrd`` from it.
+* ``live`` (a viewer: ``--serve`` / ``--spawn``) gets the new rows of every entity each
+  ``flush_period_s`` (0.25 s) of receive time, at ``max_rows`` buffered rows, and at
+  :meth:`idle` (the station calls it when no packet came), so a live viewer lags by about 0.25 s.
+  The viewer compacts small chunks itself.
+
+The recording's start time (its ``RecordingInfo``) is the first row's receive time, not the time
+the process started, for the same reason.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -84,7 +98,6 @@ from ground.decode import BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, decode, nis
 
 ONBOARD = "onboard_time"
 RECV = "recv_time"
-RAD2DEG = 180.0 / math.pi
 MODE_CODE = {"init": 0.0, "sun": 1.0, "eclipse": 2.0}
 _STANDARD_ATTITUDE = ("ATTITUDE_QUATERNION", "ATTITUDE_QUATERNION_COV")
 
@@ -143,17 +156,19 @@ def _ns(t_s: list[float]) -> np.ndarray:
 
 
 class _Series:
-    """Rows waiting for one ``send_columns`` call on one entity."""
+    """Rows of one entity waiting to be sent; ``live_sent`` of them have gone to the live stream
+    already, all of them go to the archive in one chunk."""
 
-    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows")
+    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows", "live_sent")
 
     def __init__(self, path: str, kind: str, onboard: bool) -> None:
         self.path = path
-        self.kind = kind          # "scalars" | "transform" | "arrow"
+        self.kind = kind          # "scalars" | "transform" | "arrow" | "text"
         self.onboard = onboard
         self.t_on: list[float] = []
         self.t_rx: list[float] = []
         self.rows: list = []
+        self.live_sent = 0
 
 
 def default_blueprint():
@@ -207,29 +222,41 @@ class TelemetryView:
 
     Parameters
     ----------
-    recording : rerun.RecordingStream
-        Where to log; its sinks (file, served gRPC, viewer) are the caller's business.
+    recording : rerun.RecordingStream or None
+        The archive stream (an ``.rrd`` file sink): large chunks, cut by the data alone.
+    live : rerun.RecordingStream or None
+        A stream to a viewer (served gRPC, spawned viewer): small chunks, about every
+        ``flush_period_s``. Give it the same recording id as ``recording`` when both are used.
     spacecraft : SpacecraftSpec
         Box size for the 3D view (``size_m`` along body x, y, z).
-    flush_period_s, max_rows : float, int
-        Column-buffer policy (module docstring).
+    flush_period_s, max_rows : float (s of receive time), int
+        The live stream's policy (module docstring).
+    chunk_rows, chunk_span_s : int, float (s of receive time)
+        The archive's chunk limits per entity (module docstring).
     send_blueprint : bool
         Send :func:`default_blueprint` as the recording's default layout.
     """
 
-    def __init__(self, recording, *, spacecraft: SpacecraftSpec = SNUSAT1,
-                 flush_period_s: float = 0.25, max_rows: int = 8192,
-                 send_blueprint: bool = True) -> None:
+    def __init__(self, recording=None, *, live=None, spacecraft: SpacecraftSpec = SNUSAT1,
+                 flush_period_s: float = 0.25, max_rows: int = 8192, chunk_rows: int = 4096,
+                 chunk_span_s: float = 300.0, send_blueprint: bool = True) -> None:
         import rerun as rr
 
+        if recording is None and live is None:
+            raise ValueError("TelemetryView needs a recording, a live stream, or both")
         self.rr = rr
         self.rec = recording
+        self.live = live
+        self._streams = [s for s in (recording, live) if s is not None]
         self.flush_period_s = float(flush_period_s)
         self.max_rows = int(max_rows)
+        self.chunk_rows = int(chunk_rows)
+        self.chunk_span_s = float(chunk_span_s)
         self._series: dict[tuple[str, bool], _Series] = {}
         self.last_onboard_s: float | None = None   # latest onboard time seen (s)
-        self._rows = 0
-        self._last_flush = time.monotonic()
+        self._live_rows = 0                        # rows not yet sent to the live stream
+        self._live_flushed_rx: float | None = None # receive time of the last live flush
+        self._started = False
         self._have_estimate = False
         self._have_vectors = False
         self._est_q: tuple[float, np.ndarray] | None = None   # (onboard s, q_ib) of the last estimate
@@ -251,16 +278,21 @@ class TelemetryView:
             "HIGHRES_IMU": self._on_imu,
             "STATUSTEXT": self._on_statustext,
         }
-        self.rec.set_log_time_enabled(False)
-        self.rec.set_log_tick_enabled(False)
-        if send_blueprint:
-            self.rec.send_blueprint(default_blueprint())
+        for s in self._streams:
+            s.set_log_time_enabled(False)
+            s.set_log_tick_enabled(False)
+            if send_blueprint:
+                s.send_blueprint(default_blueprint())
         self._log_static(spacecraft)
 
     # -- static scene ------------------------------------------------------------------------
     def _log_static(self, sc: SpacecraftSpec) -> None:
         rr = self.rr
-        log = self.rec.log
+
+        def log(path, data, static):      # one row per entity: one chunk each, in any batching
+            for s in self._streams:
+                s.log(path, data, static=static)
+
         log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         L = 0.35
         log("world/eci_axes", rr.Arrows3D(vectors=np.eye(3) * L, colors=XYZ_COLORS,
@@ -274,16 +306,18 @@ class TelemetryView:
             log(path, rr.Arrows3D.from_fields(colors=[color], radii=[radius], labels=[label],
                                               show_labels=True), static=True)
         for path, names in SERIES.items():
-            log(path, rr.SeriesLines(names=names), static=True)
-        log("nis/chi2_lower", rr.SeriesLines(names=SERIES["nis/chi2_lower"], colors=[[150, 150, 150]]),
-            static=True)
-        log("nis/chi2_upper", rr.SeriesLines(names=SERIES["nis/chi2_upper"], colors=[[150, 150, 150]]),
-            static=True)
+            grey = path.startswith("nis/chi2")
+            log(path, rr.SeriesLines(names=names, colors=[[150, 150, 150]] if grey else None),
+                static=True)
 
     # -- buffering ---------------------------------------------------------------------------
     def _add(self, path: str, kind: str, t_on: float | None, t_rx: float, row) -> None:
         # Rows with and without an onboard time go out as separate chunks of the same entity:
         # Rerun shows a row on every timeline it has a time for.
+        if not self._started:
+            self._started = True
+            for st in self._streams:
+                st.send_recording_start_time_nanos(int(_ns([t_rx])[0]))
         key = (path, t_on is not None)
         s = self._series.get(key)
         if s is None:
@@ -292,37 +326,76 @@ class TelemetryView:
             s.t_on.append(t_on)
         s.t_rx.append(t_rx)
         s.rows.append(row)
-        self._rows += 1
+        self._live_rows += 1
+        if self.rec is not None and (len(s.rows) >= self.chunk_rows
+                                     or t_rx - s.t_rx[0] >= self.chunk_span_s):
+            self._send(s, archive=True)
+        if self.live is not None:
+            if self._live_flushed_rx is None:
+                self._live_flushed_rx = t_rx
+            if self._live_rows >= self.max_rows or t_rx - self._live_flushed_rx >= self.flush_period_s:
+                self.flush_live()
+                self._live_flushed_rx = t_rx
 
     def _scalars(self, path: str, t_on, t_rx, values) -> None:
-        self._add(path, "scalars", t_on, t_rx, values)
+        # A row with a NaN (not available: the CPU load before its first interval, ...) is not
+        # logged: a plot draws nothing for it either way, and `rerun rrd compare` takes NaN as
+        # unequal to itself, so a recording holding one never compares equal, even to itself.
+        if all(map(math.isfinite, values)):
+            self._add(path, "scalars", t_on, t_rx, values)
 
-    def _maybe_flush(self) -> None:
-        if self._rows >= self.max_rows or time.monotonic() - self._last_flush >= self.flush_period_s:
-            self.flush()
-
-    def flush(self) -> None:
-        """Send every buffered row to Rerun now."""
+    def _columns(self, s: _Series, start: int):
         rr = self.rr
-        for s in self._series.values():
-            if not s.rows:
-                continue
-            idx = [rr.TimeColumn(RECV, timestamp=_ns(s.t_rx).astype("datetime64[ns]"))]
-            if s.onboard:
-                idx.insert(0, rr.TimeColumn(ONBOARD, duration=_ns(s.t_on).astype("timedelta64[ns]")))
-            if s.kind == "scalars":
-                cols = rr.Scalars.columns(scalars=np.asarray(s.rows, dtype=float))
-            elif s.kind == "transform":
-                cols = rr.Transform3D.columns(quaternion=np.asarray(s.rows, dtype=float))
-            else:  # arrow: one arrow per row
-                cols = rr.Arrows3D.columns(vectors=np.asarray(s.rows, dtype=float)).partition(
-                    [1] * len(s.rows))
-            self.rec.send_columns(s.path, indexes=idx, columns=cols)
+        rows = s.rows[start:]
+        idx = [rr.TimeColumn(RECV, timestamp=_ns(s.t_rx[start:]).astype("datetime64[ns]"))]
+        if s.onboard:
+            idx.insert(0, rr.TimeColumn(ONBOARD, duration=_ns(s.t_on[start:]).astype("timedelta64[ns]")))
+        if s.kind == "scalars":
+            cols = rr.Scalars.columns(scalars=np.asarray(rows, dtype=float))
+        elif s.kind == "transform":
+            cols = rr.Transform3D.columns(quaternion=np.asarray(rows, dtype=float))
+        elif s.kind == "text":
+            cols = rr.TextLog.columns(text=[r[0] for r in rows], level=[r[1] for r in rows])
+        else:  # arrow: one arrow per row
+            cols = rr.Arrows3D.columns(vectors=np.asarray(rows, dtype=float)).partition(
+                [1] * len(rows))
+        return idx, cols
+
+    def _send(self, s: _Series, archive: bool) -> None:
+        """Send the live stream what it has not had of ``s``; with ``archive``, send all of
+        ``s`` to the archive as one chunk and empty it."""
+        if self.live is not None and len(s.rows) > s.live_sent:
+            idx, cols = self._columns(s, s.live_sent)
+            self.live.send_columns(s.path, indexes=idx, columns=cols)
+            self._live_rows -= len(s.rows) - s.live_sent
+            s.live_sent = len(s.rows)
+        if archive and s.rows:
+            if self.rec is not None:
+                idx, cols = self._columns(s, 0)
+                self.rec.send_columns(s.path, indexes=idx, columns=cols)
             s.t_on.clear()
             s.t_rx.clear()
             s.rows.clear()
-        self._rows = 0
-        self._last_flush = time.monotonic()
+            s.live_sent = 0
+
+    def flush_live(self) -> None:
+        """Send the live stream every row it has not had (no effect on the archive's chunks)."""
+        if self.live is None:
+            return
+        for s in self._series.values():
+            self._send(s, archive=self.rec is None)
+        self._live_rows = 0
+
+    def idle(self) -> None:
+        """Nothing arrived for a while (the station's receive loop says so): bring a live viewer
+        up to date. The archive is not touched, so its chunks do not depend on the timing."""
+        self.flush_live()
+
+    def flush(self) -> None:
+        """Send every buffered row to every stream now (ends the archive's current chunks)."""
+        for s in self._series.values():
+            self._send(s, archive=True)
+        self._live_rows = 0
 
     def close(self) -> None:
         self._resolve_standard(None)
@@ -335,13 +408,7 @@ class TelemetryView:
         ``onboard_s`` (default: the latest onboard time received, if any)."""
         if onboard_s is None:
             onboard_s = self.last_onboard_s
-        rec = self.rec
-        rec.reset_time()
-        rec.set_time(RECV, timestamp=np.datetime64(int(round(recv_time_s * 1e9)), "ns"))
-        if onboard_s is not None:
-            rec.set_time(ONBOARD, duration=np.timedelta64(int(round(onboard_s * 1e9)), "ns"))
-        rec.log(f"events/{path}", self.rr.TextLog(text, level=level))
-        rec.reset_time()
+        self._add(f"events/{path}", "text", onboard_s, recv_time_s, (text, level))
 
     # -- inputs ------------------------------------------------------------------------------
     def handle(self, msg, recv_time_s: float) -> bool:
@@ -371,7 +438,6 @@ class TelemetryView:
                 self._resolve_standard(onboard_s)
         handler(d, onboard_s, recv_time_s)
         self.handled += 1
-        self._maybe_flush()
         return True
 
     def _attitude(self, q_ib, t_on, t_rx) -> None:
@@ -380,7 +446,7 @@ class TelemetryView:
         q = q_ib / np.linalg.norm(q_ib)
         self._add("world/sat", "transform", t_on, t_rx, to_xyzw(q))
         self._scalars("attitude/q", t_on, t_rx, q)
-        self._scalars("attitude/euler_deg", t_on, t_rx, euler_zyx_from_quat(q) * RAD2DEG)
+        self._scalars("attitude/euler_deg", t_on, t_rx, np.degrees(euler_zyx_from_quat(q)))
 
     def _mode_change(self, mode: str, t_on, t_rx) -> None:
         if mode != self._mode:
@@ -395,11 +461,11 @@ class TelemetryView:
         self._pending_std.clear()
         self._est_q = (t_on, e.q_ib) if t_on is not None else None
         self._attitude(e.q_ib, t_on, t_rx)
-        self._scalars("rates/omega_dps", t_on, t_rx, e.omega_B * RAD2DEG)
-        self._scalars("gyro_bias/bias_dps", t_on, t_rx, e.bias_B * RAD2DEG)
+        self._scalars("rates/omega_dps", t_on, t_rx, np.degrees(e.omega_B))
+        self._scalars("gyro_bias/bias_dps", t_on, t_rx, np.degrees(e.bias_B))
         if np.all(np.isfinite(e.domega_B)):
-            self._scalars("domega_dy/domega_dps", t_on, t_rx, e.domega_B * RAD2DEG)
-        self._scalars("sigma3/att_deg", t_on, t_rx, 3.0 * e.sigma_att * RAD2DEG)
+            self._scalars("domega_dy/domega_dps", t_on, t_rx, np.degrees(e.domega_B))
+        self._scalars("sigma3/att_deg", t_on, t_rx, np.degrees(3.0 * e.sigma_att))
         if math.isfinite(e.nis):
             lo, hi = nis_bounds(e.nis_dof)
             self._scalars("nis/value", t_on, t_rx, [e.nis])
@@ -409,9 +475,9 @@ class TelemetryView:
 
     def _on_covariance(self, c, t_on, t_rx) -> None:    # ADS_COVARIANCE (codec.CovarianceMsg)
         P = c.P
-        self._scalars("gyro_bias/sigma3_dps", t_on, t_rx, 3.0 * sigma(P[BIAS, BIAS]) * RAD2DEG)
+        self._scalars("gyro_bias/sigma3_dps", t_on, t_rx, np.degrees(3.0 * sigma(P[BIAS, BIAS])))
         if c.n_states >= 9:
-            self._scalars("domega_dy/sigma3_dps", t_on, t_rx, 3.0 * sigma(P[DOMEGA, DOMEGA]) * RAD2DEG)
+            self._scalars("domega_dy/sigma3_dps", t_on, t_rx, np.degrees(3.0 * sigma(P[DOMEGA, DOMEGA])))
 
     def _on_filter_status(self, f, t_on, t_rx) -> None:  # ADS_FILTER_STATUS
         self._scalars("filter/rejected", t_on, t_rx, [f.rejected_sun, f.rejected_mag, f.rejected_dyn])
@@ -453,10 +519,10 @@ class TelemetryView:
                 step.append(self._pending_std.pop(0))
             a, _, t_rx = step[0]
             self._attitude(a.q_ib, t0, t_rx)
-            self._scalars("rates/omega_dps", t0, t_rx, a.omega_B * RAD2DEG)
+            self._scalars("rates/omega_dps", t0, t_rx, np.degrees(a.omega_B))
             for b, _, _ in step:
                 if b.P_att is not None:
-                    self._scalars("sigma3/att_deg", t0, t_rx, 3.0 * sigma(b.P_att) * RAD2DEG)
+                    self._scalars("sigma3/att_deg", t0, t_rx, np.degrees(3.0 * sigma(b.P_att)))
                     break
 
     def _on_imu(self, m, t_on, t_rx) -> None:             # HIGHRES_IMU
@@ -503,7 +569,6 @@ class TelemetryView:
             self._vector("world/sat/sun_B", sun_B, onboard_s, recv_time_s)
         if mag_B is not None:
             self._vector("world/sat/mag_B", mag_B, onboard_s, recv_time_s)
-        self._maybe_flush()
 
     def _on_statustext(self, m, t_on, t_rx) -> None:
         self.log_event("statustext", m.text, SEVERITY_LEVEL.get(m.severity, "INFO"), t_rx, t_on)
@@ -519,7 +584,6 @@ class TelemetryView:
         self._scalars("link/rate_hz", t_on, t, [snap.rate_hz])
         self._scalars("link/loss_pct", t_on, t, [snap.loss_pct])
         self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned, snap.unknown])
-        self._maybe_flush()
 
     def log_alarm(self, ev, active: int) -> None:
         """An alarm raise/clear event (:class:`ground.alarms.AlarmEvent`) and the active count."""

@@ -4,6 +4,7 @@
   ads ground --link udpin:127.0.0.1:14550 --tlog pass.tlog --serve        # stream on 127.0.0.1:9876
   ads ground --link tcp:127.0.0.1:5760 --key signing.key --alarms ground/alarms.toml
   ads ground --link /dev/ttyUSB0 --baud 57600 --tlog pass.tlog --export pass.parquet
+  ads ground verify pass.tlog --key signing.key      # every signature of a recorded pass
 
 The .tlog (pymavlink/MAVProxy format) is the source of truth, written as packets arrive and
 handed to the kernel at least every 0.5 s; an .rrd cut short by a crash is rebuilt from it by
@@ -37,6 +38,17 @@ def add_arguments(p) -> None:
     p.add_argument("--flush-interval", type=float, default=0.5,
                    help="longest time a packet waits before it is written to the .tlog (s, default %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="action", metavar="ACTION")
+    v = sub.add_parser("verify", help="check every MAVLink 2 signature of a recorded .tlog",
+                       description="Check every signature of a recorded pass offline and count "
+                                   "the results per signing stream and link id (docs/ground.md). "
+                                   "Exit 0: every record verifies; 1: some do not; 2: the file "
+                                   "or the key cannot be read.")
+    v.add_argument("tlog", metavar="PASS.tlog")
+    v.add_argument("--key", required=True, metavar="FILE",
+                   help="the signing key file (64 hex digits, or a passphrase)")
+    v.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    v.set_defaults(_run=run_verify)
 
 
 def run(args) -> int:
@@ -67,7 +79,7 @@ def run(args) -> int:
     if sinks is not None:
         from ground.view import TelemetryView
 
-        view = TelemetryView(sinks.recording)
+        view = TelemetryView(sinks.recording, live=sinks.live)
     exporter = None
     if args.export:
         from ground.export import PassExporter
@@ -92,3 +104,25 @@ def run(args) -> int:
             n = exporter.write(args.export)
             logger.info("exported %d rows to %s", n, args.export)
     return 0
+
+
+def run_verify(args) -> int:
+    """``ads ground verify PASS.tlog --key FILE``: exit 0 when every record verifies, 1 when any
+    does not, 2 when the file or the key cannot be read."""
+    import json
+    import sys
+
+    from ads.telemetry.signing import KeyFileError, load_key
+    from ground.verify import format_report, verify_tlog
+
+    try:
+        key = load_key(args.key)
+        rep = verify_tlog(args.tlog, key)
+    except KeyFileError as exc:
+        print(f"ads ground verify: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"ads ground verify: {args.tlog}: cannot read: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(rep.as_dict()) if args.json else format_report(rep, args.key))
+    return 0 if rep.ok else 1

@@ -133,15 +133,15 @@ class TelemetryLink:
             if t == "BAD_DATA":
                 self.counters.rx_bad_data += 1
                 continue
-            if t != "COMMAND_LONG" or m.target_system not in (0, self.sysid):
+            if t not in ("COMMAND_LONG", "COMMAND_INT") or m.target_system not in (0, self.sysid):
                 continue
             if m.target_component not in (0, 1):
                 continue
-            cmd = codec.decode(m)
+            # COMMAND_INT and unknown ids are answered (UNSUPPORTED, COMMAND_LONG_ONLY), never acted on
+            cmd = codec.decode(m) if t == "COMMAND_LONG" else None
             if cmd is None:
-                out.append(codec.Command("unknown", None, m.command, m.get_srcSystem(),
-                                         m.get_srcComponent(), cmd_signed(m)))
-                continue
+                cmd = codec.Command("command_int" if t == "COMMAND_INT" else "unknown", None,
+                                    m.command, m.get_srcSystem(), m.get_srcComponent(), cmd_signed(m))
             if self.signing and not cmd.signed:  # cannot happen through pymavlink; belt and braces
                 self.counters.rejected_unsigned += 1
                 continue

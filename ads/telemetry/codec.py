@@ -43,13 +43,14 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ads.filters.layout import MODE_NAMES as _FILTER_MODE_NAMES
 from ads.samples import Estimate, SensorKind
 from ads.telemetry.generated import cubesat_ads as mavlink
 
 __all__ = [
     "mavlink",
-    "MODE_CODES",
-    "MODE_NAMES",
+    "WIRE_MODES",
+    "WIRE_MODE_NAMES",
     "SENSOR_KIND_CODES",
     "N_UPPER",
     "new_mav",
@@ -81,13 +82,11 @@ __all__ = [
 N_MAX = 9                         # largest error state carried (ATT, BIAS, DOMEGA)
 N_UPPER = N_MAX * (N_MAX + 1) // 2  # 45 floats in ADS_COVARIANCE.p_upper
 
-MODE_CODES: dict[str, int] = {
-    "init": mavlink.ADS_FILTER_MODE_INIT,
-    "sun": mavlink.ADS_FILTER_MODE_SUN,
-    "eclipse": mavlink.ADS_FILTER_MODE_ECLIPSE,
-}
-MODE_NAMES: dict[int, str] = {v: k for k, v in MODE_CODES.items()}
-MODE_NAMES[mavlink.ADS_FILTER_MODE_OTHER] = "other"
+#: the filter's mode names (ads.filters.Mode) -> the dialect's ADS_FILTER_MODE values, and back
+WIRE_MODES: dict[str, int] = {name: getattr(mavlink, f"ADS_FILTER_MODE_{name.upper()}")
+                              for name in _FILTER_MODE_NAMES.values()}
+WIRE_MODE_NAMES: dict[int, str] = {v: k for k, v in WIRE_MODES.items()}
+WIRE_MODE_NAMES[mavlink.ADS_FILTER_MODE_OTHER] = "other"
 
 MODE_REQUESTS: dict[str, int] = {
     "auto": mavlink.ADS_MODE_REQUEST_AUTO,
@@ -189,7 +188,7 @@ def time_usec(t_s: float) -> int:
 
 
 def _mode_code(mode: str) -> int:
-    return MODE_CODES.get(mode, mavlink.ADS_FILTER_MODE_OTHER)
+    return WIRE_MODES.get(mode, mavlink.ADS_FILTER_MODE_OTHER)
 
 
 def _f(x) -> float:
@@ -322,7 +321,10 @@ class LoopStatus:
 @dataclass(slots=True)
 class Command:
     """A ground command. ``kind``: ``"reset"``, ``"set_q_dy"`` (``value`` = Q_dy) or
-    ``"force_mode"`` (``value`` = ``"auto" | "sun" | "eclipse"``); ``None`` value if not needed."""
+    ``"force_mode"`` (``value`` = ``"auto" | "sun" | "eclipse"``); ``None`` value if not needed.
+    The flight link also hands on ``"unknown"`` (a COMMAND_LONG id outside the dialect) and
+    ``"command_int"`` (any COMMAND_INT; the dialect's commands are COMMAND_LONG only), so that
+    every command addressed to the spacecraft is answered."""
 
     kind: str
     value: float | str | None = None
@@ -441,9 +443,8 @@ def command_message(mav, kind: str, value: float | str | None = None, target_sys
                                    p1, 0, 0, 0, 0, 0, 0)
 
 
-def command_ack_message(mav, cmd: Command, accepted: bool):
-    """COMMAND_ACK for ``cmd``: MAV_RESULT_ACCEPTED or MAV_RESULT_DENIED."""
-    result = mavlink.MAV_RESULT_ACCEPTED if accepted else mavlink.MAV_RESULT_DENIED
+def command_ack_message(mav, cmd: Command, result: int):
+    """COMMAND_ACK for ``cmd`` with ``result`` (a ``MAV_RESULT``), addressed to its sender."""
     return mav.command_ack_encode(cmd.command_id, result, 0, 0, cmd.src_system, cmd.src_component)
 
 
@@ -458,7 +459,7 @@ def _arr(x) -> np.ndarray:
 
 def _decode_estimate(m) -> EstimateMsg:
     return EstimateMsg(_t(m), _arr(m.q), _arr(m.omega_b), _arr(m.bias_b), _arr(m.domega_b),
-                       _arr(m.sigma_att), float(m.nis), m.nis_dof, MODE_NAMES.get(m.mode, "other"),
+                       _arr(m.sigma_att), float(m.nis), m.nis_dof, WIRE_MODE_NAMES.get(m.mode, "other"),
                        m.fused, m.rejected, getattr(m, "step", 0))
 
 
@@ -479,7 +480,7 @@ def _decode_vectors(m) -> VectorsMsg:
 
 def _decode_filter_status(m) -> FilterStatus:
     return FilterStatus(
-        t_s=_t(m), mode=MODE_NAMES.get(m.mode, "other"),
+        t_s=_t(m), mode=WIRE_MODE_NAMES.get(m.mode, "other"),
         mode_request=MODE_REQUEST_NAMES.get(m.mode_request, "auto"), nis=float(m.nis),
         nis_dof=m.nis_dof, q_dy=float(m.q_dy), fused_total=m.fused_total,
         rejected_sun=m.rejected_sun, rejected_mag=m.rejected_mag, rejected_dyn=m.rejected_dyn,

@@ -12,6 +12,10 @@ produced the committed file; upgrading pymavlink means regenerating and committi
 
 ``--check`` regenerates into a temporary directory and exits 1 (with the first differing line)
 if the committed file differs.
+
+:func:`write_definitions` writes the same set of XML files (the dialect and the standard files it
+includes) into one directory: what mavgen runs on here, and what ``ads dialect export`` gives
+stock tools (``MDEF=DIR``, docs/telemetry.md).
 """
 
 from __future__ import annotations
@@ -26,21 +30,58 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 XML = HERE / "cubesat_ads.xml"
 OUT = HERE / "generated" / "cubesat_ads.py"
-# The definitions common.xml pulls in (common -> standard -> minimal).
-INCLUDED = ("common.xml", "standard.xml", "minimal.xml")
+
+
+def pymavlink_definitions() -> Path:
+    """The directory of XML definitions inside the installed pymavlink (common.xml and the rest)."""
+    import pymavlink
+
+    return Path(pymavlink.__file__).resolve().parent / "dialects" / "v20"
+
+
+def included(xml: Path = XML) -> list[str]:
+    """The file names ``xml`` includes, directly or through the files it includes, in the order
+    met (common.xml -> standard.xml -> minimal.xml today), each resolved in the installed
+    pymavlink's definitions."""
+    import xml.etree.ElementTree as ET
+
+    defs = pymavlink_definitions()
+    seen: list[str] = []
+    todo = [xml]
+    while todo:
+        for inc in ET.parse(todo.pop(0)).getroot().iter("include"):
+            name = (inc.text or "").strip()
+            if name and name not in seen:
+                seen.append(name)
+                todo.append(defs / name)
+    return seen
+
+
+def write_definitions(directory: Path) -> list[Path]:
+    """Copy the dialect XML and every file it includes (from the installed pymavlink) into
+    ``directory`` (created if missing); returns the files written, the dialect first.
+
+    The set is complete: mavgen, or pymavlink's on-the-fly generation, resolves every
+    ``<include>`` in it without looking anywhere else.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    defs = pymavlink_definitions()
+    written = [directory / XML.name]
+    shutil.copyfile(XML, written[0])
+    for name in included():
+        written.append(directory / name)
+        shutil.copyfile(defs / name, written[-1])
+    return written
 
 
 def generate(out_path: Path) -> None:
     """Run mavgen (Python, MAVLink 2) on the dialect and write the module to ``out_path``."""
-    import pymavlink
     from pymavlink.generator import mavgen, mavparse
 
-    defs = Path(pymavlink.__file__).resolve().parent / "dialects" / "v20"
     with tempfile.TemporaryDirectory(prefix="ads_mavgen_") as tmp:
         tmp_p = Path(tmp)
-        for name in INCLUDED:
-            shutil.copyfile(defs / name, tmp_p / name)
-        shutil.copyfile(XML, tmp_p / XML.name)
+        write_definitions(tmp_p)
         out_base = tmp_p / "out" / out_path.stem
         out_base.parent.mkdir()
         opts = mavgen.Opts(str(out_base), wire_protocol=mavparse.PROTOCOL_2_0, language="Python3",

@@ -2,7 +2,7 @@
 
 One reader of the signing key file (:func:`load_key`) and one signing clock
 (:func:`signing_timestamp`), so the flight side (:mod:`ads.flight.link`) and the ground
-(:mod:`ground.receiver`; it may import ``ads.telemetry`` but never ``ads.flight``, DESIGN.md) read
+(:mod:`ground.receiver`; it may import ``ads.telemetry`` but never ``ads.flight``, docs/conventions.md) read
 the same file the same way and stamp packets on the same epoch. Pure apart from reading the one
 file it is given; no clock is read here (the caller passes UNIX time).
 
@@ -16,11 +16,15 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-__all__ = ["KEY_BYTES", "SIGNING_EPOCH_UNIX_S", "KeyFileError", "load_key", "signing_timestamp"]
+__all__ = ["KEY_BYTES", "SIGNING_EPOCH_UNIX_S", "NEW_STREAM_MAX_AGE", "KeyFileError", "load_key",
+           "signing_timestamp", "signature_block", "signature_matches"]
 
 KEY_BYTES = 32
 # MAVLink 2 signing timestamps count 10 us units since 2015-01-01 00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1420070400
+# A new stream's first timestamp may be at most one minute behind the receiver's (the MAVLink 2
+# signing rules; pymavlink's 6000 * 1000), in timestamp units.
+NEW_STREAM_MAX_AGE = 60 * 100_000
 
 
 class KeyFileError(ValueError):
@@ -58,3 +62,19 @@ def signing_timestamp(unix_s: float) -> int:
     """MAVLink 2 signing timestamp (10 us units since 2015-01-01 UTC) of UNIX time ``unix_s`` (s);
     0 for any time before that epoch (a board whose clock was never set)."""
     return int((max(unix_s, SIGNING_EPOCH_UNIX_S) - SIGNING_EPOCH_UNIX_S) * 1e5)
+
+
+def signature_block(frame: bytes) -> tuple[int, int] | None:
+    """``(link_id, timestamp)`` of a signed MAVLink 2 frame (the 13-byte block at its end:
+    link id, 48-bit little-endian timestamp, 6-byte signature), or None if ``frame`` is not a
+    signed MAVLink 2 frame."""
+    if len(frame) < 10 + 13 or frame[0] != 0xFD or not frame[2] & 0x01:
+        return None
+    return frame[-13], int.from_bytes(frame[-12:-6], "little")
+
+
+def signature_matches(key: bytes, frame: bytes) -> bool:
+    """True if the signature of the signed MAVLink 2 ``frame`` is the one ``key`` makes: the first
+    6 bytes of SHA-256(key + the frame up to the signature), which covers the header, payload,
+    CRC, link id and timestamp."""
+    return hashlib.sha256(key + bytes(frame[:-6])).digest()[:6] == bytes(frame[-6:])

@@ -178,3 +178,28 @@ def test_tcp_and_serial_links_carry_telemetry_and_signed_commands(transport):
         ground.close()
         if cleanup:
             cleanup()
+
+
+def test_a_stock_gcs_gets_the_common_dialects_results_over_udp(pair):
+    """What MAVProxy and QGroundControl send on connect (REQUEST_MESSAGE, COMMAND_INT) is
+    answered as common.xml's MAV_RESULT says, through the real link and the flight loop."""
+    from ads.sim.scenarios import get_scenario
+
+    from .test_flight_loop import make_loop
+
+    ground, make = pair
+    link, _ = make(key=None)
+    loop = make_loop(reader=None, scn=get_scenario("orbit", duration_s=1.0), link=link)
+    R = codec.mavlink
+    ground.mav.command_long_send(42, 1, R.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+    ground.mav.command_int_send(42, 1, 0, codec.COMMAND_IDS["reset"], 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    ground.mav.send(codec.command_message(ground.mav, "set_q_dy", 1e-9, target_system=42))
+    cmds = _poll(link, want=3)
+    assert [c.kind for c in cmds] == ["unknown", "command_int", "set_q_dy"]
+    results = [loop.handle_command(c) for c in cmds]
+    acks = [_recv(ground, "COMMAND_ACK") for _ in cmds]
+    assert [(a.command, a.result, a.target_system, a.target_component) for a in acks] == [
+        (R.MAV_CMD_REQUEST_MESSAGE, R.MAV_RESULT_UNSUPPORTED, 255, 190),
+        (codec.COMMAND_IDS["reset"], R.MAV_RESULT_COMMAND_LONG_ONLY, 255, 190),
+        (codec.COMMAND_IDS["set_q_dy"], R.MAV_RESULT_ACCEPTED, 255, 190)]
+    assert results == [a.result for a in acks]

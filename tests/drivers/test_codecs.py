@@ -62,6 +62,39 @@ def test_dbc_declares_every_sensor_twice_with_distinct_ids():
     assert all(i < 0x800 for i in ids)                # 11-bit standard IDs
 
 
+def test_dbc_cycle_times_are_the_shipped_rates_and_its_value_tables_are_the_codecs_flags():
+    """cantools reads the cycle times (GenMsgCycleTime) and the flag value tables, and they say
+    what the configuration and the codec do: a reading the codec encodes as valid / saturated
+    decodes, with the DBC's choices, as "valid" / "saturated"."""
+    from ads.flight import config as fc
+    from ads.sim.scenarios import get_scenario
+
+    cfg = fc.load(None)
+    scn = get_scenario("pass")
+    rate = {SensorKind.GYRO: cfg.sensors.gyro.rate_hz, SensorKind.MAG: cfg.sensors.mag.rate_hz,
+            SensorKind.SUN: cfg.sensors.sun.rate_hz}
+    assert rate == {SensorKind.GYRO: scn.gyro_hz, SensorKind.MAG: scn.mag_hz,
+                    SensorKind.SUN: scn.sun_hz}
+    for (kind, sid), (id_a, id_b) in CODEC.ids.items():
+        for fid in (id_a, id_b):
+            msg = CODEC.by_id[fid][3]
+            assert msg.cycle_time == round(1000.0 / rate[kind]), msg.name
+        b = CODEC.by_id[id_b][3]
+        assert b.get_signal_by_name("VALID").choices == {0: "invalid", 1: "valid"}
+        assert b.get_signal_by_name("SAT").choices == {0: "in_range", 1: "saturated"}
+    big = 2.0 * cf.INT24_MAX * CODEC.scale[(SensorKind.GYRO, 0)]     # beyond the int24 range
+    for value, valid, want in (((0.01, 0.02, 0.03), True, ("valid", "in_range")),
+                               ((0.01, 0.02, big), True, ("valid", "saturated")),
+                               ((0.01, 0.02, 0.03), False, ("invalid", "in_range"))):
+        (_, _), (id_b, data_b) = CODEC.encode(_raw_can(SensorKind.GYRO, 0, 7, 1.0, value, valid))
+        sig = CODEC.by_id[id_b][3].decode(data_b, decode_choices=True)
+        assert (str(sig["VALID"]), str(sig["SAT"])) == want
+        got = cf.CanFrameDecoder(CODEC)
+        for fid, data in CODEC.encode(_raw_can(SensorKind.GYRO, 0, 7, 1.0, value, valid)):
+            r = got.feed(fid, data)
+        assert (r.valid, r.saturated) == (want[0] == "valid", want[1] == "saturated")
+
+
 @pytest.mark.parametrize("kind,noise", [
     (SensorKind.GYRO, min(g.gyro.white_sigma_rad_s() for g in GRADES.values())),  # quietest
     (SensorKind.MAG, SUITE_DEFAULT.mag.noise_T),

@@ -112,7 +112,8 @@ def test_served_stream_listens_on_loopback_only():
     sinks = open_recording(serve=f"127.0.0.1:{port}")
     try:
         assert _listen_addresses(port) == {"127.0.0.1"}
-        sinks.recording.log("x", __import__("rerun").Scalars([1.0]))
+        assert sinks.recording is None      # no file: the viewer stream only
+        sinks.live.log("x", __import__("rerun").Scalars([1.0]))
     finally:
         sinks.close()
     assert sinks.server.poll() is not None

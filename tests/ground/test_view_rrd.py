@@ -286,3 +286,164 @@ def test_without_ads_vectors_the_field_comes_from_highres_imu(tmp_path):
     rows, _, _ = read_rrd(rrd)
     assert rows["/world/sat/mag_B"] == 5
     assert not any(p.startswith(("/vectors", "/world/sun_I", "/world/sat/sun_B")) for p in rows)
+
+
+def _chunks_per_entity(path) -> Counter:
+    return Counter(ch.entity_path for ch in RrdReader(str(path)).stream() if not ch.is_static)
+
+
+def test_live_rrd_needs_no_optimize_and_its_tlog_replay_compares_equal(tmp_path):
+    """The committed demo pass received live over UDP loopback, with a viewer stream beside the
+    file: the file's chunk count is what `rerun rrd optimize` makes of it (within 2x), and the
+    recording replayed from the .tlog the station wrote is equal to it by `rerun rrd compare`."""
+    import subprocess
+    from pathlib import Path
+
+    from ground.app import open_recording, rerun_executable
+    from replay.player import replay_tlog
+    from replay.readers import rrd_chunks, rrd_compare
+
+    src = Path(__file__).resolve().parents[1] / "data" / "pass_small" / "pass.tlog"
+    datagrams = [p.raw for p in packets_from_tlog(src)]
+    port = free_udp_port()
+    receiver = Receiver(f"udpin:127.0.0.1:{port}")
+    sinks = open_recording(rrd=tmp_path / "live.rrd")
+    viewer = rr.RecordingStream("cubesat-ads", recording_id="viewer", send_properties=False)
+    viewer.save(str(tmp_path / "viewer.rrd"))   # stands for a viewer's gRPC sink: a real stream
+    view = TelemetryView(sinks.recording, live=viewer)
+    pipe = Pipeline(recorder=TlogWriter(tmp_path / "live.tlog"), view=view)
+    sender = UdpSender(port, datagrams, rate_hz=1500.0)
+    sender.start()
+    run_receiver(receiver, pipe, until=lambda: sum(pipe.stats.counts.values()) >= len(datagrams))
+    sender.join()
+    pipe.close()
+    receiver.close()
+    sinks.close()
+    viewer.flush()
+    viewer.disconnect()
+
+    exe = rerun_executable()
+    subprocess.run([exe, "rrd", "optimize", str(tmp_path / "live.rrd"), "-o",
+                    str(tmp_path / "opt.rrd")], check=True, capture_output=True, timeout=120)
+    live, optimized = rrd_chunks(tmp_path / "live.rrd"), rrd_chunks(tmp_path / "opt.rrd")
+    assert live <= 2 * optimized, (live, optimized)
+    # the viewer got the same rows in the small chunks of its 0.25 s flushes
+    assert read_rrd(tmp_path / "viewer.rrd")[0] == read_rrd(tmp_path / "live.rrd")[0]
+    assert sum(_chunks_per_entity(tmp_path / "viewer.rrd").values()) > \
+        2 * sum(_chunks_per_entity(tmp_path / "live.rrd").values())
+
+    replay_tlog(tmp_path / "live.tlog", rrd=tmp_path / "replay.rrd")
+    equal, why = rrd_compare(tmp_path / "live.rrd", tmp_path / "replay.rrd")
+    assert equal, why
+    # and the check can fail: a replay that misses one packet is not equal
+    cut = tmp_path / "cut.tlog"
+    data = (tmp_path / "live.tlog").read_bytes()
+    first = len(next(iter(packets_from_tlog(tmp_path / "live.tlog"))).raw) + 8
+    cut.write_bytes(data[first:])
+    replay_tlog(cut, rrd=tmp_path / "cut.rrd")
+    assert not rrd_compare(tmp_path / "live.rrd", tmp_path / "cut.rrd")[0]
+
+
+def test_archive_chunks_are_cut_by_rows_and_receive_time_alone(tmp_path):
+    """10 Hz for 30 s of receive time: chunks of at most ``chunk_rows`` rows or
+    ``chunk_span_s`` of receive time per entity, whatever the wall clock did; the live stream's
+    idle flushes do not touch the archive."""
+    def run(name, **kw):
+        rec = rr.RecordingStream("cubesat-ads-test", send_properties=False)
+        rec.save(str(tmp_path / f"{name}.rrd"))
+        live = rr.RecordingStream("cubesat-ads-test", send_properties=False)
+        live.save(str(tmp_path / f"{name}_live.rrd"))
+        view = TelemetryView(rec, live=live, **kw)
+        for k in range(300):
+            view.log_vectors(0.1 * k, 1e9 + 0.1 * k, mag_B=[0.0, 3e-5, 0.0])
+            if k % 7 == 0:
+                view.idle()
+        view.close()
+        for s in (rec, live):
+            s.flush()
+            s.disconnect()
+        assert read_rrd(tmp_path / f"{name}.rrd")[0] == read_rrd(tmp_path / f"{name}_live.rrd")[0]
+        assert _chunks_per_entity(tmp_path / f"{name}_live.rrd")["/world/sat/mag_B"] >= 300 // 7
+        return _chunks_per_entity(tmp_path / f"{name}.rrd")["/world/sat/mag_B"]
+
+    assert run("rows", chunk_span_s=10.0, chunk_rows=64) == 5      # 4 x 64 rows + 44
+    assert run("span", chunk_span_s=10.0) == 3                     # 101 + 101 + 98 rows
+
+
+def _closure(dist: str, extras: tuple[str, ...] = ()) -> set[str]:
+    """Names of the distributions ``dist[extras]`` needs, itself included, from the installed
+    metadata (markers evaluated for this interpreter)."""
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+
+    seen: set[str] = set()
+    todo = [(dist, extras)]
+    while todo:
+        name, ex = todo.pop()
+        key = name.lower().replace("_", "-")
+        if (key, ex) in seen:
+            continue
+        seen.add((key, ex))
+        for line in metadata.requires(name) or []:
+            req = Requirement(line)
+            envs = [{"extra": e} for e in ex] or [{"extra": ""}]
+            if req.marker is None or any(req.marker.evaluate(env) for env in envs):
+                todo.append((req.name, tuple(sorted(req.extras))))
+    return {k for k, _ in seen}
+
+
+def test_the_dataframe_query_in_the_docs_runs_on_what_the_ground_extra_installs(live_pass, tmp_path):
+    """The fenced block after the ``query`` marker in docs/ground.md, run as written on a
+    recording; every third-party module it loads comes from a distribution that
+    ``cubesat-ads[ground]`` requires (so no other extra is needed)."""
+    import json
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "ground.md").read_text()
+    m = re.search(r"<!-- query:[^>]*-->\n```python\n(.*?)```", doc, re.S)
+    assert m, "docs/ground.md lost its query block"
+    (tmp_path / "out" / "demo").mkdir(parents=True)
+    (tmp_path / "out" / "demo" / "pass.rrd").write_bytes(live_pass["rrd"].read_bytes())
+    probe = ("import sys\n_before = set(sys.modules)\n" + m.group(1) + "\nimport json\n"
+             "print(json.dumps(sorted({n.split('.')[0] for n in set(sys.modules) - _before})))\n")
+    r = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout.splitlines()
+    assert out[0].startswith(f"{N_EST} ") and "/attitude/q:Scalars:scalars" in out[0]
+
+    from importlib import metadata
+
+    owners = metadata.packages_distributions()
+    needed = {d.lower().replace("_", "-") for mod in json.loads(out[-1]) for d in owners.get(mod, [])}
+    assert {"datafusion", "rerun-sdk", "pyarrow"} <= needed
+    allowed = _closure("cubesat-ads", ("ground",))
+    assert needed <= allowed, f"not installed by cubesat-ads[ground]: {sorted(needed - allowed)}"
+
+
+def test_export_describes_every_column_in_parquet_field_metadata_and_csv_comments(live_pass,
+                                                                                 tmp_path):
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    ex = live_pass["pipe"].exporter
+    ex.write(tmp_path / "p.parquet")
+    schema = pq.read_schema(tmp_path / "p.parquet")
+    meta = {f.name: {k.decode(): v.decode() for k, v in (f.metadata or {}).items()} for f in schema}
+    assert all("unit" in m and m.get("description") for m in meta.values()), \
+        [n for n, m in meta.items() if "unit" not in m or not m.get("description")]
+    assert meta["w_x"] == {"unit": "rad/s", "frame": "body",
+                           "description": "estimated body rate omega_BN_B"}
+    assert meta["q_w"]["frame"] == "body->ECI" and meta["sigma_att_z"]["unit"] == "rad"
+    assert meta["cov.sigma_4"]["unit"] == "rad/s" and meta["recv_time"]["unit"] == "s"
+    assert meta["link.loss_pct"]["unit"] == "%" and meta["sensor.gyro0.age_s"]["unit"] == "s"
+    assert b"conventions" in schema.metadata
+    # the CSV: the same, as comment lines; read with the one documented line
+    df = pd.read_csv(live_pass["tmp"] / "pass.csv", comment="#")
+    assert list(df.columns) == ex.columns() and len(df) == N_EST
+    text = (live_pass["tmp"] / "pass.csv").read_text()
+    assert "# column w_x: rad/s [body] estimated body rate omega_BN_B\n" in text
