@@ -159,6 +159,8 @@ class SpacecraftSpec:
     """SNUSAT-1: 2U (10 x 10 x 20 cm), about 2 kg. J from eq. (9), products of inertia neglected.
 
     ``Ix`` is the smallest moment, so body x is the long (20 cm) axis; ``size_m`` follows.
+    ``J_kg_m2``: the three principal moments (body axes principal), or the full symmetric 3x3
+    tensor in body axes (kg m^2) as nested tuples.
     """
 
     J_kg_m2: tuple = (0.003, 0.007, 0.008)
@@ -167,7 +169,15 @@ class SpacecraftSpec:
 
     @property
     def J(self) -> np.ndarray:
-        return np.diag(self.J_kg_m2)
+        """The inertia tensor, (3, 3) kg m^2, body axes."""
+        J = np.asarray(self.J_kg_m2, dtype=float)
+        return np.diag(J) if J.shape == (3,) else J.reshape(3, 3)
+
+    @property
+    def J_min_kg_m2(self) -> float:
+        """The smallest principal moment (kg m^2)."""
+        J = np.asarray(self.J_kg_m2, dtype=float)
+        return float(J.min()) if J.shape == (3,) else float(np.linalg.eigvalsh(J.reshape(3, 3)).min())
 
 
 SNUSAT1 = SpacecraftSpec()

@@ -1,6 +1,6 @@
 """Attitude math: the one module that defines the project's rotation conventions.
 
-Conventions (DESIGN.md), stated once here and nowhere else:
+Conventions (docs/conventions.md), defined here and nowhere else in the code:
 
 * Quaternions are Hamilton, scalar first, ``q = [w, x, y, z]``.
 * ``q_ib`` rotates body into inertial: ``v_I = q_ib (x) v_B (x) q_ib*``, i.e.

@@ -1,4 +1,4 @@
-"""The sensor-log CSV contract of DESIGN.md: read and write it, exactly.
+"""The sensor-log CSV contract (docs/conventions.md): read and write it, exactly.
 
 This is the one module of the estimation side that touches files (Skyfield's ``iokit`` habit):
 the simulator, the filters and the study stay pure and exchange :class:`SensorLog` arrays.

@@ -1,33 +1,38 @@
-"""Median cost of one predict+update step: our 6- and 9-state filters vs filterpy's EKF.
+"""Median cost of one predict+update step: the filter core (compiled and numpy) vs filterpy.
 
-    python bench/bench_filter_step.py [--n 20000]
+    python bench/bench_filter_step.py [--n 20000] [--baseline REV]
 
-What is timed, per step, through the filters' public API:
+What is timed, per step, through the filter's public API (:meth:`ads.filters.AttitudeFilter.
+step`, the one entry the flight loop, ``ads estimate`` and replay use):
 
-* 6-state (conventional): ``propagate(t, gyro)`` (quaternion kinematics, Phi and Qd of the
-  gyro-driven error state, P = Phi P Phi^T + Q) + ``update_sun(t, sun_B, sun_I)`` (prediction,
-  H, gate, Joseph update, reset).
-* 9-state (dynamics-aided): ``propagate(t, gyro)`` (RK4 of Euler's equation, kinematics, Phi and
-  Qd of the 9-state, covariance) including its eq.-(7) gyro-minus-dynamics update (3 rows,
-  gate, Joseph, reset).
-* ``+consider``: the same steps with the magnetometer-bias consider block on
-  (``FilterTuning.consider_mag_bias``: 3 more columns of covariance propagated and updated).
+* 6-state (conventional): one call with a gyro and a sun sample: quaternion kinematics, Phi and
+  Qd of the gyro-driven error state, P = Phi P Phi^T + Q, then the sun update (prediction, H,
+  gate, Joseph update, reset), with every range check and the non-finite rollback.
+* 9-state (dynamics-aided): one gyro sample (``propagate``, the same core entry as a one-sensor
+  ``step``): RK4 of Euler's equation, kinematics, Phi and Qd of the 9-state, covariance, then the
+  eq.-(7) gyro-minus-dynamics update (3 rows, gate, Joseph update, reset).
+* ``+consider``: the same with the magnetometer-bias consider block (3 more covariance columns).
 * filterpy ``ExtendedKalmanFilter(dim_x, 3)``: ``predict()`` + ``update(z, HJacobian, Hx)`` with
-  F, Q, R, H precomputed constants (so filterpy does *less* work: no Jacobian evaluation, no
-  nonlinear propagation, no gate).
+  F, Q, R, H precomputed constants (filterpy does *less*: no Jacobian evaluation, no nonlinear
+  propagation, no gate).
 
-Both run in the same process, interleaved in blocks, and the script prints each median and the
-ratio filterpy / ours. The filters use the compiled kernels (Numba, the [fast] extra) when
-installed; ``--generic`` times the pure-numpy equations path instead.
+Ours and filterpy run in the same process, interleaved in blocks; the script prints each median
+and the ratio filterpy / ours, for the compiled core (Numba, the [fast] extra) and the numpy
+path (what a board without Numba runs) when both are available. ``--baseline REV`` also runs
+this benchmark as it was at revision REV (its own filters, its own script, same machine, same
+session) and prints its ratios beside.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import time
 
 import numpy as np
+
+CASES = ("6-state", "9-state", "6+consider", "9+consider")
 
 
 def time_calls(fn, n: int) -> list[float]:
@@ -40,45 +45,40 @@ def time_calls(fn, n: int) -> list[float]:
     return out
 
 
-def ours(name: str, fast: bool, consider: bool = False):
+def ours(case: str, backend: str):
     from ads.config import suite
     from ads.filters import FilterTuning, make_filter
     from ads.rotations import random_quat, rotate_inverse
 
+    name = "conventional" if case.startswith("6") else "dynamics"
+    consider = case.endswith("consider")
     rng = np.random.default_rng(0)
-    f = make_filter(name, FilterTuning.from_suite(suite("default", gyro=10), consider_mag_bias=consider),
-                    fast=fast)
+    f = make_filter(name, FilterTuning.from_suite(suite("default", gyro=10),
+                                                  consider_mag_bias=consider), backend=backend)
     q0 = random_quat(rng)
-    f.propagate(0.0, np.array([0.01, -0.02, 0.015]))
+    g0 = np.array([0.01, -0.02, 0.015])
+    f.propagate(0.0, g0)
     f.initialize(0.0, q0)
     sun_I = np.array([1.0, 0.2, 0.1]) / np.linalg.norm([1.0, 0.2, 0.1])
-    state = {"t": 0.0}
-    gyro = np.array([0.01, -0.02, 0.015])
-    noise = rng.normal(size=(1 << 16, 3)) * 1e-4
-    i = {"k": 0}
+    noise = rng.normal(size=(1 << 12, 3)) * 1e-4
+    gyro = [g0 + n for n in noise]
+    sun = [rotate_inverse(q0, sun_I) + n * 0.1 for n in noise]
+    st = {"t": 0.0, "k": 0}
+    step = f.step
 
     def step6():
-        state["t"] += 0.1
-        k = i["k"] = (i["k"] + 1) & 0xFFFF
-        f.propagate(state["t"], gyro + noise[k])
-        f.update_sun(state["t"], rotate_inverse(f.q_ib, sun_I) + noise[k] * 0.1, sun_I)
+        st["t"] += 0.1
+        k = st["k"] = (st["k"] + 1) & 0xFFF
+        step(st["t"], gyro_B=gyro[k], sun_B=sun[k], sun_I=sun_I)
+
+    propagate = f.propagate
 
     def step9():
-        state["t"] += 0.1
-        k = i["k"] = (i["k"] + 1) & 0xFFFF
-        f.propagate(state["t"], f.omega_dy_B + f.bias_B + noise[k])
+        st["t"] += 0.1
+        k = st["k"] = (st["k"] + 1) & 0xFFF
+        propagate(st["t"], gyro[k])
 
     return step6 if name == "conventional" else step9
-
-
-def sun_vector_cost(fast: bool):
-    """Not timed in the step: the sun update's rotate_inverse helper above (subtracted)."""
-    from ads.rotations import rotate_inverse
-
-    q = np.array([1.0, 0.0, 0.0, 0.0])
-    v = np.array([1.0, 0.0, 0.0])
-    noise = np.zeros(3)
-    return lambda: rotate_inverse(q, v) + noise * 0.1
 
 
 def filterpy_step(dim_x: int):
@@ -108,45 +108,73 @@ def filterpy_step(dim_x: int):
     return step
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=20000, help="steps per measurement (default 20000)")
-    ap.add_argument("--generic", action="store_true", help="time the numpy equations path")
-    args = ap.parse_args(argv)
-    fast = not args.generic
-    from ads.filters import _kernels
-
-    if fast and _kernels.load() is None:
-        print("numba not installed: timing the numpy equations path (pip install -e '.[fast]')")
-        fast = False
-    cases = {
-        "6-state": (ours("conventional", fast), filterpy_step(6)),
-        "9-state": (ours("dynamics", fast), filterpy_step(9)),
-        "6+consider": (ours("conventional", fast, True), filterpy_step(6)),
-        "9+consider": (ours("dynamics", fast, True), filterpy_step(9)),
-    }
-    helper = sun_vector_cost(fast)
-    blocks = 5
-    res = {k: ([], []) for k in cases}
-    for name, (a, b) in cases.items():       # warm-up (JIT, caches)
+def measure(backend: str, n: int) -> dict:
+    cases = {c: (ours(c, backend), filterpy_step(6 if c.startswith("6") else 9)) for c in CASES}
+    for a, b in cases.values():      # warm-up (caches, branch predictors)
         for _ in range(200):
             a()
             b()
-    helper_t = []
+    blocks = 5
+    res = {c: ([], []) for c in cases}
     for _ in range(blocks):
-        for name, (a, b) in cases.items():
-            res[name][0].extend(time_calls(a, args.n // blocks))
-            res[name][1].extend(time_calls(b, args.n // blocks))
-        helper_t.extend(time_calls(helper, args.n // blocks))
-    h = statistics.median(helper_t)
-    print(f"path: {'compiled kernels (numba)' if fast else 'numpy equations'}; "
-          f"{args.n} steps each, median microseconds per predict+update step")
-    print(f"{'':12s}{'ours':>10s}{'filterpy EKF':>15s}{'ratio':>9s}")
-    for name, (a, b) in res.items():
-        ma = statistics.median(a) - (h if name.startswith("6") else 0.0)
-        mb = statistics.median(b)
-        print(f"{name:12s}{ma:10.2f}{mb:15.2f}{mb / ma:8.1f}x")
-    print(f"(6-state: the benchmark's own sun-vector synthesis, {h:.2f} us, is subtracted)")
+        for c, (a, b) in cases.items():
+            res[c][0].extend(time_calls(a, n // blocks))
+            res[c][1].extend(time_calls(b, n // blocks))
+    return {c: (statistics.median(a), statistics.median(b)) for c, (a, b) in res.items()}
+
+
+def parse_baseline(text: str) -> dict:
+    """``{case: (ours_us, filterpy_us)}`` from the table this script (any revision) prints."""
+    out = {}
+    for line in text.splitlines():
+        m = re.match(r"\s*(6-state|9-state|6\+consider|9\+consider)\s+([\d.]+)\s+([\d.]+)", line)
+        if m:
+            out[m.group(1)] = (float(m.group(2)), float(m.group(3)))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20000, help="steps per measurement (default 20000)")
+    ap.add_argument("--baseline", metavar="REV", default=None,
+                    help="also run this benchmark at git revision REV and print it beside")
+    ap.add_argument("--generic", action="store_true", help="the numpy path only")
+    args = ap.parse_args(argv)
+    from ads.filters import backend as fb
+
+    backends = ["numpy"] if args.generic else list(fb.available())
+    if "compiled" in backends:
+        from ads.filters import warm_up
+
+        warm_up()
+    results = {be: measure(be, args.n if be == "compiled" else max(2000, args.n // 5))
+               for be in backends}
+    base = {}
+    if args.baseline:
+        import baseline as bl      # bench/baseline.py (the script's own directory is on sys.path)
+
+        base["compiled"] = parse_baseline(bl.run(args.baseline, "bench_filter_step.py",
+                                                 ["--n", str(args.n)]))
+        base["numpy"] = parse_baseline(bl.run(args.baseline, "bench_filter_step.py",
+                                              ["--n", str(max(2000, args.n // 5)), "--generic"]))
+    for be, res in results.items():
+        label = {"compiled": "compiled core (Numba)", "numpy": "numpy path (no Numba)"}[be]
+        print(f"{label}: median microseconds per predict+update step")
+        head = f"{'':12s}{'ours':>10s}{'filterpy':>10s}{'ratio':>8s}"
+        if base.get(be):
+            head += f"   | {args.baseline}: {'ours':>8s}{'filterpy':>10s}{'ratio':>8s}"
+        print(head)
+        for c, (a, b) in res.items():
+            line = f"{c:12s}{a:10.2f}{b:10.2f}{b / a:7.2f}x"
+            if base.get(be) and c in base[be]:
+                oa, ob = base[be][c]
+                line += f"   | {'':>{len(args.baseline) + 1}s} {oa:8.2f}{ob:10.2f}{ob / oa:7.2f}x"
+            print(line)
+        print()
+    import os
+
+    print(f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: absolute figures "
+          f"move with the machine, the ratios are measured in one run)")
     return 0
 
 

@@ -1,24 +1,30 @@
-"""Filter-steps per second: single-run filter vs batched vs batched on 2 worker processes.
+"""Filter-steps per CPU-second of the study: one run at a time, a batch, and batches on workers.
 
 A filter-step is one filter advancing by one gyro sample of the ``paper-1000s`` scenario (gyro
 10 Hz, magnetometer and sun 1 Hz), including the vector updates on the rows that have them.
 
-    python bench/bench_study.py [--runs 50] [--duration 200]
+    python bench/bench_study.py [--runs 50] [--duration 200] [--baseline REV]
 
 Rows printed (one run of this script):
 
-* single-run, compiled kernels: :func:`ads.filters.make_filter` (what ``ads estimate`` and the
-  flight loop run) stepping one run at a time, for the dynamics-aided filter;
-* single-run, numpy equations (``fast=False``): the same filter without Numba;
+* single-run: :class:`ads.filters.AttitudeFilter` fed sample by sample (what the flight loop
+  does), compiled core and numpy path, for the dynamics-aided filter;
 * batched, filters only: the sweep's batch (11 Q_dy of the dynamics-aided filter + conventional +
-  bias-aided over ``--runs`` runs) advanced together in this process, truth already simulated;
+  bias-aided over ``--runs`` runs) through :class:`ads.filters.BatchedFilter` (one compiled call
+  per block of rows), truth already simulated, metrics included;
 * batched end to end, 1 process / 2 worker processes: the same sweep tasks (each simulates its
   runs' truth and runs the batch) through :func:`ads.study.campaign.run_tasks`.
+
+The filters run in the paper's form (no consider block), as the baseline revision's did, so the
+two columns time the same work. ``--baseline REV`` runs this benchmark as it was at revision REV
+(same machine, same session) and prints its rates beside.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import resource
 import time
 
@@ -32,17 +38,40 @@ def _cpu_s() -> float:
     return me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
 
 
+KEYS = (("single-run, compiled", "single"), ("single-run, numpy", "single_np"),
+        ("batched, filters only", "batched"), ("--workers 1", "w1"), ("--workers 2", "w2"))
+
+
+def parse(text: str) -> dict:
+    """``{key: (steps/s, steps/CPU-s)}`` from the table this script (any revision) prints."""
+    out = {}
+    for line in text.splitlines():
+        for label, key in KEYS:
+            if label in line:
+                nums = re.findall(r"[\d,]+\.?\d*", line.split(")")[-1] if "(" in line else line)
+                vals = [float(v.replace(",", "")) for v in nums if v.replace(",", "").replace(".", "").isdigit()]
+                if len(vals) >= 5:
+                    out[key] = (vals[-3], vals[-1])
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50, help="runs per batch (default 50)")
     ap.add_argument("--duration", type=float, default=200.0, help="seconds per run (default 200)")
+    ap.add_argument("--baseline", metavar="REV", default=None,
+                    help="also run this benchmark at git revision REV and print it beside")
     args = ap.parse_args(argv)
 
+    from ads.filters import backend as fb
+    from ads.filters import warm_up
     from ads.sim.truth import simulate_batch
     from ads.study import batched as B
     from ads.study.campaign import RunSeed, Task, run_tasks
     from ads.study.sweep import sweep_task
 
+    if "compiled" in fb.available():
+        warm_up()
     scn = {"name": "paper-1000s", "tau_Nm": 5e-7, "duration_s": args.duration, "grade": "default"}
     q_grid = tuple(np.logspace(-11, -1, 11))
     specs = (("dynamics", q_grid), ("conventional", (None,)), ("bias-aided", (None,)))
@@ -51,35 +80,23 @@ def main(argv=None) -> int:
     K = sim.t.shape[0]
     tuning = B.tuning_for(scn, q_dy_rad2_s3=1e-7)
     rows = []
-
-    from ads.filters import make_filter
-
-    for fast, label in ((True, "single-run, compiled kernels (dynamics)"),
-                        (False, "single-run, numpy equations (dynamics)")):
-        n_single = 3 if fast else 1
+    for be in fb.available():
+        n_single = 3 if be == "compiled" else 1
+        label = f"single-run, {be} (dynamics, sample by sample)"
         t0, c0 = time.perf_counter(), _cpu_s()
         for r in range(n_single):
-            f = make_filter("dynamics", tuning, fast=fast)
-            g, mb, mi, sb, si = (sim.gyro_B[r], sim.mag_B[r], sim.mag_I[r], sim.sun_B[r],
-                                 sim.sun_I[r])
-            for k in range(K):      # the sample flow of ads.study.batched._feed, nothing recorded
-                t = float(sim.t[k])
-                f.propagate(t, g[k])
-                if sim.mag_row[k]:
-                    f.update_mag(t, mb[k], mi[k])
-                if sim.sun_row[k]:
-                    f.update_sun(t, sb[k], si[k], valid=bool(np.isfinite(sb[k, 0])))
+            B.run_single("dynamics", tuning, sim, r, backend=be)
         rows.append((label, n_single * K, time.perf_counter() - t0, _cpu_s() - c0))
 
     t0, c0 = time.perf_counter(), _cpu_s()
-    B.evaluate(scn, 1, range(args.runs), specs, sim=sim)
+    B.evaluate(scn, 1, range(args.runs), specs, sim=sim, consider_mag_bias=False)
     rows.append((f"batched, filters only ({n_cfg} configs x {args.runs} runs)", n_cfg * args.runs * K,
                  time.perf_counter() - t0, _cpu_s() - c0))
 
-    # Four tasks of the sweep's batch size, so two workers each get two and the process start-up
-    # (about a second: spawn, import numpy and ads) is a small part.
+    # Four tasks of the sweep's batch size, so two workers each get two.
     tasks = [Task(sweep_task, dict(tau_Nm=tau, seed_root=1, run_indices=tuple(range(args.runs)),
-                                   specs=specs, scenario=scn), cost=n_cfg * args.runs * K)
+                                   specs=specs, scenario=scn, consider_mag_bias=False),
+                  cost=n_cfg * args.runs * K)
              for tau in (1e-7, 5e-7, 1e-6, 2e-6)]
     steps = sum(t.cost for t in tasks)
     for workers in (1, 2):
@@ -88,13 +105,25 @@ def main(argv=None) -> int:
         rows.append((f"batched end to end (sim + filters), --workers {workers}", steps,
                      time.perf_counter() - t0, _cpu_s() - c0))
 
-    print(f"paper-1000s, {args.duration:g} s runs ({K} gyro steps), {args.runs} runs per batch")
-    print(f"{'':58}{'filter-steps':>14}{'wall s':>9}{'steps/s':>11}{'CPU s':>9}"
-          f"{'steps/CPU-s':>13}")
-    for label, n, el, cpu in rows:
-        print(f"{label:58}{n:>14,}{el:>9.2f}{n / el:>11,.0f}{cpu:>9.2f}{n / cpu:>13,.0f}")
-    import os
+    base = {}
+    if args.baseline:
+        import baseline as bl      # bench/baseline.py (the script's own directory is on sys.path)
 
+        base = parse(bl.run(args.baseline, "bench_study.py",
+                            ["--runs", str(args.runs), "--duration", str(args.duration)]))
+    print(f"paper-1000s, {args.duration:g} s runs ({K} gyro steps), {args.runs} runs per batch")
+    head = (f"{'':58}{'filter-steps':>14}{'wall s':>9}{'steps/s':>11}{'CPU s':>9}"
+            f"{'steps/CPU-s':>13}")
+    if base:
+        head += f"  | {args.baseline}: {'steps/CPU-s':>12}{'ratio':>8}"
+    print(head)
+    for label, n, el, cpu in rows:
+        line = f"{label:58}{n:>14,}{el:>9.2f}{n / el:>11,.0f}{cpu:>9.2f}{n / cpu:>13,.0f}"
+        key = next((k for lab, k in KEYS if lab in label), None)
+        if base and key in base:
+            old = base[key][1]
+            line += f"  | {'':>{len(args.baseline) + 1}s}{old:>12,.0f}{(n / cpu) / old:7.1f}x"
+        print(line)
     print(f"(load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; the "
           f"wall-clock rates are shared with whatever else runs)")
     full = 11 * 3 * 100 * 10000

@@ -9,7 +9,7 @@ The chain, per sample of :func:`ads.sim.sample_stream` (body frame, SI, per-head
 
 and two side channels written as the run goes (flushed every ``flush_s`` of wall time):
 
-* ``truth``: a sensor log in the DESIGN.md CSV contract: what the heads sent (after sensor
+* ``truth``: a sensor log in the CSV contract (docs/conventions.md): what the heads sent (after sensor
   faults; a dropped sample is an empty cell), ``sun_x..z`` combined from the heads that saw the
   sun, the references ``sun_ref``/``mag_ref`` and the truth ``q``, ``w``, ``eclipse``, ``tau``;
   extra columns ``sun<i>_x..z`` per head.

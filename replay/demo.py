@@ -77,12 +77,22 @@ def flight_overrides(scn, can_spec: str, serial_port: str, udp_port: int, log_di
 
 
 def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, seed: int = 1,
-             replay_q_dy: float | None = None, progress=None) -> dict:
-    """Run the demo (module docstring); returns the summary dict (``ads demo --json``)."""
+             replay_q_dy: float | None = None, progress=None, key_file=None) -> dict:
+    """Run the demo (module docstring); returns the summary dict (``ads demo --json``).
+
+    ``key_file``: a signing key file (ads.telemetry.signing.load_key): the flight loop signs its
+    telemetry and the ground verifies and records only correctly signed packets."""
     from ads.flight import config as fc
     from ads.sim.scenarios import get_scenario
 
     say = progress or (lambda m: None)
+    if key_file is not None:
+        from ads.telemetry.signing import KeyFileError, load_key
+
+        try:
+            load_key(key_file)       # a bad key file is said here, not in a child's log
+        except KeyFileError as exc:
+            raise DemoError(str(exc)) from None
     t_start = time.monotonic()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,12 +118,15 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
         # heads' process ends (drivers.ptylink; what socat would do).
         can_link, ser_link = PtyLink(), PtyLink()
         links += [can_link, ser_link]
+        signing = [] if key_file is None else ["--key", str(Path(key_file).resolve())]
         ground = sup.start(Child("ground", ads_argv(
             "ground", "--link", f"udpin:127.0.0.1:{port}", "--tlog", str(files["tlog"]),
-            "--rrd", str(files["rrd"])), logs / "ground.log"))
+            "--rrd", str(files["rrd"]), *signing), logs / "ground.log"))
         can_spec = f"can:slcan:{can_link.paths[1]}?sleep_after_open=0"
-        cfg = fc.load(None, flight_overrides(scn, can_spec, ser_link.paths[1], port,
-                                             out / "rawlog"))
+        overrides = flight_overrides(scn, can_spec, ser_link.paths[1], port, out / "rawlog")
+        if key_file is not None:
+            overrides.append(f'link.signing_key_file="{Path(key_file).resolve()}"')
+        cfg = fc.load(None, overrides)
         files["flight_config"].write_text(fc.to_toml(cfg), encoding="utf-8")
         fly = sup.start(Child("fly", ads_argv(
             "fly", "--config", str(files["flight_config"]), "--idle-exit", f"{IDLE_EXIT_S:g}"),
@@ -216,6 +229,7 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
     files["replay_tlog_rrd"] = out / "replay_tlog.rrd"
     live = readers.rrd_entities(files["rrd"])
     again = readers.rrd_entities(files["replay_tlog_rrd"])
+    equal, why = readers.rrd_compare(files["rrd"], files["replay_tlog_rrd"])
     est = readers.tlog_estimates(files["tlog"])
     sent, sent_from = _sent(fly.text(), est.received, est.lost)
     v = onboard_run.vs_onboard or {}
@@ -235,6 +249,8 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
         "tlog_replay": {"packets": tl.packets, "live_entities": len(live),
                         "replay_entities": len(again),
                         "same_entities": sorted(live) == sorted(again),
+                        "rrd_compare_equal": equal, "rrd_compare": why,
+                        "live_chunks": readers.rrd_chunks(files["rrd"]),
                         "only_live": sorted(set(live) - set(again)),
                         "only_replay": sorted(set(again) - set(live))},
         "files": {k: str(p) for k, p in files.items()},
@@ -282,6 +298,9 @@ def format_summary(s: dict) -> str:
                  f"recording's {t['live_entities']}"
                  + ("" if t["same_entities"] else f" (only live: {t['only_live']}, only replay: "
                                                   f"{t['only_replay']})"))
+    lines.append(f"rerun rrd compare live vs replayed: "
+                 + ("equal" if t["rrd_compare_equal"] else f"DIFFERENT ({t['rrd_compare']})")
+                 + f"; the live .rrd in {t['live_chunks']} chunks")
     lines.append("")
     for k in ("tlog", "rrd", "rawlog", "truth", "estimates_csv", "replay_rrd", "errors_png",
               "replay_tlog_rrd", "flight_config", "summary"):

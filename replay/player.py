@@ -132,7 +132,7 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
     if sinks is not None:
         from ground.view import TelemetryView
 
-        view = TelemetryView(sinks.recording)
+        view = TelemetryView(sinks.recording, live=sinks.live)
     exporter = None
     if export:
         from ground.export import PassExporter
@@ -161,9 +161,7 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
             if out.packets == 1:
                 out.t_first_s = p.recv_time_s
             out.t_last_s = p.recv_time_s
-        if out.packets:
-            pipe.report_link(out.t_last_s)   # the final statistics, as the live station's end
-    finally:
+    finally:                             # (closing reports the final link statistics)
         pipe.close()
         if sinks is not None:
             sinks.close()

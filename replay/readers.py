@@ -49,7 +49,7 @@ from ads.samples import Sample, SensorKind
 
 KIND_SAMPLES = "samples"      # the flight logger's processed-sample CSV
 KIND_RAW = "raw"              # CAN and/or serial captures, decoded here
-KIND_CONTRACT = "contract"    # a plain sensor-log CSV (DESIGN.md)
+KIND_CONTRACT = "contract"    # a plain sensor-log CSV (docs/conventions.md)
 
 _KINDS = {k.value: k for k in SensorKind}
 
@@ -371,6 +371,35 @@ def rrd_entities(path: str | os.PathLike) -> dict[str, set[str]]:
             continue
         out.setdefault(m.group(1), set()).update(comps)
     return out
+
+
+def rrd_chunks(path: str | os.PathLike) -> int:
+    """Number of chunks in the ``.rrd``, recording and blueprint, as ``rerun rrd stats`` counts
+    them (``num_chunks``; the figure ``rerun rrd optimize`` reduces)."""
+    from ground.app import rerun_executable
+
+    res = subprocess.run([rerun_executable(), "rrd", "stats", "--no-decode", str(path)],
+                         capture_output=True, text=True, timeout=120)
+    m = re.search(r"^num_chunks = (\d[\d\s]*)$", res.stdout, re.M)   # "2 669": grouped
+    if res.returncode != 0 or m is None:
+        raise RuntimeError(f"rerun rrd stats {path}: {res.stderr.strip()[-500:]}")
+    return int(re.sub(r"\s", "", m.group(1)))
+
+
+def rrd_compare(a: str | os.PathLike, b: str | os.PathLike) -> tuple[bool, str]:
+    """``rerun rrd compare --unordered A B`` (Rerun's own check that two recordings hold the same
+    chunks, each with the same data, ignoring row ids): ``(equal, its first error line)``.
+
+    ``--unordered`` because the SDK writes the static scene through its batching thread, whose
+    chunks may land at another place in the file than in another run ("the Rerun data model is
+    itself unordered", its help says); every chunk must still find its equal.
+    """
+    from ground.app import rerun_executable
+
+    res = subprocess.run([rerun_executable(), "rrd", "compare", "--unordered", str(a), str(b)],
+                         capture_output=True, text=True, timeout=300)
+    why = next((ln.strip() for ln in (res.stderr + res.stdout).splitlines() if ln.strip()), "")
+    return res.returncode == 0, why[:300]
 
 
 def truth_log(path: str | os.PathLike):

@@ -4,13 +4,12 @@ One code path with the flight side: a flight log is re-run through :class:`ads.f
 itself (its sample ordering, sun-validity and watchdog logic, its onboard reference models), built
 from the session's resolved ``config.toml`` with only the filter choice and Q_dy overridden, and
 fed by :class:`ReplayReader` instead of the drivers. No telemetry link and no raw log are opened.
-A plain sensor-log CSV (the DESIGN.md contract) is re-run through ``ads estimate``'s row loop
-(:func:`ads.commands.estimate.run_filter`), which honours the log's reference columns.
+A plain sensor-log CSV (the contract of docs/conventions.md) is re-run through ``ads estimate``'s
+feeding (:func:`ads.estimation.run_log`), which honours the log's reference columns.
 
-Every filter step is recorded by :class:`StepRecorder`, a transparent wrapper around the filter
-that, at each gyro propagation, first writes the state of the step before (all of that step's
-vector updates included: what the flight loop sends as telemetry) with the filter's own
-``write_row`` — the 19-value row of the estimate CSV (DESIGN.md).
+Every filter step is recorded through the flight loop's ``on_step`` hook: before each gyro
+step, the state of the step before (all of that step's vector updates included: what the flight
+loop sends as telemetry), as the filter's estimate row (:data:`ads.filters.ROW`).
 
 Comparisons
     * :func:`onboard_difference`: against the onboard estimates of the pass's ``.tlog``
@@ -34,48 +33,30 @@ from pathlib import Path
 
 import numpy as np
 
+from ads.filters import ROW as ESTIMATE_ROW
 from ads.rotations import attitude_error_angle
 
-ROW = 19            # AttitudeFilter.write_row layout
-Q, MODE = slice(0, 4), 18
+ROW = ESTIMATE_ROW.size
+Q = ESTIMATE_ROW.slice("q_ib")
+MODE = ESTIMATE_ROW.offset("mode")
+SIGMA_ATT = ESTIMATE_ROW.slice("sigma_att")
 SETTLE_S = 20.0
-DEG = 180.0 / math.pi
 
 
 class StepRecorder:
-    """Wraps a filter; records one estimate row per step (module docstring). Transparent: every
-    attribute read or written goes to the wrapped filter."""
+    """The flight loop's ``on_step`` hook: one estimate row per step (module docstring)."""
 
-    def __init__(self, inner, rows: list, times: list, steps: list):
-        object.__setattr__(self, "_inner", inner)
-        object.__setattr__(self, "_rows", rows)
-        object.__setattr__(self, "_times", times)
-        object.__setattr__(self, "_steps", steps)
-        object.__setattr__(self, "_calls", 0)
+    def __init__(self):
+        self.rows: list = []
+        self.times: list = []
+        self.steps: list = []
 
-    def _record(self) -> None:
-        f = self._inner
-        if f.t_s == f.t_s:                     # has a time (initialised, or waiting for a pair)
-            row = np.empty(ROW)
-            f.write_row(row)
-            self._rows.append(row)
-            self._times.append(f.t_s)
-            self._steps.append(self._calls)    # = the flight loop's step count (ADS_ESTIMATE.step)
-
-    def propagate(self, t_s, gyro_B, tau_ctrl_B=None):
-        self._record()
-        object.__setattr__(self, "_calls", self._calls + 1)
-        return self._inner.propagate(t_s, gyro_B, tau_ctrl_B)
-
-    def finish(self) -> None:
-        """Record the last step (call once, after the last sample)."""
-        self._record()
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
-
-    def __setattr__(self, name, value):
-        setattr(self._inner, name, value)
+    def __call__(self, f, step: int) -> None:
+        row = np.empty(ROW)
+        f.write_row(row)
+        self.rows.append(row)
+        self.times.append(f.t_s)
+        self.steps.append(step)    # = the flight loop's step count (ADS_ESTIMATE.step)
 
 
 class ReplayReader:
@@ -178,19 +159,10 @@ def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
 
     tuning = filter_tuning(cfg)
     name = cfg.filter.name
-    rows: list = []
-    times: list = []
-    steps: list = []
-    recorders: list = []
-
-    def new_filter():
-        r = StepRecorder(make_filter(name, tuning), rows, times, steps)
-        recorders.append(r)
-        return r
-
+    rec = StepRecorder()
     reader = ReplayReader(samples, health=decode_health, speed=speed)
-    loop = FlightLoop(cfg, reader, None, new_filter, onboard_reference(cfg), None,
-                      wall=reader.wall)
+    loop = FlightLoop(cfg, reader, None, lambda: make_filter(name, tuning),
+                      onboard_reference(cfg), None, wall=reader.wall, on_step=rec)
 
     def stop():
         loop.stop_requested = True
@@ -205,12 +177,14 @@ def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
         loop.run()
     finally:
         flight_log.setLevel(level)
-    recorders[-1].finish()
     f = loop.filter
+    if f.t_s == f.t_s:
+        rec(f, loop.step)          # the last step
     ls = loop.lstatus
-    return RunResult(np.asarray(times, dtype=float), np.asarray(rows, dtype=float).reshape(-1, ROW),
+    return RunResult(np.asarray(rec.times, dtype=float),
+                     np.asarray(rec.rows, dtype=float).reshape(-1, ROW),
                      name, float(cfg.filter.q_dy_rad2_s3), source,
-                     step=np.asarray(steps, dtype=np.int64),
+                     step=np.asarray(rec.steps, dtype=np.int64),
                      counters=_plain(f.counters),
                      loop={"steps": ls.steps, "missed_samples": ls.missed_samples,
                            "late": ls.late, "out_of_order": ls.out_of_order},
@@ -222,17 +196,17 @@ def rerun_contract(log, filter_name: str = "hybrid", q_dy: float | None = None,
                    consider_mag_bias: bool = True) -> RunResult:
     """Re-run a sensor-log CSV (contract) exactly as ``ads estimate`` does (its defaults too:
     ``consider_mag_bias`` on; ``tests/replay`` compares the two outputs row for row)."""
-    from ads.commands.estimate import _rates_from, _references, run_filter
     from ads.config import suite
+    from ads.estimation import rates_from, references, run_log
     from ads.filters import FilterTuning, make_filter
 
     grade = grade or log.meta.get("grade", "default")
-    rates = _rates_from(log.meta, log.t)
+    rates = rates_from(log.meta, log.t)
     tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=q_dy,
                                      consider_mag_bias=consider_mag_bias)
-    sun_I, mag_I = _references(log, epoch)
+    sun_I, mag_I = references(log, epoch)
     filt = make_filter(filter_name, tuning)
-    rows = run_filter(log, filt, sun_I, mag_I)
+    rows = run_log(log, filt, sun_I, mag_I)
     return RunResult(np.asarray(log.t, dtype=float), rows, filter_name, tuning.q_dy_rad2_s3,
                      log.path, counters=_plain(filt.counters))
 
@@ -351,8 +325,8 @@ def _occurrences(values: list) -> list:
 
 # --- outputs ---------------------------------------------------------------------------------
 def write_csv(path: str | Path, run: RunResult, meta: dict | None = None) -> None:
-    """The estimate CSV of DESIGN.md (``ads estimate --out``'s writer)."""
-    from ads.commands.estimate import write_estimates
+    """The estimate CSV (``ads estimate --out``'s writer, docs/conventions.md)."""
+    from ads.estimation import write_estimates
 
     head = {"generator": "ads replay sensors", "source": run.source, "filter": run.filter,
             "q_dy_rad2_s3": run.q_dy}
@@ -445,7 +419,8 @@ def write_rrd(path: str | Path, run: RunResult, truth_curve=None, onboard=None,
 
     ok = run.initialized
     send("replay/q", run.t_s[ok], run.q_ib[ok], ["w", "x", "y", "z"])
-    send("replay/sigma3_att_deg", run.t_s[ok], 3.0 * run.rows[ok, 13:16] * DEG, ["x", "y", "z"])
+    send("replay/sigma3_att_deg", run.t_s[ok], np.degrees(3.0 * run.rows[ok, SIGMA_ATT]),
+         ["x", "y", "z"])
     send("replay/mode", run.t_s, run.rows[:, MODE], ["mode"])
     if truth_curve is not None:
         t, e = truth_curve

@@ -55,6 +55,9 @@ def test_demo_json_through_an_eclipse(tmp_path):
     assert r["max_diff_rad"] < 1e-6
     assert s["received"] > 1000 and s["sent"] >= s["received"] and s["lost"] >= 0
     assert s["tlog_replay"]["same_entities"], s["tlog_replay"]
+    # Rerun's own check: the recording replayed from the tlog holds the live one's data, chunk
+    # for chunk (no link gap or bad packet in a demo pass: those are not in the tlog)
+    assert s["tlog_replay"]["rrd_compare_equal"], s["tlog_replay"]["rrd_compare"]
     for name in ("tlog", "rrd", "rawlog", "truth", "estimates_csv", "replay_rrd", "errors_png"):
         assert Path(s["files"][name]).exists(), name
     assert Path(s["files"]["tlog"]).stat().st_size > 10_000

@@ -17,8 +17,8 @@ What runs (each its own process and process group; logs in DIR/logs/):
 Then, in this process: the onboard estimates (from the tlog) against truth; the raw log re-run
 offline with another Q_dy (``ads replay sensors``: DIR/replay/ estimates.csv, replay.rrd,
 errors.png) against truth; the re-run with the onboard settings against the onboard estimates;
-the tlog replayed into Rerun (``ads replay``: DIR/replay_tlog.rrd) and its entities compared with
-the live DIR/pass.rrd. A table (or, with --json, one JSON object) says how it went.
+the tlog replayed into Rerun (``ads replay``: DIR/replay_tlog.rrd) and compared with the live
+DIR/pass.rrd, by entities and by ``rerun rrd compare --unordered`` (the same chunks, the same data). A table (or, with --json, one JSON object) says how it went.
 
 Defaults: 360 s of mission time (120 s of sun, then eclipse) at 12x: 30-45 s of flying; the whole
 demo took 46 s from a fresh clone on the project's 2-core machine (82 s while it was busy). Ctrl-C stops every child (SIGINT, then
@@ -45,6 +45,9 @@ def add_arguments(p) -> None:
     p.add_argument("--replay-q-dy", type=float, default=None, metavar="X",
                    help="Q_dy of the offline re-run, rad^2/s^3 (default 1e-10: the dynamics trusted "
                         "280 x more than onboard)")
+    p.add_argument("--key", metavar="FILE", default=None,
+                   help="sign the telemetry with this key file (64 hex digits or a passphrase); "
+                        "the ground verifies it (check the tlog with `ads ground verify`)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -55,7 +58,7 @@ def run(args) -> int:
 
     try:
         summary = run_demo(out=args.out, duration_s=args.duration, speed=args.speed,
-                           seed=args.seed, replay_q_dy=args.replay_q_dy,
+                           seed=args.seed, replay_q_dy=args.replay_q_dy, key_file=args.key,
                            progress=None if args.json else (lambda m: print(m, flush=True)))
     except DemoError as exc:
         print(f"ads demo: {exc}", file=sys.stderr)

@@ -12,7 +12,7 @@
       config.toml; --filter/--q-dy change them. With --tlog, compares with the onboard estimates;
       with truth (--truth, a truth.csv up to two directories above the log, or the CSV's own
       q_* columns), against
-      truth, split into sun and eclipse. Writes DIR/estimates.csv (DESIGN.md estimate CSV),
+      truth, split into sun and eclipse. Writes DIR/estimates.csv (the estimate CSV, docs/conventions.md),
       DIR/replay.rrd and DIR/errors.png; prints a table (--json: one JSON object).
 
   ads replay can LOG --channel SPEC [--speed N]

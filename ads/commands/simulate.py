@@ -1,4 +1,4 @@
-"""Simulate a scenario and write a sensor log (CSV contract of DESIGN.md) with truth.
+"""Simulate a scenario and write a sensor log (CSV contract, docs/conventions.md) with truth.
 
 The log has one row per gyro sample; magnetometer and sun cells are empty on rows without a
 sample of that sensor (and sun cells when no head sees the sun). Columns: the measurements, the

@@ -5,9 +5,13 @@
   ads study orbit  [--out DIR] [--json]   section 4.2: Figs. 8-9 over one orbit with real eclipse
   ads study regime [--out DIR] [--json]   which filter wins, by gyro grade, disturbance, eclipse
 
-Monte Carlo campaigns run batched (every run of a batch advanced at once), in this process, on
-``--workers N`` local processes, or on a Dask scheduler (``--dask tcp://HOST:8786``); the results
-are the same every way for the same ``--seed``. Each campaign writes ``campaign.json`` (parameters
+Every campaign runs the filter that flies (the one core of ads.filters, its compiled form when
+Numba is installed), in its flight configuration by default: the magnetometer's residual bias
+carried as Schmidt consider states (--no-consider-mag-bias: the paper's form, the bias folded
+into the white noise), stuck-axis handling and every robustness check; each output says which.
+Monte Carlo campaigns run batched (every run of a batch advanced by one compiled call), on
+--workers local processes (default: every core) or on a Dask scheduler (--dask
+tcp://HOST:8786); the results are the same every way for the same --seed. Each campaign writes ``campaign.json`` (parameters
 and per-run seeds) beside its figures, so any single run can be re-run alone.
 """
 
@@ -46,11 +50,27 @@ def parse_float_list(text: str) -> list[float]:
         ) from None
 
 
+def _cores() -> int:
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:      # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _add_campaign(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="directory for figures, tables and campaign.json")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.add_argument("--seed", type=int, default=2016, help="root seed of the campaign (default 2016)")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--workers", type=int, default=_cores(),
+                   help=f"local worker processes (default {_cores()}: every core)")
+    p.add_argument("--consider-mag-bias", dest="consider_mag_bias", action="store_true",
+                   default=True,
+                   help="the flight configuration: magnetometer bias as Schmidt consider states "
+                        "(default)")
+    p.add_argument("--no-consider-mag-bias", dest="consider_mag_bias", action="store_false",
+                   help="the paper's form: the magnetometer bias folded into the white noise")
     p.add_argument("--dask", metavar="ADDRESS", default=None,
                    help="submit to a running dask.distributed scheduler, e.g. tcp://127.0.0.1:8786")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

@@ -1,68 +1,73 @@
-"""The paper's attitude filters, sample-driven, with one API for the flight loop, replay and studies.
+"""The paper's attitude filters and this project's variants: one core, two faces.
 
-Filters (names for :func:`make_filter` and ``ads estimate --filter``):
+Filters by kind (:data:`FILTER_KINDS`; names for :func:`make_filter` and ``ads estimate
+--filter``):
 
-* ``conventional`` — :class:`ConventionalMEKF`, paper 2.1 (6 states, gyro-driven, sun + mag).
-* ``bias-aided`` — :class:`BiasAidedMEKF`, the eq.-(6) baseline (bias-only gyro-minus-dynamics aid
-  in eclipse).
-* ``dynamics`` — :class:`DynamicsAidedFilter`, paper 2.2 (9 states, Euler's equation, eq. 7, H of
-  (12)/(13)).
-* ``hybrid`` — :class:`HybridFilter`, paper Fig. 1 (conventional with the sun, dynamics-aided
-  without).
+* ``conventional`` — paper 2.1 (6 states, gyro-driven, sun + mag).
+* ``bias-aided`` — the eq.-(6) baseline (bias-only gyro-minus-dynamics aid in eclipse).
+* ``dynamics`` — paper 2.2 (9 states, Euler's equation, eq. 7, H of (12)/(13)).
+* ``hybrid`` — paper Fig. 1 (conventional with the sun, dynamics-aided without).
+* ``fused`` — this project's variant: gyro-propagated attitude with the Euler rate beside it.
 
-The common API (every filter; time always comes in as an argument, no clocks, no I/O)::
+Where things are:
 
-    f = make_filter("hybrid", FilterTuning.from_suite(ads.config.suite("default")))
-    f.initialize(t_s, q_ib, bias_B=None, omega_B=None)   # optional: else automatic from the
-                                                         # first consistent sun + mag pair (TRIAD)
-    f.propagate(t_s, gyro_B, tau_ctrl_B=None)   # one gyro sample (rad/s, body); known control
-                                                # torque (N m, body); dynamics mode also fuses eq. 7
-    f.update_sun(t_s, sun_B, sun_I, valid=True) # unit vectors, body and ECI -> bool fused
-    f.update_mag(t_s, mag_B, mag_I)             # T, body and ECI (normalised inside) -> bool fused
-    f.estimate() -> ads.samples.Estimate        # q_ib, omega_B, bias_B, domega_B, P, mode, nis ...
-    f.write_row(out)                            # the same into a preallocated (19,) float row
-    f.force_mode("sun" | "eclipse" | None)      # ground command
-    f.counters                                  # steps, fused, resets, stuck_events,
-                                                # sun_inconsistent, time_skipped, mode_switches,
-                                                # rejected{sun,mag,gyro}, nan_skipped{sun,mag,gyro}
-    f.mode                                      # "init", "sun" or "eclipse" (see each class)
+* :mod:`ads.filters.core` — the step, written once (restricted Python, compiled by Numba when
+  installed, plain Python + numpy otherwise); :mod:`ads.filters.backend` binds it.
+* :mod:`ads.filters.layout` — every packed array by name (state, error-state blocks, tuning
+  record, counters, estimate row, modes, outcomes).
+* :class:`AttitudeFilter` (:mod:`ads.filters.filter`) — one run: flight loop, ``ads estimate``,
+  replay. :class:`BatchedFilter` (:mod:`ads.filters.batch`) — N runs: the study.
+* :mod:`ads.filters.equations` — the same equations as broadcasting numpy functions: the oracle,
+  tested against finite differences; the core is tested against it.
+* :class:`FilterTuning` (:mod:`ads.filters.tuning`), :func:`pack_params` (:mod:`.params`).
 
-Bad samples (NaN, out of order, gated out, inconsistent) are counted and skipped, never raised;
-bad arguments to :func:`make_filter`/:class:`FilterTuning` raise ``ValueError``.
-The equations themselves are pure broadcasting functions in :mod:`ads.filters.equations`, for the
-batched (vectorised over runs) Monte Carlo filter.
+Time always comes in as an argument; no clocks, no I/O. Bad samples (NaN, out of range, out of
+order, gated out, inconsistent, numerically refused) are counted and skipped, never raised; bad
+arguments to :func:`make_filter` / :class:`FilterTuning` raise ``ValueError``.
 """
 
 from __future__ import annotations
 
 from ads.config import SNUSAT1, SpacecraftSpec
-from ads.filters.mekf import (AttitudeFilter, BiasAidedMEKF, ConventionalMEKF, DynamicsAidedFilter,
-                              HybridFilter, MODE_CODES)
+from ads.filters.batch import BatchedFilter
+from ads.filters.filter import AttitudeFilter, StepReport
+from ads.filters.layout import MODE_CODES, MODE_NAMES, ROW, Mode, Outcome
+from ads.filters.params import FILTER_KINDS, check_kind, pack_params, uses_q_dy
 from ads.filters.tuning import Q_DY_DEFAULT, FilterTuning, chi2_quantile
 
-FILTERS: dict[str, type[AttitudeFilter]] = {
-    "conventional": ConventionalMEKF,
-    "bias-aided": BiasAidedMEKF,
-    "dynamics": DynamicsAidedFilter,
-    "hybrid": HybridFilter,
-}
+#: the paper's four filters (``ads estimate --filter``, the flight loop); FILTER_KINDS adds the
+#: study's variants
+PAPER_FILTERS = ("conventional", "bias-aided", "dynamics", "hybrid")
 
-__all__ = ["make_filter", "FILTERS", "FilterTuning", "Q_DY_DEFAULT", "chi2_quantile", "MODE_CODES",
-           "AttitudeFilter", "ConventionalMEKF", "BiasAidedMEKF", "DynamicsAidedFilter",
-           "HybridFilter"]
+__all__ = ["make_filter", "warm_up", "FILTER_KINDS", "PAPER_FILTERS", "FilterTuning",
+           "Q_DY_DEFAULT", "chi2_quantile", "MODE_CODES", "MODE_NAMES", "Mode", "Outcome", "ROW",
+           "AttitudeFilter", "BatchedFilter", "StepReport", "pack_params", "uses_q_dy",
+           "check_kind"]
 
 
-def make_filter(name: str, tuning: FilterTuning | None = None, spacecraft: SpacecraftSpec = SNUSAT1,
-                fast: bool = True) -> AttitudeFilter:
-    """A filter by name (see the module docstring). ``tuning`` defaults to the default grade.
+def make_filter(name: str, tuning: FilterTuning | None = None,
+                spacecraft: SpacecraftSpec = SNUSAT1, backend: str | None = None) -> AttitudeFilter:
+    """A filter by kind (module docstring). ``tuning`` defaults to the default grade.
 
-    ``fast``: use the compiled single-run kernels when available (identical results to the
-    broadcasting equations; tested).
+    ``backend``: ``"compiled"`` (Numba), ``"numpy"``, or None (compiled when installed; the
+    two give the same results, tested).
     """
-    try:
-        cls = FILTERS[name]
-    except KeyError:
-        raise ValueError(f"unknown filter {name!r}; known: {', '.join(FILTERS)}") from None
+    check_kind(name)
     if tuning is None:
         tuning = FilterTuning.from_suite()
-    return cls(tuning, spacecraft, fast=fast)
+    return AttitudeFilter(tuning, spacecraft, kind=name, backend=backend)
+
+
+def warm_up(backend: str | None = None) -> float:
+    """Compile (or load from the cache) every compiled entry point of the filter core now, by
+    running a small filter through each kind, mode and branch (:mod:`ads.filters.exercise`);
+    returns the seconds it took. After it returns no filter step compiles anything (the flight
+    loop calls it before it opens a transport; the cache: :mod:`ads.filters.backend`)."""
+    import time
+
+    from ads.filters import backend as _b
+    from ads.filters.exercise import exercise
+
+    t0 = time.perf_counter()
+    exercise(_b.get(backend))
+    return time.perf_counter() - t0

@@ -97,48 +97,53 @@ _SMALL_ANGLE = 1e-2  # below this rotation angle (rad) the SO(3) coefficients us
 # --- Rigid-body dynamics (eq. 8, 9, 11-6) ----------------------------------------------------
 
 
-def euler_rhs(omega_B: np.ndarray, J_diag: np.ndarray, tau_B: np.ndarray | None = None) -> np.ndarray:
+def _inertia(J):
+    """``J`` as a (..., 3, 3) tensor: (3,) principal moments (eq. 9) or a full (3, 3) tensor."""
+    J = np.asarray(J, dtype=float)
+    if J.shape[-1:] == (3,) and (J.ndim == 1 or J.shape[-2:] != (3, 3)):
+        out = np.zeros(J.shape + (3,))
+        out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = J[..., 0], J[..., 1], J[..., 2]
+        return out
+    return J
+
+
+def euler_rhs(omega_B: np.ndarray, J_kg_m2: np.ndarray, tau_B: np.ndarray | None = None) -> np.ndarray:
     """Euler's rotation equation (8): ``omega_dot = J^-1 (tau - omega x J omega)``.
 
-    ``omega_B`` (..., 3) rad/s, body; ``J_diag`` (3,) or (..., 3) principal moments kg m^2 (eq. 9,
-    products of inertia neglected); ``tau_B`` (..., 3) N m, body, or None. Returns rad/s^2.
+    ``omega_B`` (..., 3) rad/s, body; ``J_kg_m2``: (3,) principal moments (eq. 9, products of
+    inertia neglected) or the full (3, 3) tensor in body axes, kg m^2; ``tau_B`` (..., 3) N m,
+    body, or None. Returns rad/s^2.
     """
     w = np.asarray(omega_B, dtype=float)
-    J = np.asarray(J_diag, dtype=float)
-    Jx, Jy, Jz = J[..., 0], J[..., 1], J[..., 2]
-    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    out = np.stack([(Jy - Jz) * wy * wz / Jx, (Jz - Jx) * wz * wx / Jy, (Jx - Jy) * wx * wy / Jz],
-                   axis=-1)
+    J = _inertia(J_kg_m2)
+    h = np.einsum("...ij,...j->...i", J, w)
+    u = -np.cross(w, h)
     if tau_B is not None:
-        out = out + np.asarray(tau_B, dtype=float) / J
-    return out
+        u = u + np.asarray(tau_B, dtype=float)
+    return np.linalg.solve(J, u[..., None])[..., 0]
 
 
-def euler_rk4(omega_B: np.ndarray, dt_s, J_diag: np.ndarray, tau_B: np.ndarray | None = None) -> np.ndarray:
+def euler_rk4(omega_B: np.ndarray, dt_s, J_kg_m2: np.ndarray, tau_B: np.ndarray | None = None) -> np.ndarray:
     """One classical RK4 step of eq. (8) over ``dt_s`` (scalar or (...,)), torque held constant."""
     dt = np.asarray(dt_s, dtype=float)[..., None]
-    k1 = euler_rhs(omega_B, J_diag, tau_B)
-    k2 = euler_rhs(omega_B + 0.5 * dt * k1, J_diag, tau_B)
-    k3 = euler_rhs(omega_B + 0.5 * dt * k2, J_diag, tau_B)
-    k4 = euler_rhs(omega_B + dt * k3, J_diag, tau_B)
+    k1 = euler_rhs(omega_B, J_kg_m2, tau_B)
+    k2 = euler_rhs(omega_B + 0.5 * dt * k1, J_kg_m2, tau_B)
+    k3 = euler_rhs(omega_B + 0.5 * dt * k2, J_kg_m2, tau_B)
+    k4 = euler_rhs(omega_B + dt * k3, J_kg_m2, tau_B)
     return omega_B + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def f33(omega_B: np.ndarray, J_diag: np.ndarray) -> np.ndarray:
-    """F33 of eq. (11-6): the Jacobian of eq. (8) w.r.t. omega at ``omega_B``; (..., 3, 3), 1/s."""
+def f33(omega_B: np.ndarray, J_kg_m2: np.ndarray) -> np.ndarray:
+    """F33 of eq. (11-6): the Jacobian of eq. (8) w.r.t. omega at ``omega_B``; (..., 3, 3), 1/s.
+
+    With the full tensor: ``d/dw [J^-1 (tau - w x J w)] = J^-1 ([J w x] - [w x] J)``; for the
+    principal moments of eq. (9) this is the paper's matrix of ``(Jy - Jz) / Jx`` terms.
+    """
     w = np.asarray(omega_B, dtype=float)
-    J = np.asarray(J_diag, dtype=float)
-    Jx, Jy, Jz = J[..., 0], J[..., 1], J[..., 2]
-    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    ax, ay, az = (Jy - Jz) / Jx, (Jz - Jx) / Jy, (Jx - Jy) / Jz
-    out = np.zeros(w.shape[:-1] + (3, 3))
-    out[..., 0, 1] = ax * wz
-    out[..., 0, 2] = ax * wy
-    out[..., 1, 0] = ay * wz
-    out[..., 1, 2] = ay * wx
-    out[..., 2, 0] = az * wy
-    out[..., 2, 1] = az * wx
-    return out
+    J = _inertia(J_kg_m2)
+    h = np.einsum("...ij,...j->...i", J, w)
+    G = skew(h) - skew(w) @ J
+    return np.linalg.solve(J, G)
 
 
 # --- SO(3) pieces --------------------------------------------------------------------------
@@ -218,14 +223,14 @@ def transition_conventional(omega_mid_B: np.ndarray, dt_s) -> np.ndarray:
     return out
 
 
-def transition_dynamics(omega_mid_B: np.ndarray, dt_s, J_diag: np.ndarray) -> np.ndarray:
+def transition_dynamics(omega_mid_B: np.ndarray, dt_s, J_kg_m2: np.ndarray) -> np.ndarray:
     """Phi (..., 9, 9) of ``[dtheta, dbias, domega]`` for the dynamics-aided filter (eq. 11).
 
     ``omega_mid_B``: mean of ``omega_dy`` at the start and end of the step (rad/s).
     """
     w = np.asarray(omega_mid_B, dtype=float)
     dt = np.asarray(dt_s, dtype=float)
-    Fdt = f33(w, J_diag) * dt[..., None, None]
+    Fdt = f33(w, J_kg_m2) * dt[..., None, None]
     phi33 = _I3 + Fdt + 0.5 * (Fdt @ Fdt)
     out = np.zeros(w.shape[:-1] + (9, 9))
     out[..., ATT, ATT], Jr = _so3_blocks(w, dt)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 from ads.config import DEG, SNUSAT1, SensorSuite, SUITE_DEFAULT
 
 TAU_D_NOMINAL_N_M = 5e-7                    # Table 3: total disturbance, N m
-Q_DY_DEFAULT = (TAU_D_NOMINAL_N_M / min(SNUSAT1.J_kg_m2)) ** 2 * 1.0   # rad^2/s^3, see docstring
+Q_DY_DEFAULT = (TAU_D_NOMINAL_N_M / SNUSAT1.J_min_kg_m2) ** 2 * 1.0   # rad^2/s^3, see docstring
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,8 @@ class FilterTuning:
         the consider block off even when ``consider_mag_bias`` is set. With the consider block,
         ``mag_sigma_T`` should be the white noise alone (:meth:`from_suite` does so); a combined
         value would count the bias twice (conservative, not wrong).
-        Default off for now: the study's batched mirror (:mod:`ads.study.batched`) has no
-        consider block and is tested against these filters with the default tuning.
+        Off in the library default (the paper's form); ``ads estimate``, ``ads fly`` and the
+        study's flight configuration switch it on.
     Initial covariance
         ``p0_att_rad``, ``p0_bias_rad_s``, ``p0_domega_rad_s`` (1-sigma per axis; ``p0_domega``
         applies when the rate is given, not derived from the gyro).
@@ -69,6 +69,37 @@ class FilterTuning:
         ``max_substep_s``: the dynamics model is integrated in steps no longer than this.
         ``iekf_threshold_rad``: a vector update whose attitude correction exceeds this is
         iterated (relinearised, up to ``iekf_max_iter`` times; see ``AttitudeFilter``).
+    Input ranges (a sample outside is refused and counted as invalid: it would be a broken
+    reading, not a measurement)
+        ``gyro_range_rad_s``: per-axis full scale of the gyro (default 2000 deg/s, the
+        ADIS16460 class). ``mag_range_T``: largest field magnitude accepted, T (default
+        sqrt(3) x 800 uT, the RM3100 class per-axis range on every axis).
+        ``max_gap_s``: a gyro gap longer than this is not propagated across: the time is taken
+        and the attitude re-initialised (covariance re-inflated, TRIAD from the next sun +
+        magnetometer pair; the magnetometer alone is accepted meanwhile). 30 s: one stale gyro
+        sample held for longer than that says less than the sensors will after the gap.
+        ``max_time_s``: a sample time of larger magnitude is refused (mission time counts from
+        boot or from the configured epoch; 1e10 s is 317 years).
+    Beyond the paper (docs/filters.md: what each is for and where it helps)
+        ``estimate_mag_bias``: the magnetometer's residual bias as estimated states while the
+        sun is usable (observable then: the sun fixes the attitude and the body turns in the
+        field), carried as consider states when it is not; prior ``mag_bias_sigma_T``, random
+        walk ``mag_bias_rw_T_sqrt_s`` (T/sqrt(s)).
+        ``estimate_dipole``: the residual magnetic dipole ``m_B`` (A m^2, body) as states of the
+        dynamics model: the torque ``m_B x B_B`` (field model rotated into the body) enters
+        Euler's equation and F; learnt from the gyro-minus-dynamics residual while the gyro is
+        good (the hybrid then runs its rate model in the sun too, with the gyro propagating the
+        attitude) and carried through the eclipse. Prior ``dipole_sigma_A_m2`` per axis,
+        random walk ``dipole_rw_A_m2_sqrt_s``. The rest of the torque stays Q_dy.
+        ``gyro_fdir``: gyro fault detection, isolation and recovery from the gyro-minus-dynamics
+        residual (normalised by its predicted sigma) and the raw samples: an axis whose
+        residual exceeds ``fdir_spike_sigma`` for one sample is a spike (the sample's axis is
+        replaced by the model); a CUSUM of the residual beyond ``fdir_cusum_h`` (drift
+        ``fdir_cusum_k``) is a bias jump (the axis' bias is re-learnt); an axis bit-identical
+        for ``fdir_stuck_s`` is stuck (replaced by the model until it moves). The hybrid runs
+        its rate model in the sun too when this is on.
+        ``gyro_timeout_s``: no usable gyro sample for this long: the gyro is lost; filters with a
+        rate model then propagate on the dynamics alone at each vector sample (gyro-less mode).
     """
 
     gyro_arw_rad_sqrt_s: float
@@ -95,11 +126,30 @@ class FilterTuning:
     max_substep_s: float = 0.25
     iekf_threshold_rad: float = 1.0 * DEG
     iekf_max_iter: int = 6
+    gyro_range_rad_s: float = 2000.0 * DEG
+    mag_range_T: float = math.sqrt(3.0) * 800e-6
+    max_gap_s: float = 30.0
+    max_time_s: float = 1e10
+    estimate_mag_bias: bool = False
+    mag_bias_rw_T_sqrt_s: float = 1e-10
+    estimate_dipole: bool = False
+    dipole_sigma_A_m2: float = 1e-2
+    dipole_rw_A_m2_sqrt_s: float = 1e-6
+    gyro_fdir: bool = False
+    fdir_spike_sigma: float = 6.0
+    fdir_cusum_h: float = 12.0
+    fdir_cusum_k: float = 1.0
+    fdir_stuck_s: float = 0.4
+    gyro_timeout_s: float = 0.5
 
     def __post_init__(self):
         for name in ("gyro_arw_rad_sqrt_s", "gyro_dyn_sigma_rad_s", "sun_sigma_rad", "mag_sigma_T",
                      "p0_att_rad", "p0_bias_rad_s", "p0_domega_rad_s", "sun_timeout_s",
-                     "max_substep_s", "reinit_att_sigma_rad"):
+                     "max_substep_s", "reinit_att_sigma_rad", "gyro_range_rad_s", "mag_range_T",
+                     "max_gap_s", "max_time_s", "sigma_att_limit_rad", "dipole_sigma_A_m2",
+                     "fdir_spike_sigma", "fdir_cusum_h", "fdir_cusum_k", "fdir_stuck_s",
+                     "gyro_timeout_s", "stuck_window_s", "pair_window_s",
+                     "iekf_threshold_rad"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"FilterTuning.{name} must be a positive finite number, got {v!r}")
@@ -107,8 +157,17 @@ class FilterTuning:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FilterTuning.{name} must be finite and >= 0, got {v!r}")
+        for name in ("sun_mag_angle_tol_rad", "consistency_window_s", "stuck_rate_sigma_rad_s",
+                     "mag_bias_rw_T_sqrt_s", "dipole_rw_A_m2_sqrt_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"FilterTuning.{name} must be finite and >= 0, got {v!r}")
         if not 0.5 < self.gate_prob < 1.0:
             raise ValueError(f"FilterTuning.gate_prob must be in (0.5, 1), got {self.gate_prob!r}")
+        for name in ("diverge_consecutive", "iekf_max_iter"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"FilterTuning.{name} must be an integer >= 1, got {v!r}")
 
     @classmethod
     def from_suite(cls, suite: SensorSuite = SUITE_DEFAULT, q_dy: float | None = None,
@@ -133,6 +192,8 @@ class FilterTuning:
             mag_bias_sigma_T=m.bias_sigma_T,
             q_dy_rad2_s3=Q_DY_DEFAULT if q_dy is None else float(q_dy),
             p0_bias_rad_s=max(g.bias_init_sigma_rad_s, 1e-6),
+            gyro_range_rad_s=g.range_rad_s,
+            mag_range_T=math.sqrt(3.0) * m.range_T,
         )
         return replace(t, **overrides) if overrides else t
 

@@ -1,6 +1,6 @@
 """The composition root: a :class:`~ads.flight.config.FlightConfig` in, a running loop out.
 
-This is the only module of ``ads`` that imports ``drivers`` (DESIGN.md). It turns the flight
+This is the only module of ``ads`` that imports ``drivers`` (docs/conventions.md). It turns the flight
 configuration into the drivers' :class:`~drivers.base.SensorLayout`, opens the CAN bus and the
 serial port (each tapped for the raw log, :mod:`ads.flight.transports`) into the drivers'
 multiplexing reader, builds the filter (:func:`ads.filters.make_filter`) with a tuning from the
@@ -98,7 +98,10 @@ def filter_tuning(cfg: FlightConfig):
         q_dy_rad2_s3=cfg.filter.q_dy_rad2_s3,
         p0_bias_rad_s=s.gyro.bias_init_sigma_rad_s,
         gate_prob=cfg.filter.gate_prob,
-        sun_timeout_s=cfg.filter.sun_timeout_s,
+        # one sun-validity window for the filter's mode and the loop's telemetry
+        sun_timeout_s=s.sun.valid_window_s if s.sun is not None else 0.5,
+        gyro_range_rad_s=s.gyro.range_rad_s,
+        mag_range_T=math.sqrt(3.0) * s.mag.range_T,
     )
 
 

@@ -99,7 +99,8 @@ class SunConfig:
     fov_half_angle_rad: float = _f(ads_config.SUN_DEFAULT.fov_half_angle_rad, "rad", gt=0, le=math.pi)
     heads: tuple = _lst(_default_heads, item=SunHeadConfig)
     watchdog_s: float = _f(1.0, "s", gt=0)
-    # The sun is "valid" (sun mode) while some head gave a valid sample within this window.
+    # The sun is "valid" (sun mode) while a sun vector was fused within this window: the
+    # filter's sun timeout (ads.filters.FilterTuning.sun_timeout_s).
     valid_window_s: float = _f(0.5, "s", gt=0)
 
 
@@ -154,6 +155,9 @@ class LinkConfig:
     sysid: int = _f(1, "", ge=1, le=255)
     signing_key_file: str = _f("")
     signing_link_id: int = _f(1, "", ge=0, le=255)
+    # The same STATUSTEXT at most once per this much wall time; repeats are counted and one
+    # summary per interval says how many (ads/flight/statustext.py). 0 sends every one.
+    statustext_repeat_s: float = _f(10.0, "s", ge=0, le=3600)
     rates_hz: RatesConfig = _lst(RatesConfig)
 
 
@@ -167,10 +171,9 @@ class FilterConfig:
     reported covariance covers it (docs/filters.md); off folds it into the white noise instead,
     which makes the filter overconfident (3-sigma holds only 20-50 % of the time)."""
 
-    name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided"))
+    name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided", "fused"))
     q_dy_rad2_s3: float = _f(2.8e-8, "rad^2/s^3", gt=0)
     gate_prob: float = _f(0.999, "", gt=0.5, lt=1.0)
-    sun_timeout_s: float = _f(2.0, "s", gt=0)
     consider_mag_bias: bool = _f(True)
 
 
@@ -307,10 +310,17 @@ def _convert(path: str, name: str, tp, meta: dict, v):
     return v
 
 
+#: keys that moved: (table path, key) -> where they are now
+_MOVED = {("filter", "sun_timeout_s"): "[sensors.sun] valid_window_s (the one sun-validity window "
+                                       "of the filter and the flight loop)"}
+
+
 def _build(cls, table: dict, path: str):
     hints = typing.get_type_hints(cls)
     flds = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "source"}
     for k in table:
+        if (path, k) in _MOVED:
+            raise ConfigError(f"{_loc(path)} {k} is now {_MOVED[(path, k)]}")
         if k not in flds:
             raise ConfigError(f"{_loc(path)} unknown key {k!r} (known: {', '.join(sorted(flds))})")
     return cls(**{k: _convert(path, k, hints[k], dict(flds[k].metadata), v) for k, v in table.items()})

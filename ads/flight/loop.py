@@ -14,12 +14,14 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    dropped and counted; one that arrives older than the newest seen but still in time is *out of
    order*: counted and put back in order. At equal times the gyro comes first (the filter
    propagates to ``t`` and then fuses the vectors at ``t``).
-2. **Process** in time order: a gyro sample propagates the filter (``propagate``), a
-   magnetometer sample is fused with the onboard field model (``update_mag``), a sun sample with
-   the onboard sun ephemeris (``update_sun``). Sun validity is judged over *all* heads: a head
-   that does not see the sun says nothing about the others, so the filter is told "sun invalid"
-   only when no head gave a valid sample for ``sensors.sun.valid_window_s`` (or every head fell
-   silent); the hybrid filter then switches to its dynamics-aided mode (paper Fig. 1).
+2. **Process** in time order, each sample through the filter's one entry
+   (:meth:`ads.filters.AttitudeFilter.step`): a gyro sample propagates the filter, a
+   magnetometer sample is fused with the onboard field model, a sun sample with the onboard sun
+   ephemeris; what the filter did with it comes back as an outcome (fused, gated, ...). Sun
+   validity is the filter's own rule, the same in flight, replay and the studies: the sun is
+   usable while a sun vector was fused within ``sensors.sun.valid_window_s`` (a head that sees
+   no sun says nothing about the others; every head silent means no sun); the hybrid filter
+   then switches to its dynamics-aided mode (paper Fig. 1).
 3. **Watchdog** (sensor time): a sensor with no sample for its ``watchdog_s`` while others go on
    (and nothing from it for ``loop.reorder_hold_wall_s`` of wall time) is *silent*: STATUSTEXT,
    its ``ADS_SENSOR_STATUS.health``, a flag in ``ADS_FILTER_STATUS``, HEARTBEAT
@@ -33,9 +35,12 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    last sun and magnetometer measurements offered to the filter and their onboard references)
    right after an estimate, on its own ``vectors`` grid, with that estimate's time; HEARTBEAT at
    ``heartbeat`` in wall time (it says the process is alive); STATUSTEXT and an immediate status
-   on every mode change, watchdog and command.
+   on every mode change, watchdog and command acted on. The same STATUSTEXT goes out at most
+   once per ``link.statustext_repeat_s`` of wall time, its repeats counted and summarised
+   (:mod:`ads.flight.statustext`).
 5. **Commands** from the ground (:mod:`ads.flight.link`): reset the filter, set Q_dy, force a
-   mode; each acknowledged with COMMAND_ACK and a STATUSTEXT.
+   mode; each answered with COMMAND_ACK, its result as the common dialect's MAV_RESULT defines
+   it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT.
 
 Time slip (``ADS_LOOP_STATUS.time_slip``): sensor time that gyro propagation had to bridge in one
 step because samples were missing (the excess of each gap over one nominal period), accumulated;
@@ -57,6 +62,8 @@ from typing import Callable
 
 import numpy as np
 
+from ads.filters import Outcome
+from ads.flight.statustext import RepeatLimiter
 from ads.samples import Sample, SensorKind
 from ads.telemetry import codec
 
@@ -65,7 +72,8 @@ mavlink = codec.mavlink
 
 _ORDER = {SensorKind.GYRO: 0, SensorKind.MAG: 1, SensorKind.SUN: 2}
 _NAN3 = np.full(3, np.nan)
-
+_REFUSED = (Outcome.GATED, Outcome.INCONSISTENT)     # counted as rejected in ADS_SENSOR_STATUS
+_ACCEPTED = (Outcome.FUSED, Outcome.INITIALIZED)
 SEV_INFO = mavlink.MAV_SEVERITY_INFO
 SEV_NOTICE = mavlink.MAV_SEVERITY_NOTICE
 SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -103,11 +111,15 @@ class FlightLoop:
     reference : object with ``at(t_s) -> (sun_I, mag_I, eclipse)`` (ads.models.environment).
     rawlog : ads.flight.rawlog.RawLog or None.
     wall, cpu : clocks (s): monotonic wall time and process CPU time.
+    on_step : called as ``on_step(filter, step)`` before each gyro step with the state of the
+        step before (all its vector updates included: what the estimate telemetry sends);
+        replay records its estimates there.
     """
 
     def __init__(self, cfg, reader, link, make_filter: Callable, reference, rawlog=None,
                  wall: Callable[[], float] = time.monotonic,
-                 cpu: Callable[[], float] = time.process_time):
+                 cpu: Callable[[], float] = time.process_time,
+                 on_step: Callable | None = None):
         self.cfg = cfg
         self.reader = reader
         self.link = link
@@ -117,6 +129,7 @@ class FlightLoop:
         self.wall = wall
         self.cpu = cpu
         self.filter = make_filter()
+        self.on_step = on_step
         self._q_dy = cfg.filter.q_dy_rad2_s3
         self._forced: str | None = None
         s = cfg.sensors
@@ -150,7 +163,6 @@ class FlightLoop:
         self.t_first = math.nan
         self._last_gyro_t = math.nan
         self._last_valid_sun_t = -math.inf
-        self._sun_invalid_told = False
         # reference cache
         self._ref_t = math.nan
         self._sun_I = _NAN3
@@ -171,6 +183,7 @@ class FlightLoop:
         self._est_period = 1.0 / rates.estimate
         self._status_period = 1.0 / rates.status
         self._hb_period = 1.0 / rates.heartbeat
+        self._texts = RepeatLimiter(cfg.link.statustext_repeat_s)
         self._vec_period = 1.0 / rates.vectors
         self._next_est = -math.inf
         self._next_vec = -math.inf
@@ -319,11 +332,12 @@ class FlightLoop:
         elif kind is SensorKind.MAG:
             if s.valid:
                 self._ref(t)
-                before = f.counters["rejected"]["mag"]
-                f.update_mag(t, s.value, self._mag_I)
-                gated = f.counters["rejected"]["mag"] != before
+                out = f.step(t, mag_B=s.value, mag_I=self._mag_I).mag
+                gated = out in _REFUSED
                 if gated:
                     st.rejected += 1
+                elif out is Outcome.INVALID:
+                    st.invalid += 1
                 v = self.vectors
                 v.mag_B[:] = s.value
                 v.mag_I[:] = self._mag_I
@@ -334,23 +348,21 @@ class FlightLoop:
         else:  # sun head
             if s.valid:
                 self._ref(t)
-                before = f.counters["rejected"]["sun"]
-                f.update_sun(t, s.value, self._sun_I, True)
-                gated = f.counters["rejected"]["sun"] != before
+                out = f.step(t, sun_B=s.value, sun_I=self._sun_I).sun
+                gated = out in _REFUSED
                 if gated:
                     st.rejected += 1
-                else:
+                elif out is Outcome.INVALID:
+                    st.invalid += 1
+                if out in _ACCEPTED:
                     self._last_valid_sun_t = t
-                    self._sun_invalid_told = False
                 self._sun_B_last[:] = s.value
                 self.vectors.sun_rejected = gated
                 self.vectors.sun_id = s.sensor_id
                 self._vec_sun_t = t
             else:
                 st.invalid += 1
-                if t - self._last_valid_sun_t > self._sun_window and not self._sun_invalid_told:
-                    f.update_sun(t, _NAN3, _NAN3, False)
-                    self._sun_invalid_told = True
+                f.step(t, sun_valid=False)      # a head that sees no sun: counted, nothing else
         lat = self.wall() - arrived_wall
         if lat > self._lat_max:
             self._lat_max = lat
@@ -365,6 +377,8 @@ class FlightLoop:
         # (the schedules are grids in sensor time; 1 us of slack absorbs the float sums of
         # sample times, so a 10 Hz estimate lands on every 0.1 s sample, not on alternate ones)
         if f.t_s == f.t_s:
+            if self.on_step is not None:
+                self.on_step(f, self.step)
             if f.t_s >= self._next_est - 1e-6:
                 self._send_estimate()
                 self._next_est = (math.floor(f.t_s / self._est_period + 1e-6) + 1) * self._est_period
@@ -381,7 +395,9 @@ class FlightLoop:
         if not s.valid:
             self._gyro.status.invalid += 1
             return
-        f.propagate(t, s.value, self._tau_B)
+        out = f.step(t, gyro_B=s.value, tau_B=self._tau_B).gyro
+        if out is Outcome.INVALID:
+            self._gyro.status.invalid += 1
         self.lstatus.steps += 1
         self.step += 1
 
@@ -415,10 +431,6 @@ class FlightLoop:
         sev = SEV_CRITICAL if tr.status.kind is not SensorKind.SUN else SEV_WARNING
         self._text(f"{tr.name} silent for {for_s:.1f} s", sev)
         self._update_silent_flags()
-        if self.sun_ids and all(self.tracks[(SensorKind.SUN, i)].silent for i in self.sun_ids):
-            if not self._sun_invalid_told:
-                self.filter.update_sun(self.t_done, _NAN3, _NAN3, False)
-                self._sun_invalid_told = True
         self._send_status(self.t_done)
 
     def _update_silent_flags(self) -> None:
@@ -454,9 +466,17 @@ class FlightLoop:
         self._send_status(t)
 
     def _text(self, text: str, severity: int) -> None:
-        log.log(logging.WARNING if severity <= SEV_WARNING else logging.INFO, "%s", text)
-        if self.link is not None:
-            self.link.send(codec.statustext_message(self.link.mav, text, severity))
+        """Log ``text`` and send it as STATUSTEXT, unless it is a repeat held back by the
+        limiter (then it is logged at debug level, and counted in the next summary)."""
+        self._send_texts(self._texts.admit(text, self.wall()), severity, text)
+
+    def _send_texts(self, texts: list[str], severity: int, held: str | None = None) -> None:
+        if held is not None and held not in texts:
+            log.debug("%s (repeat held back)", held)
+        for t in texts:
+            log.log(logging.WARNING if severity <= SEV_WARNING else logging.INFO, "%s", t)
+            if self.link is not None:
+                self.link.send(codec.statustext_message(self.link.mav, t, severity))
 
     def _send_estimate(self) -> None:
         est = self.filter.estimate()
@@ -510,7 +530,7 @@ class FlightLoop:
             fl |= mavlink.ADS_STATUS_FLAGS_SUN_VALID
         if self._forced:
             fl |= mavlink.ADS_STATUS_FLAGS_MODE_FORCED
-        if getattr(f, "n", 6) == 9:
+        if f.dynamics_active:
             fl |= mavlink.ADS_STATUS_FLAGS_DYNAMICS
         fs.flags = fl
         if self.link is not None:
@@ -568,6 +588,9 @@ class FlightLoop:
 
     def _service(self, now: float) -> None:
         """Wall-clock duties: heartbeat, ground commands, raw-log flush."""
+        summaries = self._texts.due(now)
+        if summaries:
+            self._send_texts(summaries, SEV_NOTICE)
         if self.link is not None:
             if now >= self._next_hb_wall:
                 critical = self._gyro.silent or self._mag.silent or self._stalled
@@ -584,9 +607,22 @@ class FlightLoop:
                 self._text(f"raw log write error ({self.rawlog.errors} so far)", SEV_WARNING)
 
     # ========================================================================== commands
-    def handle_command(self, cmd: codec.Command) -> bool:
-        """Act on one ground command (already authenticated by the link). Returns accepted."""
+    def handle_command(self, cmd: codec.Command) -> int:
+        """Act on one ground command (already authenticated by the link); answer it with
+        COMMAND_ACK. Returns the MAV_RESULT sent, as the common dialect defines them:
+
+        * ``MAV_RESULT_ACCEPTED``: a command of the dialect with valid parameters, executed;
+        * ``MAV_RESULT_DENIED``: a command of the dialect with an invalid parameter (Q_dy not
+          positive and finite, an unknown mode request): retrying it will not work;
+        * ``MAV_RESULT_COMMAND_LONG_ONLY``: a command of the dialect sent as COMMAND_INT;
+        * ``MAV_RESULT_UNSUPPORTED``: a command id this flight software does not know (a GCS's
+          REQUEST_MESSAGE, SET_MESSAGE_INTERVAL, ...).
+
+        Only an accepted command sends the status at once (a refusal changes nothing but a
+        counter, which the next regular status carries).
+        """
         ok = True
+        result = mavlink.MAV_RESULT_ACCEPTED
         if cmd.kind == "reset":
             self._reset_filter()
             self._text("filter reset by ground command", SEV_NOTICE)
@@ -610,17 +646,28 @@ class FlightLoop:
         if ok:
             self.fstatus.cmd_accepted += 1
         else:
+            if cmd.kind in codec.COMMAND_IDS:
+                result = mavlink.MAV_RESULT_DENIED
+                why = f"refused: bad parameter {cmd.value!r}"
+            elif cmd.kind == "command_int" and cmd.command_id in codec.COMMAND_KINDS:
+                result = mavlink.MAV_RESULT_COMMAND_LONG_ONLY
+                why = "refused: send it as COMMAND_LONG"
+            else:
+                result = mavlink.MAV_RESULT_UNSUPPORTED
+                why = "unsupported"
             self.fstatus.cmd_invalid += 1
-            self._text(f"command {cmd.kind} ({cmd.command_id}) refused", SEV_WARNING)
+            self._text(f"command {cmd.command_id} {why}", SEV_WARNING)
         if self.link is not None:
-            self.link.send(codec.command_ack_message(self.link.mav, cmd, ok))
-        self._send_status(self.t_done if self.t_done > -math.inf else 0.0)
-        return ok
+            self.link.send(codec.command_ack_message(self.link.mav, cmd, result))
+        if ok:
+            self._send_status(self.t_done if self.t_done > -math.inf else 0.0)
+        return result
 
     def _apply_q_dy(self) -> None:
+        """The commanded Q_dy into the running filter (it computes the next step with it)."""
         f = self.filter
-        if hasattr(f, "tuning") and hasattr(f.tuning, "q_dy_rad2_s3"):
-            f.tuning = replace(f.tuning, q_dy_rad2_s3=self._q_dy)
+        if f.tuning.q_dy_rad2_s3 != self._q_dy:
+            f.retune(replace(f.tuning, q_dy_rad2_s3=self._q_dy))
 
     def _reset_filter(self) -> None:
         c = self.filter.counters
@@ -635,11 +682,11 @@ class FlightLoop:
         self._apply_q_dy()
         self.filter.force_mode(self._forced)
         self._last_gyro_t = math.nan
-        self._sun_invalid_told = False
         self.step = 0
 
     # ============================================================================ close
     def close(self) -> None:
+        self._send_texts(self._texts.flush(), SEV_NOTICE)   # repeats still held: say how many
         for obj in (self.rawlog, self.link, self.reader):
             close = getattr(obj, "close", None)
             if close is not None:

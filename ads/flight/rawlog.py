@@ -6,7 +6,7 @@ One session directory per run, ``<log.dir>/<UTC start>/``, holding
 * ``can_NNNN.asc`` (or ``.blf``) — every CAN frame as received, through python-can's writers
   (``can.ASCWriter`` / ``can.BLFWriter``), before any decoding, so bad frames are there too;
 * ``serial_NNNN.bin`` — the serial bytes exactly as read (the deframer resynchronises on replay);
-* ``samples_NNNN.csv`` — the decoded samples in the sensor-log CSV contract of DESIGN.md, one row
+* ``samples_NNNN.csv`` — the decoded samples in the sensor-log CSV contract (docs/conventions.md), one row
   per sample (only that sensor's columns filled), with extra columns ``kind, sensor_id, valid,
   seq`` that readers of the contract ignore.
 
@@ -14,8 +14,11 @@ Crash safety: every stream is flushed to the OS at most ``flush_interval_s`` aft
 flight loop calls :meth:`RawLog.tick`), so a ``kill -9`` loses at most that much. Why ASC is the
 default CAN format: it is line-oriented, so a file cut at any point still reads back up to the
 cut. BLF buffers whole compressed containers and writes its header only on close; to keep the
-same guarantee, each flush closes the open container (python-can's ``BLFWriter._flush``, a
-private method: tested in ``tests/ads/test_flight_rawlog.py`` for the pinned python-can range).
+same guarantee, each flush closes the open container and rewrites the file header with the
+measurement's start and stop time (python-can's private ``BLFWriter._flush`` and
+``_write_header``: tested in ``tests/ads/test_flight_rawlog.py`` for the pinned python-can
+range), so a file cut by SIGKILL keeps its frames and their absolute times (ASC has its start
+date in its first lines from the start).
 
 Rotation: a stream whose file reaches ``rotate_bytes`` is closed and the next number opened.
 Write errors (disk full, removed directory) are counted in ``errors`` and never raised: the
@@ -174,6 +177,15 @@ class _CanStream(_Rotating):
         w = self.f
         if self.suffix == ".blf" and hasattr(w, "_flush"):
             w._flush()   # close the open BLF container (see the module docstring)
+            if getattr(w, "start_timestamp", None) is not None and hasattr(w, "_write_header") \
+                    and w.file.seekable():
+                # The file header holds the measurement's start (and stop) time, to which every
+                # frame's time is relative; python-can writes it only in stop(). Rewrite it now,
+                # so a killed process leaves frames with their absolute time.
+                end = w.file.tell()
+                w.file.seek(0)
+                w._write_header(end)
+                w.file.seek(end)
         w.file.flush()
 
     def _close(self):

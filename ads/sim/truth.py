@@ -57,7 +57,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from ads.config import SNUSAT1, suite
+from ads.config import DEG, SNUSAT1, suite
 from ads.models.disturbance import (TABLE2, drag_force, gravity_gradient_B, magnetic_B,
                                     srp_force, surface_torque_B)
 from ads.models.environment import Environment
@@ -68,7 +68,6 @@ from ads.sim.scenarios import SUN_FACES_ALL, Scenario, get_scenario
 
 __all__ = ["SimResult", "simulate", "simulate_batch", "iter_chunks", "sample_stream"]
 
-DEG = math.pi / 180.0
 
 
 @dataclass

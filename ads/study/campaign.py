@@ -212,6 +212,12 @@ def run_tasks(tasks: Sequence[Task], *, workers: int = 1, dask_address: str | No
     tasks = list(tasks)
     if workers < 1:
         raise ValueError(f"workers must be >= 1 (got {workers})")
+    if workers > 1 and len(tasks) > 1 and not dask_address:
+        # compile (or load) the filter core once here, so that the spawned workers load it from
+        # the cache instead of each compiling it
+        from ads.filters import warm_up
+
+        warm_up()
     bar = _Progress(sum(t.cost for t in tasks), desc, progress)
     try:
         if dask_address:

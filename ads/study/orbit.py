@@ -3,8 +3,8 @@
 The ``orbit`` scenario of :mod:`ads.sim.scenarios` (5493 s, conical eclipse at beta ~ 0, the
 grade's five sun heads with the blind zone around -X, IGRF, the four physical torques; gyro
 20 Hz, magnetometer and sun 10 Hz). One run is a long single time series at 20 Hz, which the
-single-run filters of :mod:`ads.filters` (compiled kernels, the flight code itself) do fastest,
-so this study runs them one run at a time (``--runs N`` spreads runs over ``--workers``); the
+single-run filter of :mod:`ads.filters` (the flight code itself, sample by sample) runs well,
+so this study runs it one run at a time (``--runs N`` spreads runs over ``--workers``); the
 batched form is for the many-run campaigns.
 
 Metrics per filter: max and RMS of the attitude error (deg) and of the rate error norm (deg/s)
@@ -26,11 +26,11 @@ from ads.study import batched
 from ads.study.campaign import RunSeed, Task, archive_record, run_tasks
 
 ORBIT_FILTERS = ("conventional", "dynamics", "hybrid")
-DEG = math.pi / 180.0
 
 
 def orbit_task(seed_root: int, run: int, filters: tuple, q_dy: float | None, grade: str,
-               keep_series: bool = True, duration_s: float | None = None) -> dict:
+               keep_series: bool = True, duration_s: float | None = None,
+               consider_mag_bias: bool = True) -> dict:
     """Simulate run ``run`` of the orbit scenario and run each filter over it (single-run).
 
     ``duration_s``: shorten the orbit (tests); None: the scenario's one orbit.
@@ -44,7 +44,7 @@ def orbit_task(seed_root: int, run: int, filters: tuple, q_dy: float | None, gra
     # run_single indexes a run axis: give the single run one.
     sim = _with_run_axis(sim1)
     over = {} if q_dy is None else {"q_dy_rad2_s3": float(q_dy)}
-    tuning = batched.tuning_for(scn, **over)
+    tuning = batched.tuning_for(scn, consider_mag_bias=consider_mag_bias, **over)
     ecl = np.asarray(sim1.eclipse, dtype=bool)
     out = {"t": sim1.t, "eclipse": ecl, "filters": {}}
     for name in filters:
@@ -87,9 +87,11 @@ def _with_run_axis(sim):
 
 
 def run_orbit(n_runs: int = 1, seed_root: int = 2016, filters=ORBIT_FILTERS, q_dy=None,
-              grade: str = "default", workers: int = 1, dask_address=None, progress=True) -> list:
+              grade: str = "default", workers: int = 1, dask_address=None, progress=True,
+              consider_mag_bias: bool = True) -> list:
     tasks = [Task(orbit_task, dict(seed_root=seed_root, run=i, filters=tuple(filters), q_dy=q_dy,
-                                   grade=grade, keep_series=(i == 0)),
+                                   grade=grade, keep_series=(i == 0),
+                                   consider_mag_bias=consider_mag_bias),
                   cost=len(filters) * 109860, label=f"run {i}") for i in range(n_runs)]
     return run_tasks(tasks, workers=workers, dask_address=dask_address, progress=progress,
                      desc="orbit")
@@ -127,7 +129,8 @@ def write_figures(first: dict, out_dir: Path) -> dict:
 def run_cli(args) -> int:
     t0 = time.perf_counter()
     results = run_orbit(args.runs, args.seed, ORBIT_FILTERS, args.q_dy, args.grade, args.workers,
-                        args.dask, progress=not args.no_progress)
+                        args.dask, progress=not args.no_progress,
+                        consider_mag_bias=args.consider_mag_bias)
     elapsed = time.perf_counter() - t0
     summ = summary(results)
     first = results[0]

@@ -19,8 +19,8 @@ filters are causal, so the first L seconds of a long eclipse are an eclipse of l
 reuses one run for the three lengths).
 
 Filters: conventional MEKF (gyro-driven, magnetometer kept), bias-aided (eq. 6), dynamics-aided
-(9-state, eq. 11), hybrid (Fig. 1) and the study's fused gyro+dynamics variant
-(:mod:`ads.study.fused`); the last three at each Q_dy of a small grid.
+(9-state, eq. 11), hybrid (Fig. 1) and the project's fused gyro+dynamics variant (a kind of the
+filter core, ``fused``: docs/filters.md); the last three at each Q_dy of a small grid.
 
 Metric and selection, with the noise stated
 -------------------------------------------
@@ -69,7 +69,7 @@ def _stack(sims: list) -> SimpleNamespace:
 
 
 def regime_task(grade: str, taus: tuple, n_runs: int, seed_root: int, q_grid: tuple,
-                eclipses_s: tuple, progress=None) -> dict:
+                eclipses_s: tuple, progress=None, consider_mag_bias: bool = True) -> dict:
     """One gyro grade and some disturbance amplitudes: simulate, run every filter, return per-run
     eclipse max errors ``{filter: (n_q, n_tau, n_ecl, n_runs)}`` (deg)."""
     from ads.sim.truth import simulate_batch
@@ -82,7 +82,8 @@ def regime_task(grade: str, taus: tuple, n_runs: int, seed_root: int, q_grid: tu
     specs = [(f, tuple(q_grid) if batched.uses_q_dy(f) else (None,)) for f in FILTERS]
     windows = {f"{L:g}": (SUN_S, SUN_S + L) for L in eclipses_s}
     out = batched.evaluate(scns[0], seed_root, range(len(taus) * n_runs), specs,
-                           progress=progress, sim=sim, windows=windows)
+                           progress=progress, sim=sim, windows=windows,
+                           consider_mag_bias=consider_mag_bias)
     res = {}
     for f, _ in specs:
         arr = np.stack([out[f][f"max_deg@{L:g}"] for L in eclipses_s], axis=1)  # (n_q, n_ecl, n)
@@ -93,7 +94,7 @@ def regime_task(grade: str, taus: tuple, n_runs: int, seed_root: int, q_grid: tu
 
 def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=TAUS,
                eclipses_s=ECLIPSES_S, q_grid=Q_GRID, workers: int = 1, dask_address=None,
-               progress: bool = True) -> dict:
+               progress: bool = True, consider_mag_bias: bool = True) -> dict:
     """Run the map; returns ``{"errors": {grade: {filter: (n_q, n_tau, n_ecl, n_runs)}}, ...}``."""
     if n_runs < 2:
         raise ValueError("the regime map needs >= 2 runs per cell (Q_dy chosen on even runs, "
@@ -104,7 +105,8 @@ def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=TAUS,
     halves = [tuple(taus[: (len(taus) + 1) // 2]), tuple(taus[(len(taus) + 1) // 2:])]
     halves = [h for h in halves if h]
     tasks = [Task(regime_task, dict(grade=g, taus=h, n_runs=n_runs, seed_root=seed_root,
-                                    q_grid=tuple(q_grid), eclipses_s=tuple(eclipses_s)),
+                                    q_grid=tuple(q_grid), eclipses_s=tuple(eclipses_s),
+                                    consider_mag_bias=consider_mag_bias),
                   cost=n_cfg * len(h) * n_runs * steps, label=g)
              for g in grades for h in halves]
     t0 = time.perf_counter()
@@ -118,7 +120,8 @@ def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=TAUS,
     errors = {g: {f: np.concatenate(v, axis=1) for f, v in d.items()} for g, d in errors.items()}
     return {"errors": errors, "grades": list(grades), "taus": list(taus),
             "eclipses_s": list(eclipses_s), "q_grid": list(q_grid), "n_runs": n_runs,
-            "seed_root": seed_root, "elapsed_s": time.perf_counter() - t0}
+            "seed_root": seed_root, "consider_mag_bias": consider_mag_bias,
+            "elapsed_s": time.perf_counter() - t0}
 
 
 def _se(d: np.ndarray) -> float:
@@ -250,7 +253,8 @@ def run_cli(args) -> int:
         kw = dict(grades=("default", "low-cost"), taus=(1e-8, 1e-6), eclipses_s=(300.0, 900.0),
                   q_grid=(1e-7, 1e-3))
     res = run_regime(n_runs=args.runs, seed_root=args.seed, workers=args.workers,
-                     dask_address=args.dask, progress=not args.no_progress, **kw)
+                     dask_address=args.dask, progress=not args.no_progress,
+                     consider_mag_bias=args.consider_mag_bias, **kw)
     rows = decide(res)
     return _report(args, res, rows)
 
@@ -259,7 +263,9 @@ def _report(args, res: dict, rows: list) -> int:
     if args.out:
         paths = write_outputs(res, rows, Path(args.out), "ads study " + " ".join(sys.argv[2:]))
         print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
-    print(f"regime: {len(rows)} cells x {res['n_runs']} runs in {res['elapsed_s']:.1f} s",
+    consider = res.get("consider_mag_bias", False)
+    print(f"regime: {len(rows)} cells x {res['n_runs']} runs in {res['elapsed_s']:.1f} s; "
+          f"magnetometer bias {'as consider states (flight configuration)' if consider else 'in R (paper form)'}",
           file=sys.stderr)
     if args.json:
         json.dump({"params": {k: v for k, v in res.items() if k != "errors"}, "cells": rows},

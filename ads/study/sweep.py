@@ -71,18 +71,19 @@ class SweepResult:
 
 
 def sweep_task(tau_Nm: float, seed_root: int, run_indices: tuple, specs: tuple,
-               scenario: dict, progress=None) -> dict:
+               scenario: dict, progress=None, consider_mag_bias: bool = True) -> dict:
     """One task of the sweep: the runs ``run_indices`` at amplitude ``tau_Nm``, every filter spec.
 
     ``specs``: tuple of ``(filter_name, q_dy_tuple)`` (``(None,)`` for a filter without Q_dy).
     Returns ``{filter_name: {"max_deg": (n_q, n), "rms_deg": (n_q, n)}}``.
     """
     return batched.evaluate(scenario=dict(scenario, tau_Nm=tau_Nm), seed_root=seed_root,
-                            run_indices=run_indices, specs=specs, progress=progress)
+                            run_indices=run_indices, specs=specs, progress=progress,
+                            consider_mag_bias=consider_mag_bias)
 
 
 def plan(tau_Nm, q_dy, filters, n_runs: int, seed_root: int, scenario: dict,
-         block_runs: int = 50) -> list[Task]:
+         block_runs: int = 50, consider_mag_bias: bool = True) -> list[Task]:
     """Tasks of a sweep: per tau, the runs cut into blocks of at most ``block_runs``.
 
     A block holds every filter and every Q_dy of its runs (truth simulated once per run). The
@@ -101,20 +102,22 @@ def plan(tau_Nm, q_dy, filters, n_runs: int, seed_root: int, scenario: dict,
         for block in chunks(tuple(range(n_runs)), per_tau):
             tasks.append(Task(sweep_task, dict(tau_Nm=float(tau), seed_root=seed_root,
                                                run_indices=tuple(block), specs=specs,
-                                               scenario=scenario),
+                                               scenario=scenario,
+                                               consider_mag_bias=consider_mag_bias),
                               cost=n_cfg * len(block) * steps, label=f"tau={tau:g}"))
     return tasks
 
 
 def run_sweep(tau_Nm, q_dy, filters=DEFAULT_FILTERS, n_runs: int = 100, seed_root: int = 2016,
               scenario: dict | None = None, workers: int = 1, dask_address: str | None = None,
-              progress: bool = True) -> SweepResult:
+              progress: bool = True, consider_mag_bias: bool = True) -> SweepResult:
     """Run the sweep and gather the per-run metrics (see the module docstring)."""
     scenario = batched.scenario_params(scenario or {"name": "paper-1000s"})
     filters = list(filters)
     for name in filters:
         batched.check_filter_name(name)
-    tasks = plan(tau_Nm, q_dy, filters, n_runs, seed_root, scenario)
+    tasks = plan(tau_Nm, q_dy, filters, n_runs, seed_root, scenario,
+                 consider_mag_bias=consider_mag_bias)
     t0 = time.perf_counter()
     outs = run_tasks(tasks, workers=workers, dask_address=dask_address, progress=progress,
                      desc="sweep")
@@ -123,7 +126,7 @@ def run_sweep(tau_Nm, q_dy, filters=DEFAULT_FILTERS, n_runs: int = 100, seed_roo
                       filters=filters, n_runs=n_runs, elapsed_s=elapsed,
                       params=dict(scenario=scenario, tau_Nm=list(map(float, tau_Nm)),
                                   q_dy=list(map(float, q_dy)), filters=filters, n_runs=n_runs,
-                                  seed_root=seed_root))
+                                  seed_root=seed_root, consider_mag_bias=consider_mag_bias))
     for name in filters:
         n_q = len(res.q_values(name))
         res.max_deg[name] = np.full((len(tau_Nm), n_q, n_runs), np.nan)
@@ -207,13 +210,15 @@ def run_cli(args) -> int:
         scenario["duration_s"] = float(args.duration)
     res = run_sweep(args.tau, args.q_dy, filters, n_runs=args.runs, seed_root=args.seed,
                     scenario=scenario, workers=args.workers, dask_address=args.dask,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, consider_mag_bias=args.consider_mag_bias)
     command = "ads study " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "ads study sweep"
     if args.out:
         paths = write_outputs(res, Path(args.out), command)
         print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     print(f"sweep: {len(res.filters)} filters x {len(res.tau_Nm)} tau x {len(res.q_dy)} Q_dy x "
-          f"{res.n_runs} runs in {res.elapsed_s:.1f} s", file=sys.stderr)
+          f"{res.n_runs} runs in {res.elapsed_s:.1f} s; magnetometer bias "
+          f"{'as consider states (flight configuration)' if args.consider_mag_bias else 'in R (paper form)'}",
+          file=sys.stderr)
     if args.json:
         json.dump({"params": res.params, "elapsed_s": round(res.elapsed_s, 2),
                    "results": res.summary()}, sys.stdout, indent=1)

@@ -103,8 +103,8 @@ def test_nan_measurements_are_skipped_and_counted(capsys, tmp_path, log_path):
 
     rewrite(log_path, bad, poison)
     res = run_json(capsys, bad, "--filter", "hybrid")
-    assert res["nan_skipped"]["gyro"] == 5
-    assert res["nan_skipped"]["mag"] == 3
+    assert res["invalid"]["gyro"] == 5
+    assert res["invalid"]["mag"] == 3
     assert res["steps"] == 3999 - 5
     assert res["max_deg"] < 10
 

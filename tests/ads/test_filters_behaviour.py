@@ -8,7 +8,8 @@ from scipy import stats
 
 from ads import rotations as r
 from ads.config import DEG, suite
-from ads.filters import FILTERS, FilterTuning, make_filter
+from ads.filters import FILTER_KINDS, FilterTuning, Outcome, make_filter
+from ads.filters import core
 from ads.sim.scenarios import get_scenario
 from ads.sim.truth import simulate, simulate_batch
 
@@ -42,7 +43,7 @@ def sunlit():
     return simulate(get_scenario("paper-1000s", duration_s=300.0), seed=11, keep_heads=False)
 
 
-@pytest.mark.parametrize("name", list(FILTERS))
+@pytest.mark.parametrize("name", list(FILTER_KINDS))
 def test_converges_from_30_deg(sunlit, name):
     sim = sunlit
     rng = np.random.default_rng(0)
@@ -77,13 +78,13 @@ def test_outlier_of_20_sigma_is_gated_and_not_fused(sunlit):
     bad = r.rotate(r.quat_from_rotvec(20 * sigma * perp / np.linalg.norm(perp)), sim.mag_B[k])
     q_before, P_before = f.q_ib.copy(), f.P.copy()
     rejected = f.counters["rejected"]["mag"]
-    assert f.update_mag(sim.t[k], bad, sim.mag_I[k]) is False
+    assert f.update_mag(sim.t[k], bad, sim.mag_I[k]) is Outcome.GATED
     assert f.counters["rejected"]["mag"] == rejected + 1
     assert f.estimate().rejected == 1
     np.testing.assert_array_equal(f.q_ib, q_before)
     np.testing.assert_array_equal(f.P, P_before)
     # the genuine sample at the same instant is accepted
-    assert f.update_mag(sim.t[k], sim.mag_B[k], sim.mag_I[k]) is True
+    assert f.update_mag(sim.t[k], sim.mag_B[k], sim.mag_I[k]) is Outcome.FUSED
 
 
 def test_sun_outlier_gated_even_without_the_consistency_check(sunlit):
@@ -99,7 +100,7 @@ def test_sun_outlier_gated_even_without_the_consistency_check(sunlit):
     perp = np.cross(sim.sun_B[k], [0.3, -0.5, 0.8])
     bad = r.rotate(r.quat_from_rotvec(20 * tu.sun_sigma_rad * perp / np.linalg.norm(perp)), sim.sun_B[k])
     q_before = f.q_ib.copy()
-    assert f.update_sun(sim.t[k], bad, sim.sun_I[k]) is False
+    assert f.update_sun(sim.t[k], bad, sim.sun_I[k]) is Outcome.GATED
     assert f.counters["rejected"]["sun"] == 1 and f.counters["sun_inconsistent"] == 0
     np.testing.assert_array_equal(f.q_ib, q_before)
 
@@ -284,7 +285,7 @@ def test_nan_and_out_of_order_samples_are_skipped_and_counted(sunlit):
     f.propagate(sim.t[400], sim.gyro_B[400])
     np.testing.assert_array_equal(f.q_ib, q)
     c = f.counters
-    assert c["nan_skipped"] == {"gyro": 1, "mag": 1, "sun": 1}
+    assert c["invalid"] == {"gyro": 1, "mag": 1, "sun": 1}
     assert c["time_skipped"] == 1
     feed(f, sim, 500, 700)
     assert err_deg(sim, 699, f) < 1.0
@@ -371,24 +372,36 @@ def test_attitude_within_its_own_3_sigma_per_axis_on_a_pass_with_the_consider_bl
 
 
 def test_hybrid_carries_the_consider_cross_covariance_across_the_switch(sunlit):
+    """The 6 <-> 9 switch of the core alone (numpy backend: the core's own functions), in the
+    canonical block layout of :meth:`AttitudeFilter.covariance` (att 0-2, bias 3-5, domega 6-8,
+    magnetometer bias 9-11)."""
     sim = sunlit
-    f = make_filter("hybrid", FilterTuning.from_suite(suite("default", **RATES), consider_mag_bias=True))
+    f = make_filter("hybrid", FilterTuning.from_suite(suite("default", **RATES), consider_mag_bias=True),
+                    backend="numpy")
     feed(f, sim, 0, 1200)
-    C6 = f._Pa[:6, 9:].copy()
-    Pbb = f._Pa[9:, 9:].copy()
+    P = f.covariance()
+    C6 = P[:6, 9:12].copy()
+    Pbb = P[9:12, 9:12].copy()
     assert np.abs(C6[:3]).max() > 0.0
     np.testing.assert_array_equal(Pbb, suite("default").mag.bias_sigma_T ** 2 * np.eye(3))
+    assert f.active_blocks == ("att", "bias", "magb")
+    core.enter_dynamics(f._X, f._XI, f._M, f._PV, False, 0.0, 0.0, 0.0)   # the 6 -> 9 switch
+    assert f.active_blocks == ("att", "bias", "domega", "magb")
+    P = f.covariance()
+    np.testing.assert_array_equal(P[:6, 9:12], C6)
+    np.testing.assert_array_equal(P[6:9, 9:12], C6[3:6])   # C_domega = C_bias
+    # symmetric to rounding: a propagation (la_sandwich) may have been the last operation
+    np.testing.assert_allclose(P[9:12, :9], P[:9, 9:12].T, rtol=1e-13, atol=0)
+    np.testing.assert_array_equal(P[9:12, 9:12], Pbb)
+    assert np.all(np.linalg.eigvalsh(P[:12, :12]) > 0)
     f.force_mode("eclipse")
-    f._enter_dynamics(None)                     # the 6 -> 9 switch alone
-    np.testing.assert_array_equal(f._Pa[:6, 9:], C6)
-    np.testing.assert_array_equal(f._Pa[6:9, 9:], C6[3:6])   # C_domega = C_bias
-    np.testing.assert_array_equal(f._Pa[9:, :9], f._Pa[:9, 9:].T)
-    assert np.all(np.linalg.eigvalsh(f._Pa) > 0)
     feed(f, sim, 1200, 1400)
     f.force_mode(None)
     feed(f, sim, 1400, 1420)
-    assert f.n == 6
-    np.testing.assert_array_equal(f._Pa[6:9, :], 0.0)      # 9 -> 6 drops the DOMEGA rows
-    np.testing.assert_array_equal(f._Pa[9:, 9:], Pbb)      # never estimated
-    assert np.all(np.linalg.eigvalsh(f._Pa[np.ix_(f._ia[6], f._ia[6])]) > 0)
+    assert f.n == 6 and f.active_blocks == ("att", "bias", "magb")
+    P = f.covariance()
+    np.testing.assert_array_equal(P[6:9, :], 0.0)      # 9 -> 6 drops the DOMEGA rows
+    np.testing.assert_array_equal(P[9:12, 9:12], Pbb)      # never estimated
+    live = np.r_[0:6, 9:12]
+    assert np.all(np.linalg.eigvalsh(P[np.ix_(live, live)]) > 0)
     assert f.estimate().P.shape == (6, 6)

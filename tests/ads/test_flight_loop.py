@@ -240,20 +240,86 @@ def test_commands_act(samples, scn):
     loop = make_loop(reader, scn, link=link)
     loop.run(duration_s=10.0)
     assert loop.filter.mode == "sun"
-    assert loop.handle_command(codec.Command("force_mode", "eclipse"))
-    assert loop.handle_command(codec.Command("set_q_dy", 1e-6))
+    R = codec.mavlink
+    ids = codec.COMMAND_IDS
+    assert loop.handle_command(codec.Command("force_mode", "eclipse", ids["force_mode"])) \
+        == R.MAV_RESULT_ACCEPTED
+    assert loop.handle_command(codec.Command("set_q_dy", 1e-6, ids["set_q_dy"])) \
+        == R.MAV_RESULT_ACCEPTED
     loop.run(duration_s=15.0)
     assert loop.filter.mode == "eclipse" and loop.filter.tuning.q_dy_rad2_s3 == 1e-6
     assert loop.fstatus.mode_request == "eclipse" and loop.fstatus.q_dy == 1e-6
-    assert loop.handle_command(codec.Command("reset"))
+    assert loop.handle_command(codec.Command("reset", None, ids["reset"])) == R.MAV_RESULT_ACCEPTED
     assert loop.filter.tuning.q_dy_rad2_s3 == 1e-6 and loop.filter.forced_mode == "eclipse"
-    assert not loop.handle_command(codec.Command("set_q_dy", -1.0))
-    assert not loop.handle_command(codec.Command("unknown", None, 12345))
+    n_status = len(link.of("ADS_FILTER_STATUS"))
+    # the common dialect's results: a bad parameter is DENIED, an unknown id UNSUPPORTED, one
+    # of ours as COMMAND_INT COMMAND_LONG_ONLY; none of them acts or sends a status at once
+    assert loop.handle_command(codec.Command("set_q_dy", -1.0, ids["set_q_dy"])) \
+        == R.MAV_RESULT_DENIED
+    assert loop.handle_command(codec.Command("force_mode", None, ids["force_mode"])) \
+        == R.MAV_RESULT_DENIED
+    assert loop.handle_command(codec.Command("unknown", None, R.MAV_CMD_REQUEST_MESSAGE)) \
+        == R.MAV_RESULT_UNSUPPORTED
+    assert loop.handle_command(codec.Command("command_int", None, ids["reset"])) \
+        == R.MAV_RESULT_COMMAND_LONG_ONLY
+    assert loop.handle_command(codec.Command("command_int", None, R.MAV_CMD_DO_SET_MODE)) \
+        == R.MAV_RESULT_UNSUPPORTED
+    assert len(link.of("ADS_FILTER_STATUS")) == n_status
+    assert loop.filter.tuning.q_dy_rad2_s3 == 1e-6 and loop.filter.forced_mode == "eclipse"
     loop.run(duration_s=25.0)
-    assert loop.fstatus.cmd_accepted == 3 and loop.fstatus.cmd_invalid == 2
+    assert loop.fstatus.cmd_accepted == 3 and loop.fstatus.cmd_invalid == 5
     assert loop.fstatus.resets >= 1
     acks = link.of("COMMAND_ACK")
-    assert [a.result for a in acks] == [0, 0, 0, 2, 2]  # ACCEPTED x3, DENIED x2
+    assert [(a.command, a.result) for a in acks] == [
+        (ids["force_mode"], 0), (ids["set_q_dy"], 0), (ids["reset"], 0), (ids["set_q_dy"], 2),
+        (ids["force_mode"], 2), (R.MAV_CMD_REQUEST_MESSAGE, 3), (ids["reset"], 7),
+        (R.MAV_CMD_DO_SET_MODE, 3)]
+
+
+class PokingGcs(Capture):
+    """A stand-in link whose ground station sends an unsupported command every ``every_s`` of
+    the loop's wall clock (as MAVProxy asks for messages it misses)."""
+
+    def __init__(self, wall, every_s=2.0):
+        super().__init__()
+        self.wall, self.every_s, self.next_s, self.asked = wall, every_s, 0.0, 0
+
+    def poll(self):
+        if self.wall() < self.next_s:
+            return []
+        self.next_s += self.every_s
+        self.asked += 1
+        return [codec.Command("unknown", None, codec.mavlink.MAV_CMD_REQUEST_MESSAGE, 255, 190)]
+
+
+@pytest.mark.parametrize("repeat_s", [10.0, 0.0])
+def test_a_refusal_repeated_every_2_s_is_acked_every_time_and_told_once_per_interval(
+        samples, scn, repeat_s):
+    reader = StreamReader(samples)
+    wall = lambda: reader.now          # noqa: E731 - wall time runs with sensor time (1x)
+    link = PokingGcs(wall)
+    loop = make_loop(reader, scn, link=link, wall=wall,
+                     overrides=[f"link.statustext_repeat_s={repeat_s}"])
+    loop.run(idle_exit_s=None, duration_s=DURATION_S - 1.0)
+    acks = link.of("COMMAND_ACK")
+    assert link.asked >= 19 and len(acks) == link.asked
+    assert {a.result for a in acks} == {codec.mavlink.MAV_RESULT_UNSUPPORTED}
+    told = [t for t in link.texts() if t.startswith(f"command {codec.mavlink.MAV_CMD_REQUEST_MESSAGE}")]
+    if repeat_s == 0:
+        assert len(told) == link.asked
+        return
+    # the first at once, then one summary per 10 s interval with the repeats it held (at 2 s:
+    # 4 in the first interval, which the first request opened, 5 in each after), and at the end
+    # one for those still held: every request is told or counted
+    text = f"command {codec.mavlink.MAV_CMD_REQUEST_MESSAGE} unsupported"
+    assert told[0] == text and len(told) == 1 + (link.asked - 1) // 5
+    assert told[1:-1] == [f"{text} (+4 in 10 s)"] + [f"{text} (+5 in 10 s)"] * (len(told) - 3)
+    n_told = len(told)
+    loop.close()
+    told = [t for t in link.texts() if t.startswith(text)]
+    assert len(told) == n_told + 1
+    held = [int(t.split("(+")[1].split()[0]) for t in told[1:]]
+    assert 1 + sum(held) == link.asked
 
 
 def test_raw_log_errors_are_reported_and_flight_goes_on(samples, scn, tmp_path):

@@ -74,7 +74,7 @@ CHILD = textwrap.dedent("""
     print(log.session, flush=True)
     i = 0
     while True:
-        t = time.monotonic()
+        t = time.time()              # UNIX time, as python-can stamps received frames
         log.can_frame(can.Message(arbitration_id=0x100, data=bytes(8), timestamp=t))
         log.sample(Sample(SensorKind.GYRO, t, np.zeros(3), True, 0, i))
         log.serial_bytes(b"x" * 10)
@@ -90,7 +90,7 @@ def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
                              stdout=subprocess.PIPE, text=True)
     session = child.stdout.readline().strip()
     time.sleep(2.7)
-    t_kill = time.monotonic()
+    t_kill = time.time()
     os.kill(child.pid, signal.SIGKILL)
     child.wait()
     from pathlib import Path
@@ -98,9 +98,11 @@ def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
     s = Path(session)
     sl = read_log(s / "samples_0000.csv")
     assert t_kill - sl.t[-1] <= 1.0, f"CSV lost {t_kill - sl.t[-1]:.2f} s"
-    frames = list(can.LogReader(str(s / f"can_0000.{fmt}")))
+    # python-can's readers, as a CAN tool reads the file: absolute UNIX times (ASC from its
+    # header's date, BLF from its file header, which a killed writer never finished before)
+    kw = {"relative_timestamp": False} if fmt == "asc" else {}
+    frames = list(can.LogReader(str(s / f"can_0000.{fmt}"), **kw))
     assert frames, "no CAN frame survived"
-    # ASC keeps times relative to its first frame: anchor on the first CSV row (same iteration)
-    last = sl.t[0] + (frames[-1].timestamp - frames[0].timestamp)
-    assert t_kill - last <= 1.0, f"{fmt} lost {t_kill - last:.2f} s"
+    assert abs(frames[0].timestamp - sl.t[0]) < 2e-3, (fmt, frames[0].timestamp, sl.t[0])
+    assert 0.0 <= t_kill - frames[-1].timestamp <= 1.0, f"{fmt} lost {t_kill - frames[-1].timestamp:.2f} s"
     assert (s / "serial_0000.bin").stat().st_size > 10 * 200

@@ -1,10 +1,11 @@
-"""The batched (vectorised over runs) filters against the single-run filters, seed by seed.
+"""The study's batch of runs against the single-run filter, seed by seed.
 
 Every filter of the study runs in ONE mixed batch (conventional, bias-aided, dynamics-aided at
-two Q_dy, hybrid) over the same simulated runs; each run is then replayed through the single-run
-filter of :mod:`ads.filters` (compiled kernels, as ``ads estimate`` runs it) and the estimates
-must agree to 1e-9 at every step. The scenario is ``paper-1000s`` shortened to 400 s, so each
-run covers the TRIAD start, 300 s of sun and 100 s after the sun loss (every mode switch).
+two Q_dy, hybrid, fused) over the same simulated runs, with and without the consider block;
+each run is then fed sample by sample through the single-run filter's ``step`` (the flight
+loop's entry) and the estimates must agree to 1e-12 at every step: one core, two faces. The
+scenario is ``paper-1000s`` shortened to 400 s, so each run covers the TRIAD start, 300 s of sun
+and 100 s after the sun loss (every mode switch).
 """
 
 import numpy as np
@@ -19,7 +20,7 @@ SCN = {"name": "paper-1000s", "tau_Nm": 5e-7, "duration_s": 400.0}
 ROOT = 11
 RUNS = (0, 1, 2)
 SPECS = (("conventional", (None,)), ("bias-aided", (None,)), ("dynamics", (1e-9, 1e-3)),
-         ("hybrid", (1e-5,)))
+         ("hybrid", (1e-5,)), ("fused", (1e-7,)))
 
 
 @pytest.fixture(scope="module")
@@ -27,9 +28,10 @@ def sim():
     return simulate_batch(B.make_scenario(SCN), [RunSeed(ROOT, i).sequence() for i in RUNS])
 
 
-@pytest.fixture(scope="module")
-def batch(sim):
-    return B.evaluate(SCN, ROOT, RUNS, SPECS, record=True, sim=sim)
+@pytest.fixture(scope="module", params=[False, True], ids=["plain", "consider"])
+def batch(sim, request):
+    return request.param, B.evaluate(SCN, ROOT, RUNS, SPECS, record=True, sim=sim,
+                                     consider_mag_bias=request.param)
 
 
 def test_batch_simulation_is_the_single_run_simulation(sim):
@@ -42,7 +44,9 @@ def test_batch_simulation_is_the_single_run_simulation(sim):
 
 @pytest.mark.parametrize("name, q_dy", [(n, q) for n, qs in SPECS for q in qs])
 def test_batched_equals_single_run(sim, batch, name, q_dy):
-    tuning = B.tuning_for(SCN) if q_dy is None else B.tuning_for(SCN, q_dy_rad2_s3=q_dy)
+    consider, batch = batch
+    over = {} if q_dy is None else {"q_dy_rad2_s3": q_dy}
+    tuning = B.tuning_for(SCN, consider_mag_bias=consider, **over)
     j = dict(SPECS)[name].index(q_dy)
     res = batch[name]
     for r in range(len(RUNS)):
@@ -51,9 +55,9 @@ def test_batched_equals_single_run(sim, batch, name, q_dy):
         ok = np.isfinite(q1[:, 0])
         assert ok.sum() > 3900 and np.array_equal(ok, np.isfinite(qb[:, 0]))
         # q and -q are one attitude; compare the rotation between them and the components.
-        assert np.max(attitude_error_angle(q1[ok], qb[ok])) < 1e-9
-        np.testing.assert_allclose(qb[ok], q1[ok], atol=1e-9, rtol=0)
-        np.testing.assert_allclose(wb[ok], w1[ok], atol=1e-9, rtol=0)
+        assert np.max(attitude_error_angle(q1[ok], qb[ok])) < 1e-12
+        np.testing.assert_allclose(qb[ok], q1[ok], atol=1e-12, rtol=0)
+        np.testing.assert_allclose(wb[ok], w1[ok], atol=1e-12, rtol=0)
         e1 = np.degrees(attitude_error_angle(sim.q_ib[r], q1[ok]))
         assert np.max(e1[sim.eclipse[r][ok]]) == pytest.approx(res["max_deg"][j, r], abs=1e-9)
         assert f.counters["resets"] == res["resets"][j, r]
@@ -61,31 +65,37 @@ def test_batched_equals_single_run(sim, batch, name, q_dy):
 
 
 def test_filters_differ_so_the_comparison_means_something(batch):
+    consider, batch = batch
     m = {n: batch[n]["max_deg"] for n, _ in SPECS}
     assert not np.allclose(m["conventional"][0], m["bias-aided"][0])
     assert not np.allclose(m["dynamics"][0], m["dynamics"][1])   # Q_dy matters
     assert batch["bias-aided"]["rejected"].sum() > 0              # its eq.-(6) aid gets gated
 
 
+def test_the_consider_block_changes_the_study(sim):
+    on = B.evaluate(SCN, ROOT, RUNS, SPECS[:1], sim=sim, consider_mag_bias=True)
+    off = B.evaluate(SCN, ROOT, RUNS, SPECS[:1], sim=sim, consider_mag_bias=False)
+    assert not np.allclose(on["conventional"]["max_deg"], off["conventional"]["max_deg"])
+
+
 def test_unknown_filter_and_bad_q_dy_raise():
+    from ads.filters import BatchedFilter
+
     tu = B.tuning_for(SCN)
-    with pytest.raises(ValueError, match="no batched form"):
-        B.BatchedFilter("kalman", tu, 2)
+    with pytest.raises(ValueError, match="unknown filter"):
+        BatchedFilter("kalman", tu, 2)
     with pytest.raises(ValueError, match="q_dy"):
-        B.BatchedFilter("dynamics", tu, 2, q_dy=[-1.0, 1.0])
+        BatchedFilter("dynamics", tu, 2, q_dy=[-1.0, 1.0])
 
 
-def test_a_broken_run_is_retired_not_fatal(sim):
-    """A run whose covariance turns non-finite is frozen and counted; the others go on."""
-    f = B.BatchedFilter("dynamics", B.tuning_for(SCN), 3)
-    for k in range(25):
-        B._feed(f, sim, k, 1)
-    f.P[1, 0, 0] = np.nan
-    for k in range(25, 60):
-        B._feed(f, sim, k, 1)
-    assert f.dead.tolist() == [False, True, False]
-    assert np.all(np.isfinite(f.q_ib[[0, 2]])) and np.all(np.isfinite(f.P[[0, 2]]))
-    ref = B.BatchedFilter("dynamics", B.tuning_for(SCN), 3)
-    for k in range(60):
-        B._feed(ref, sim, k, 1)
-    np.testing.assert_allclose(f.q_ib[[0, 2]], ref.q_ib[[0, 2]], atol=1e-12)
+def test_a_stuck_gyro_axis_in_a_batch_is_handled_as_in_flight(sim):
+    """The batch runs the flight's stuck-axis handling (the old batched mirror refused such
+    data): an axis frozen for 60 s is flagged in the runs that have it, and only there."""
+    import copy
+
+    s2 = copy.copy(sim)
+    g = np.array(sim.gyro_B)
+    g[1, 1000:1600, 2] = g[1, 1000, 2]
+    s2.gyro_B = g
+    res = B.evaluate(SCN, ROOT, RUNS, (("hybrid", (None,)),), sim=s2)
+    assert res["hybrid"]["stuck_events"][0].tolist() == [0, 1, 0]

@@ -49,7 +49,10 @@ def test_any_run_reruns_alone_from_the_archive(tmp_path):
     from ads.sim.truth import simulate_batch
     sim = simulate_batch(B.make_scenario(scn), [seq])
     q_dy = rec["params"]["q_dy"][1]
-    q, *_ = B.run_single("dynamics", B.tuning_for(scn, q_dy_rad2_s3=q_dy), sim, 0)
+    consider = rec["params"]["consider_mag_bias"]
+    assert consider is True                     # the flight configuration is the default
+    q, *_ = B.run_single("dynamics", B.tuning_for(scn, consider_mag_bias=consider,
+                                                  q_dy_rad2_s3=q_dy), sim, 0)
     err = np.degrees(attitude_error_angle(sim.q_ib[0], q))
     archived = rec["results"]["per_run"]["dynamics"]["max_deg"][0][1][1]
     assert np.nanmax(err[sim.eclipse[0]]) == pytest.approx(archived, abs=1e-5)

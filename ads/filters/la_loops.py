@@ -1,0 +1,248 @@
+"""The filter core's linear-algebra primitives as loops (compiled with Numba: the fast path).
+
+Same contracts as :mod:`ads.filters.la_numpy`: every primitive works on the leading ``n x n``
+(``n = XI[I_N]``) of the ``NP x NP`` work matrices of ``M`` (:data:`ads.filters.layout.MATS`),
+in place; nothing allocates. The loops run over contiguous rows (``i, k, j`` order) so that the
+compiler can vectorise them, and skip the structural zeros of the transition and of H. Compiled together with :mod:`ads.filters.core` by
+:mod:`ads.filters.backend`; as plain Python they are correct but slow (tests only).
+"""
+
+from __future__ import annotations
+
+import math
+
+from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, NP, V_DX,
+                                V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
+
+__all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_nis",
+           "la_solve_dx", "la_dx", "la_joseph", "la_cov_finite", "la_copy_cov", "la_save",
+           "la_restore"]
+
+
+def la_zero(M, which, m):
+    A = M[which]
+    for i in range(m):
+        for j in range(m):
+            A[i, j] = 0.0
+
+
+def la_identity(M, which, XI):
+    A = M[which]
+    n = XI[I_N]
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = 0.0
+        A[i, i] = 1.0
+
+
+def la_zero_rows(M, which, k, XI):
+    A = M[which]
+    n = XI[I_N]
+    for r in range(k):
+        for j in range(n):
+            A[r, j] = 0.0
+
+
+def _mul_sparse_left(A, B, C, n):
+    """C[:n, :n] = A B with A sparse (rows of the transition or of I - K H): i-k-j order, the
+    zeros of A skipped, contiguous inner loop."""
+    for i in range(n):
+        for j in range(n):
+            C[i, j] = 0.0
+        for k in range(n):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    C[i, j] += a * B[k, j]
+
+
+def la_sandwich(M, XI):
+    """``P <- Phi P Phi^T + Q``: T = Phi P, then P = Phi T^T (symmetric: the upper triangle is
+    computed and mirrored; Q symmetrised). The zeros of Phi are skipped."""
+    P = M[M_P]
+    Phi = M[M_PHI]
+    Q = M[M_Q]
+    T = M[M_T]
+    n = XI[I_N]
+    _mul_sparse_left(Phi, P, T, n)
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                f = Phi[i, k]
+                if f != 0.0:
+                    acc += f * T[j, k]
+            v = acc + 0.5 * (Q[i, j] + Q[j, i])
+            P[i, j] = v
+            P[j, i] = v
+
+
+def la_gain(M, XI, k):
+    """Gain of the ``k`` rows of H (see la_numpy.la_gain); K, S and S^-1 kept in M."""
+    P = M[M_P]
+    H = M[M_H]
+    K = M[M_K]
+    S = M[M_S]
+    V = M[M_VEC]
+    n = XI[I_N]
+    # P H^T into K[:, 3:3+k] (kept for the Joseph update): sum_j P[i, j] H[r, j], zeros skipped
+    for i in range(n):
+        for r in range(k):
+            K[i, 3 + r] = 0.0
+    for r in range(k):
+        for j in range(n):
+            h = H[r, j]
+            if h != 0.0:
+                for i in range(n):
+                    K[i, 3 + r] += P[i, j] * h
+    # S = H P H^T + R, symmetrised
+    for r in range(k):
+        for s in range(k):
+            acc = 0.0
+            for j in range(n):
+                h = H[r, j]
+                if h != 0.0:
+                    acc += h * K[j, 3 + s]
+            S[r, s] = acc
+        S[r, r] += V[V_R, r]
+    for r in range(k):
+        for s in range(r + 1, k):
+            v = 0.5 * (S[r, s] + S[s, r])
+            S[r, s] = v
+            S[s, r] = v
+    # S^-1 by the adjugate into S[:k, 3:3+k]
+    if k == 1:
+        S[0, 3] = 1.0 / S[0, 0]
+    elif k == 2:
+        a_, b_, c_, d_ = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+        det = a_ * d_ - b_ * c_
+        S[0, 3] = d_ / det
+        S[0, 4] = -b_ / det
+        S[1, 3] = -c_ / det
+        S[1, 4] = a_ / det
+    else:
+        a_, b_, c_ = S[0, 0], S[0, 1], S[0, 2]
+        d_, e_, f_ = S[1, 0], S[1, 1], S[1, 2]
+        g_, h_, i_ = S[2, 0], S[2, 1], S[2, 2]
+        A = e_ * i_ - f_ * h_
+        B = c_ * h_ - b_ * i_
+        C = b_ * f_ - c_ * e_
+        D = f_ * g_ - d_ * i_
+        E = a_ * i_ - c_ * g_
+        F = c_ * d_ - a_ * f_
+        G = d_ * h_ - e_ * g_
+        Hh = b_ * g_ - a_ * h_
+        I_ = a_ * e_ - b_ * d_
+        det = a_ * A + b_ * D + c_ * G
+        S[0, 3] = A / det
+        S[0, 4] = B / det
+        S[0, 5] = C / det
+        S[1, 3] = D / det
+        S[1, 4] = E / det
+        S[1, 5] = F / det
+        S[2, 3] = G / det
+        S[2, 4] = Hh / det
+        S[2, 5] = I_ / det
+    # K = P H^T S^-1 with the consider rows zeroed
+    for i in range(n):
+        km = V[V_KMASK, i]
+        p0 = K[i, 3]
+        p1 = K[i, 4] if k > 1 else 0.0
+        p2 = K[i, 5] if k > 2 else 0.0
+        for s in range(k):
+            v = p0 * S[0, 3 + s]
+            if k > 1:
+                v += p1 * S[1, 3 + s]
+            if k > 2:
+                v += p2 * S[2, 3 + s]
+            K[i, s] = v * km
+
+
+def la_nis(M, k):
+    V = M[M_VEC]
+    S = M[M_S]
+    acc = 0.0
+    for r in range(k):
+        row = 0.0
+        for s in range(k):
+            row += S[r, 3 + s] * V[V_Y, s]
+        acc += V[V_Y, r] * row
+    return acc
+
+
+def la_solve_dx(M, XI, k):
+    V = M[M_VEC]
+    K = M[M_K]
+    n = XI[I_N]
+    for i in range(n):
+        acc = 0.0
+        for r in range(k):
+            acc += K[i, r] * V[V_Y, r]
+        V[V_DX, i] = acc
+    for i in range(n, NP):
+        V[V_DX, i] = 0.0
+    return V[V_DX]
+
+
+def la_dx(M):
+    return M[M_VEC][V_DX]
+
+
+def la_joseph(M, XI, k):
+    """The Joseph update ``(I - K H) P (I - K H)^T + K R K^T`` of the last gain, expanded:
+    ``P - K (P H^T)^T - (P H^T) K^T + (K S) K^T`` with ``S = H P H^T + R`` (the same matrix for
+    any gain, the consider one included; a third of the products). Upper triangle computed and
+    mirrored. ``K S`` goes into the scratch matrix T (the transition is kept: its structure is
+    reused by the next step)."""
+    P = M[M_P]
+    K = M[M_K]
+    S = M[M_S]
+    G = M[M_T]
+    n = XI[I_N]
+    for i in range(n):
+        for s in range(k):
+            acc = 0.0
+            for r in range(k):
+                acc += K[i, r] * S[r, s]
+            G[i, s] = acc
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for r in range(k):
+                acc += G[i, r] * K[j, r] - K[i, r] * K[j, 3 + r] - K[i, 3 + r] * K[j, r]
+            v = P[i, j] + acc
+            P[i, j] = v
+            P[j, i] = v
+
+
+def la_cov_finite(M, XI):
+    P = M[M_P]
+    n = XI[I_N]
+    acc = 0.0
+    for i in range(n):
+        for j in range(n):
+            acc += P[i, j] * 0.0
+    return acc == 0.0      # 0 * x is NaN exactly when x is NaN or infinite
+
+
+def la_copy_cov(M, dst, src, n):
+    """``M[dst][:n, :n] = M[src][:n, :n]`` (beyond the packed state nothing is read)."""
+    A = M[dst]
+    B = M[src]
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = B[i, j]
+
+
+def la_save(X, XI):
+    for i in range(X_BAK):
+        X[X_BAK + i] = X[i]
+    for i in range(XI_BAK):
+        XI[XI_BAK + i] = XI[i]
+
+
+def la_restore(X, XI):
+    for i in range(X_BAK):
+        X[i] = X[X_BAK + i]
+    for i in range(XI_BAK):
+        XI[i] = XI[XI_BAK + i]
