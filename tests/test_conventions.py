@@ -76,7 +76,7 @@ def test_every_csv_kind_reads_with_the_documented_line_and_not_without_it(writte
 
 
 def test_the_documented_columns_are_the_written_ones(written):
-    from ads.commands.estimate import ESTIMATE_COLUMNS
+    from ads.estimation import ESTIMATE_COLUMNS
 
     assert _doc_columns("The estimate output") == list(ESTIMATE_COLUMNS)
     est = pd.read_csv(written["estimate"], comment="#")

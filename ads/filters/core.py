@@ -53,11 +53,11 @@ from ads.filters.layout import (  # the named offsets of every packed array
     C_REJ_G, C_REJ_M, C_REJ_S, C_RESETS, C_SPIKES, C_STEPS, C_STUCK, C_SUNINC, C_SWITCH,
     C_TIMESKIP, E_ATT, E_BIAS, E_DOMEGA, I_ACTIVE, I_AID, I_CONSEC, I_CONSECG, I_FORCED,
     I_GYROLOST, I_HASG, I_INIT, I_MODE, I_N, I_NSTUCK, I_OUT_G, I_OUT_M, I_OUT_S, I_PENDING,
-    I_PHISTRUCT, I_POSMAGB, I_SAME, I_SPIKE, I_STEPDOF, I_STEPFUSED, I_STEPREJ, I_STUCK,
+    I_PHISTRUCT, I_POSMAGB, I_RELEARN, I_SAME, I_SPIKE, I_STEPDOF, I_STEPFUSED, I_STEPREJ, I_STUCK,
     I_STUCKN, I_SUNFLAG, M_H, M_P, M_PBAK, M_PHI, M_Q, M_T, M_VEC, NP, N_BLOCKS, O_FLAGGED,
     O_FUSED, O_GAP, O_GATED, O_HELD, O_INCONSISTENT, O_INITIALIZED, O_INVALID, O_NONE,
     O_NUMERIC, O_PROPAGATED, O_STALE, P_ARW2, P_BIASAID, P_CONSIDER, P_CONSW, P_DIPEST,
-    P_DIPRW2, P_DIPSIG, P_DIVCONS, P_DYNECL, P_DYNSUN, P_FDIR, P_FDIRH, P_FDIRK, P_FDIRSPIKE,
+    P_DIPRW2, P_DIPSIG, P_DIVCONS, P_DYNECL, P_DYNSUN, P_FDIR, P_FDIRH, P_FDIRK, P_FDIRLEARN, P_FDIRSPIKE,
     P_GATE1, P_GATE2, P_GATE3, P_GRANGE, P_GYROATTECL, P_GYROATTSUN, P_GYROTO, P_IEKFMAX,
     P_IEKFTHR, P_J, P_JINV, P_MAGBEST, P_MAGBRW2, P_MAGBSIG, P_MAGSIG, P_MAXGAP, P_MAXSUB,
     P_MAXTIME, P_MODEDYN, P_MRANGE, P_P0ATT, P_P0BIAS, P_P0DW, P_PAIRW, P_QDY, P_REINIT,
@@ -1187,10 +1187,15 @@ def fdir_screen(X, XI, M, PV, dt, gx, gy, gz, tx, ty, tz):
             continue
         gi = gx if i == 0 else (gy if i == 1 else gz)
         wi = px if i == 0 else (py if i == 1 else pz)
+        if XI[I_RELEARN + i] > 0:
+            # after a jump the axis' samples are used as they come: eq. (7) re-learns the bias
+            XI[I_RELEARN + i] -= 1
+            continue
         b = E_BIAS + i
         w = E_DOMEGA + i
         s2 = P[b, b] - 2.0 * P[b, w] + P[w, w] + PV[P_RGYRO] + PV[P_QDY] * dt
-        z = (gi - X[X_BIAS + i] - wi) / math.sqrt(s2) if s2 > 0.0 else 0.0
+        r = gi - X[X_BIAS + i] - wi
+        z = r / math.sqrt(s2) if s2 > 0.0 else 0.0
         use = gi
         if abs(z) > spk:
             XI[I_SPIKE + i] = 1
@@ -1200,13 +1205,19 @@ def fdir_screen(X, XI, M, PV, dt, gx, gy, gz, tx, ty, tz):
         hi = max(0.0, X[X_CUSUMHI + i] + zc - k)
         lo = max(0.0, X[X_CUSUMLO + i] - zc - k)
         if hi > h or lo > h:
+            # a bias jump: the bias variance re-opened to cover the step seen (at least its
+            # prior), the axis left unscreened for fdir_relearn_s while eq. (7) learns it
+            if XI[I_SPIKE + i]:
+                XI[C_SPIKES] -= 1        # the sample is good: the bias moved
             XI[C_BIASJUMPS] += 1
-            p0 = PV[P_P0BIAS] * PV[P_P0BIAS]
-            if P[b, b] < p0:
-                P[b, b] = p0
+            v = max(PV[P_P0BIAS] * PV[P_P0BIAS], r * r)
+            if P[b, b] < v:
+                P[b, b] = v
             hi = 0.0
             lo = 0.0
-            XI[I_SPIKE + i] = 0          # the sample is good: the bias moved; learn it
+            XI[I_SPIKE + i] = 0
+            if X[X_DTNOM] > 0.0:
+                XI[I_RELEARN + i] = int(PV[P_FDIRLEARN] / X[X_DTNOM])
             use = gi
         X[X_CUSUMHI + i] = hi
         X[X_CUSUMLO + i] = lo

@@ -219,6 +219,8 @@ ISTATE = Layout("istate", [
     ("stuck", 3), ("same", 3), ("stuck_n", 1), ("n_stuck", 1),
     ("gyro_lost", 1),           # no usable gyro sample for gyro_timeout_s: dynamics alone
     ("spike", 3),               # the axis' current sample was a spike (replaced this step)
+    ("relearn", 3),             # gyro samples left in which the axis re-learns its bias after a
+                                # detected jump (not screened for spikes meanwhile)
     ("n", 1),                   # dimension of the active error state (estimated + consider)
     ("phi_struct", 1),          # which transition/noise structure M_PHI and M_Q hold (0: none)
     ("pos_magb", 1),            # position of the magnetometer-bias block (-1: inactive)
@@ -231,7 +233,7 @@ XI_BAK = ISTATE.size
 NXI = 2 * ISTATE.size
 (I_INIT, I_ACTIVE, I_MODE, I_FORCED, I_SUNFLAG, I_PENDING, I_CONSEC, I_CONSECG, I_HASG, I_AID,
  I_STUCK,
- I_SAME, I_STUCKN, I_NSTUCK, I_GYROLOST, I_SPIKE, I_N, I_PHISTRUCT, I_POSMAGB, I_OUT_G, I_OUT_M, I_OUT_S, I_STEPREJ, I_STEPFUSED,
+ I_SAME, I_STUCKN, I_NSTUCK, I_GYROLOST, I_SPIKE, I_RELEARN, I_N, I_PHISTRUCT, I_POSMAGB, I_OUT_G, I_OUT_M, I_OUT_S, I_STEPREJ, I_STEPFUSED,
  I_STEPDOF, I_CNT) = (ISTATE.offset(f) for f in ISTATE.fields)
 (C_STEPS, C_FUSED, C_RESETS, C_STUCK, C_SUNINC, C_TIMESKIP, C_SWITCH, C_ITER, C_REJ_S, C_REJ_M,
  C_REJ_G, C_INV_S, C_INV_M, C_INV_G, C_NUMERIC, C_GAPS, C_MODELRESTART, C_SPIKES, C_BIASJUMPS,
@@ -263,6 +265,7 @@ PARAMS = Layout("params", [
     ("fdir", 1),                     # 1: gyro fault detection, isolation and recovery
     ("fdir_spike", 1),               # |normalised residual| above this: a spike
     ("fdir_cusum_h", 1), ("fdir_cusum_k", 1),  # CUSUM threshold and drift (normalised units)
+    ("fdir_relearn", 1),             # s: an axis re-learns its bias this long after a jump
     ("gyro_timeout", 1),             # no usable gyro for this long: the gyro is lost, s
     # filter kind (0/1): which mode runs when; see ads.filters.FILTER_KINDS
     ("dyn_in_sun", 1), ("dyn_in_eclipse", 1), ("bias_aid", 1),
@@ -274,7 +277,7 @@ PARAMS = Layout("params", [
  P_P0DW, P_GATE1, P_GATE2, P_GATE3, P_SUNTO, P_PAIRW, P_SUNMAGTOL, P_CONSW, P_STUCKW, P_STUCKSIG,
  P_DIVCONS, P_SIGLIM, P_REINIT, P_MAXSUB, P_IEKFTHR, P_IEKFMAX, P_GRANGE, P_MRANGE, P_MAXGAP,
  P_MAXTIME, P_MAGBEST, P_MAGBRW2, P_DIPEST, P_DIPSIG, P_DIPRW2, P_FDIR, P_FDIRSPIKE, P_FDIRH,
- P_FDIRK, P_GYROTO,
+ P_FDIRK, P_FDIRLEARN, P_GYROTO,
  P_DYNSUN, P_DYNECL, P_BIASAID, P_GYROATTSUN, P_GYROATTECL, P_STUCKDYN, P_MODEDYN,
  P_CONSIDER) = (PARAMS.offset(f) for f in PARAMS.fields)
 

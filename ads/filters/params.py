@@ -145,6 +145,7 @@ def pack_params(tuning: FilterTuning, kind: str, spacecraft: SpacecraftSpec = SN
     put("fdir_spike", t.fdir_spike_sigma)
     put("fdir_cusum_h", t.fdir_cusum_h)
     put("fdir_cusum_k", t.fdir_cusum_k)
+    put("fdir_relearn", t.fdir_relearn_s)
     put("gyro_timeout", t.gyro_timeout_s)
     if t.gyro_fdir:
         put("stuck_window", min(t.stuck_window_s, t.fdir_stuck_s))

@@ -95,7 +95,9 @@ class FilterTuning:
         residual (normalised by its predicted sigma) and the raw samples: an axis whose
         residual exceeds ``fdir_spike_sigma`` for one sample is a spike (the sample's axis is
         replaced by the model); a CUSUM of the residual beyond ``fdir_cusum_h`` (drift
-        ``fdir_cusum_k``) is a bias jump (the axis' bias is re-learnt); an axis bit-identical
+        ``fdir_cusum_k``) is a bias jump (the axis' bias variance re-opened to cover the step, the
+        axis used unscreened for ``fdir_relearn_s`` while eq. (7) learns the new bias); an axis
+        bit-identical
         for ``fdir_stuck_s`` is stuck (replaced by the model until it moves). The hybrid runs
         its rate model in the sun too when this is on.
         ``gyro_timeout_s``: no usable gyro sample for this long: the gyro is lost; filters with a
@@ -140,6 +142,7 @@ class FilterTuning:
     fdir_cusum_h: float = 12.0
     fdir_cusum_k: float = 1.0
     fdir_stuck_s: float = 0.4
+    fdir_relearn_s: float = 2.0
     gyro_timeout_s: float = 0.5
 
     def __post_init__(self):
@@ -147,7 +150,7 @@ class FilterTuning:
                      "p0_att_rad", "p0_bias_rad_s", "p0_domega_rad_s", "sun_timeout_s",
                      "max_substep_s", "reinit_att_sigma_rad", "gyro_range_rad_s", "mag_range_T",
                      "max_gap_s", "max_time_s", "sigma_att_limit_rad", "dipole_sigma_A_m2",
-                     "fdir_spike_sigma", "fdir_cusum_h", "fdir_cusum_k", "fdir_stuck_s",
+                     "fdir_spike_sigma", "fdir_cusum_h", "fdir_cusum_k", "fdir_stuck_s", "fdir_relearn_s",
                      "gyro_timeout_s", "stuck_window_s", "pair_window_s",
                      "iekf_threshold_rad"):
             v = getattr(self, name)

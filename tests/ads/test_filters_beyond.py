@@ -1,0 +1,280 @@
+"""The estimation beyond the paper (docs/filters.md): dipole and magnetometer-bias states, gyro
+FDIR, gyro-less mode. Jacobians against finite differences of the core's own propagation,
+fault latencies on the truth simulator, consistency (NEES) against chi-square bounds."""
+
+import copy
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from ads import rotations as r
+from ads.config import suite
+from ads.filters import FilterTuning, core, make_filter
+from ads.filters.layout import (I_ACTIVE, I_N, STATE, X_BIAS, X_DIP, X_Q, X_WDY,
+                                block_position)
+from ads.sim.scenarios import get_scenario
+from ads.sim.truth import simulate, simulate_batch
+from ads.study.batched import resolve, tuning_for
+
+RATES = dict(gyro=10, mag=1, sun=1)      # paper-1000s sensor rates
+
+
+def step_all(f, sim, k, gyro=None, run=None):
+    """Row ``k`` of a SimResult into ``f.step`` (the flight loop's entry)."""
+    pick = (lambda a: a) if run is None else (lambda a: a[run])
+    g = pick(sim.gyro_B)[k] if gyro is None else gyro
+    S, SI = pick(sim.sun_B)[k], pick(sim.sun_I)[k]
+    sun = bool(sim.sun_row[k]) and bool(np.all(np.isfinite(S)))
+    mag = bool(sim.mag_row[k])
+    return f.step(float(sim.t[k]), gyro_B=g, mag_B=pick(sim.mag_B)[k] if mag else None,
+                  mag_I=pick(sim.mag_I)[k] if mag else None, sun_B=S if sun else None,
+                  sun_I=SI if sun else None, sun_valid=sun or not sim.sun_row[k])
+
+
+# --- the dipole's transition against finite differences -----------------------------------------
+def _mcopy(M):
+    """A deep copy of the numpy backend's matrices (its view cache rebuilt on the copy)."""
+    Mc = copy.deepcopy(M)
+    for key in [key for key in Mc[-1] if isinstance(key, int)]:
+        del Mc[-1][key]
+    return Mc
+
+
+def test_dynamics_transition_with_dipole_states_is_the_finite_difference_of_the_propagation():
+    """Phi of one dynamics step with the dipole states (F_wm, F_wa, Phi_am: the torque
+    m x B_B's sensitivities) against central differences of the core's own nominal propagation:
+    perturb the state by the error-state convention (ads.filters.layout.ERR), propagate both,
+    read the propagated difference back. A sign error in any block is a 200 % error; the
+    first-order discretisation leaves a few %."""
+    sim = simulate(get_scenario("paper-1000s", duration_s=60.0), seed=3, keep_heads=False)
+    f = make_filter("hybrid", FilterTuning.from_suite(suite("default", **RATES),
+                                                      estimate_dipole=True), backend="numpy")
+    for k in range(300):
+        step_all(f, sim, k)
+    X, XI, M, PV = f._X, f._XI, f._M, f._PV
+    assert f.active_blocks == ("att", "bias", "domega", "dipole")
+    X[STATE.slice("dipole_B")] = [0.05, -0.03, 0.02]          # A m^2
+    X[STATE.slice("field_I")] = [2e-5, -3e-5, 1.5e-5]         # T
+    X[STATE.slice("omega_dy_B")] = [0.02, -0.05, 0.03]        # rad/s
+    n = int(XI[I_N])
+    pd = block_position(int(XI[I_ACTIVE]), 4)
+    assert (n, pd) == (12, 9)
+    dt, tau = 0.05, (1e-6, -2e-6, 5e-7)
+
+    def prop(Xc, Mc):
+        core.prop_dyn(Xc, list(XI), Mc, PV, dt, *tau)
+
+    def error(Xp, Xa):
+        Xp, Xa = np.asarray(Xp, float), np.asarray(Xa, float)
+        e = np.zeros(n)
+        e[0:3] = r.small_angle_error(Xp[X_Q:X_Q + 4], Xa[X_Q:X_Q + 4])
+        e[3:6] = Xp[X_BIAS:X_BIAS + 3] - Xa[X_BIAS:X_BIAS + 3]
+        e[6:9] = Xa[X_WDY:X_WDY + 3] - Xp[X_WDY:X_WDY + 3]      # domega = est - true
+        e[9:12] = Xp[X_DIP:X_DIP + 3] - Xa[X_DIP:X_DIP + 3]
+        return e
+
+    Xa, Ma = list(X), _mcopy(M)
+    prop(Xa, Ma)
+    Phi = np.array(Ma[core.M_PHI][:n, :n])
+    scale = np.r_[[1e-4] * 3, [1e-6] * 3, [1e-5] * 3, [1e-3] * 3]
+    J = np.zeros((n, n))
+    for j in range(n):
+        side = []
+        for s in (1.0, -1.0):
+            dx = np.zeros(n)
+            dx[j] = s * scale[j]
+            Xp = list(X)
+            core.apply_correction(Xp, XI, M, dx)
+            prop(Xp, _mcopy(M))
+            side.append(error(Xp, Xa))
+        J[:, j] = (side[0] - side[1]) / (2 * scale[j])
+    blocks = {"att": slice(0, 3), "bias": slice(3, 6), "domega": slice(6, 9), "dipole": slice(9, 12)}
+    for rn, rs in blocks.items():
+        for cn, cs in blocks.items():
+            ref = np.abs(J[rs, cs]).max()
+            if ref == 0.0:
+                assert np.abs(Phi[rs, cs]).max() < 1e-12, (rn, cn)
+                continue
+            assert np.abs(Phi[rs, cs] - J[rs, cs]).max() <= 0.05 * ref, (rn, cn, J[rs, cs],
+                                                                       Phi[rs, cs])
+    # the dipole's own blocks are there and not negligible
+    assert np.abs(Phi[6:9, 9:12]).max() > 1e-5
+    assert np.abs(Phi[0:3, 9:12]).max() > 1e-7
+
+
+# --- gyro FDIR on a pass -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pass300():
+    """300 s of the ``pass`` scenario (20 Hz gyro, physical torques): sun to 119.85 s, then
+    eclipse."""
+    return simulate(get_scenario("pass", duration_s=300.0), seed=5, keep_heads=False)
+
+
+def fly(name, sim, inject=None, watch=()):
+    """Step a study filter (kind or variant, the scenario's flight tuning) through ``sim`` with
+    an optional gyro fault ``inject(k, g) -> g``. Returns (errors deg, first time each watched
+    counter became non-zero, the filter)."""
+    kind, tu = resolve(name, tuning_for({"name": "pass", "grade": "default"},
+                                        consider_mag_bias=True))
+    f = make_filter(kind, tu)
+    err = np.full(sim.t.size, np.nan)
+    first = {}
+    for k in range(sim.t.size):
+        g = sim.gyro_B[k].copy()
+        step_all(f, sim, k, gyro=g if inject is None else inject(k, g))
+        if f.initialized:
+            err[k] = math.degrees(float(r.attitude_error_angle(sim.q_ib[k], f.q_ib)))
+        for c in watch:
+            if c not in first and f.counters[c] > 0:
+                first[c] = float(sim.t[k])
+    return err, first, f
+
+
+T_FAULT = 180.0     # 60 s into the eclipse
+
+
+def test_a_frozen_gyro_axis_is_isolated_within_half_a_second(pass300):
+    sim = pass300
+    kf = int(np.searchsorted(sim.t, T_FAULT))
+    hold = {}
+
+    def stuck(k, g):
+        if k >= kf:
+            g[1] = hold.setdefault("v", g[1])
+        return g
+
+    lat, peak = {}, {}
+    for name in ("hybrid", "hybrid+fdir"):
+        err, first, f = fly(name, sim, stuck, ("gyro_faults",))
+        lat[name] = first["gyro_faults"] - sim.t[kf]
+        peak[name] = np.nanmax(err[kf:])
+        assert f.counters["gyro_faults"] == 1 and f.counters["resets"] == 0
+    assert lat["hybrid+fdir"] <= 0.5 + 1e-9, lat
+    assert lat["hybrid"] > 1.5, lat              # the stuck window without FDIR (2 s)
+    assert peak["hybrid+fdir"] < 1.5, peak
+
+
+def test_a_gyro_spike_is_replaced_by_the_model_and_leaves_the_estimate_alone(pass300):
+    sim = pass300
+    kf = int(np.searchsorted(sim.t, T_FAULT))
+
+    def spike(k, g):
+        if k == kf:
+            g[0] += 0.5                          # rad/s, one sample
+        return g
+
+    clean, _, _ = fly("hybrid+fdir", sim)
+    err, first, f = fly("hybrid+fdir", sim, spike, ("gyro_spikes",))
+    assert first["gyro_spikes"] == pytest.approx(sim.t[kf])
+    assert f.counters["gyro_spikes"] == 1
+    assert np.nanmax(np.abs(err - clean)) < 0.01
+
+
+def test_a_gyro_bias_jump_in_eclipse_is_relearnt_not_a_divergence(pass300):
+    """0.5 deg/s step on one axis 60 s into the eclipse. Without FDIR the hybrid's eq. (7)
+    refuses the gyro and the model runs away (the test shows it); with FDIR the jump is
+    detected, the bias variance re-opened and the new bias learnt."""
+    sim = pass300
+    kf = int(np.searchsorted(sim.t, T_FAULT))
+
+    def jump(k, g):
+        if k >= kf:
+            g[2] += math.radians(0.5)
+        return g
+
+    plain, _, _ = fly("hybrid", sim, jump)
+    err, first, f = fly("hybrid+fdir", sim, jump, ("gyro_bias_jumps",))
+    assert first["gyro_bias_jumps"] - sim.t[kf] <= 0.5
+    assert f.counters["gyro_bias_jumps"] == 1 and f.counters["resets"] == 0
+    assert np.nanmax(err[kf:]) < 1.5
+    assert np.nanmax(plain[kf:]) > 10.0
+    b_true = sim.bias_B[-1][2] + math.radians(0.5)
+    assert abs(f.bias_B[2] - b_true) < math.radians(0.05)
+
+
+def test_gyro_less_the_filter_runs_on_the_dynamics_and_the_magnetometer(pass300):
+    """The whole gyro lost at eclipse entry (NaN from then on): the hybrid carries the attitude
+    on Euler's equation and the magnetometer. Bound: the paper's 10 deg through 180 s of
+    eclipse (docs/filters.md gives the figures)."""
+    sim = pass300
+    ke = int(np.argmax(sim.eclipse))
+
+    def lost(k, g):
+        return g * np.nan if k >= ke else g
+
+    err, first, f = fly("hybrid+fdir", sim, lost, ("gyro_lost",))
+    assert first["gyro_lost"] - sim.t[ke] <= 0.5 + 0.05 + 1e-9
+    assert f.counters["gyro_lost"] == 1 and f.counters["dead_reckoned"] > 100
+    assert np.all(np.isfinite(err[ke:]))
+    assert np.nanmax(err[ke:]) < 10.0
+
+
+# --- consistency of the new states ---------------------------------------------------------------
+def _nees_runs(kind_tuning, sim, N, ks, dx_of, idx):
+    """Mean NEES over ``N`` runs at rows ``ks``; ``idx``: the error's entries in the canonical
+    layout of :meth:`AttitudeFilter.covariance`."""
+    kind, tu = kind_tuning
+    out = {k: [] for k in ks}
+    for i in range(N):
+        f = make_filter(kind, tu)
+        for k in range(sim.t.size):
+            step_all(f, sim, k, run=i)
+            if k in out:
+                dx = dx_of(f, i, k)
+                P = f.covariance()[np.ix_(idx, idx)]
+                out[k].append(float(dx @ np.linalg.solve(P, dx)))
+    return {k: float(np.mean(v)) for k, v in out.items()}
+
+
+def test_estimated_magnetometer_bias_nees_inside_the_95_percent_band():
+    """[dtheta, dbias, dmagb] (9 dof), the magnetometer bias estimated (not considered), 40 runs
+    in sunlight on the raw (biased) field: the truth is the filter's model, so the band holds."""
+    N = 40
+    sim = simulate_batch(get_scenario("paper-1000s", duration_s=200.0), list(range(300, 300 + N)))
+    su = suite("default", **RATES)
+    tu = FilterTuning.from_suite(su, consider_mag_bias=True, estimate_mag_bias=True,
+                                 mag_sigma_T=su.mag.noise_T)
+    f0 = make_filter("conventional", tu)
+    assert "magb" in f0.active_blocks
+
+    def dx_of(f, i, k):
+        return np.concatenate([r.small_angle_error(sim.q_ib[i, k], f.q_ib),
+                               sim.bias_B[i, k] - f.bias_B, sim.mag_bias_B[i] - f._xs("magb_B")])
+
+    means = _nees_runs(("conventional", tu), sim, N, (1000, 1999), dx_of, np.r_[0:6, 9:12])
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 9 * N) / N
+    for k, m in means.items():
+        assert lo <= m <= hi, (k, m, (lo, hi), means)
+
+
+def test_dipole_states_nees_is_not_overconfident_through_an_eclipse():
+    """[dtheta, dbias] (6 dof) of the hybrid with dipole states, 20 runs of the physical-torque
+    pass (gravity gradient, drag and solar pressure stay in Q_dy), in the sun and 150 s into
+    the eclipse: not overconfident (below the upper 97.5 % bound), not grossly pessimistic."""
+    N = 20
+    sim = simulate_batch(get_scenario("pass", duration_s=270.0), list(range(400, 400 + N)))
+    kind, tu = resolve("hybrid+dipole", tuning_for({"name": "pass", "grade": "default"},
+                                                   consider_mag_bias=False))
+    su = suite("default")
+    tu = replace(tu, mag_sigma_T=su.mag.noise_T)
+    mag_clean = sim.mag_B - sim.mag_bias_B[:, None, :]
+
+    class View:
+        pass
+
+    v = View()
+    v.t, v.sun_row, v.mag_row, v.gyro_B, v.sun_B, v.sun_I, v.mag_I = (
+        sim.t, sim.sun_row, sim.mag_row, sim.gyro_B, sim.sun_B, sim.sun_I, sim.mag_I)
+    v.mag_B = mag_clean
+
+    def dx_of(f, i, k):
+        return np.concatenate([r.small_angle_error(sim.q_ib[i, k], f.q_ib),
+                               sim.bias_B[i, k] - f.bias_B])
+
+    means = _nees_runs((kind, tu), v, N, (2000, 5399), dx_of, np.arange(6))
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 6 * N) / N
+    for k, m in means.items():
+        assert 0.5 * lo <= m <= hi, (k, m, (lo, hi), means)
