@@ -4,6 +4,7 @@
   ads study sweep  [--runs 100] ...       section 4.1: Figs. 6-7 and Table 4 (Monte Carlo)
   ads study orbit  [--out DIR] [--json]   section 4.2: Figs. 8-9 over one orbit with real eclipse
   ads study regime [--out DIR] [--json]   which filter wins, by gyro grade, disturbance, eclipse
+  ads study variants [--runs 16]          dipole / magnetometer-bias states, FDIR vs the paper
 
 Every campaign runs the filter that flies (the one core of ads.filters, its compiled form when
 Numba is installed), in its flight configuration by default: the magnetometer's residual bias
@@ -107,6 +108,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1: the figure run)")
     _add_campaign(p)
 
+    from ads.study.variants import FILTERS as VARIANT_FILTERS
+
+    p = sub.add_parser("variants", help="the estimation beyond the paper (dipole and "
+                       "magnetometer-bias states, gyro FDIR) against the paper's filters, one orbit")
+    p.add_argument("--runs", type=int, default=16, help="seeds per gyro grade (default 16)")
+    p.add_argument("--grades", default="default,low-cost",
+                   help="comma list of sensor grades (default default,low-cost)")
+    p.add_argument("--filters", default=",".join(VARIANT_FILTERS),
+                   help=f"comma list of filters (default {','.join(VARIANT_FILTERS)})")
+    p.add_argument("--duration", type=float, default=None, help="shorten the orbit, s (tests)")
+    _add_campaign(p)
+
     p = sub.add_parser("regime", help="map of the best filter by gyro grade, disturbance, eclipse")
     p.add_argument("--runs", type=int, default=8,
                    help="Monte Carlo runs per cell (default 8: Q_dy chosen on 4, errors from 4)")
@@ -126,6 +139,10 @@ def run(args: argparse.Namespace) -> int:
         return run_cli(args)
     if args.study == "orbit":
         from ads.study.orbit import run_cli
+
+        return run_cli(args)
+    if args.study == "variants":
+        from ads.study.variants import run_cli
 
         return run_cli(args)
     if args.study == "regime":

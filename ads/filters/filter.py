@@ -48,6 +48,10 @@ _NAN3 = np.full(3, np.nan)
 _FORCED = {None: 0, "sun": 1, "eclipse": 2}
 _FORCED_NAMES = {v: k for k, v in _FORCED.items()}
 _COUNTER_OFFSETS = {name: I_CNT + COUNTERS.offset(name) for name in COUNTERS.fields}
+#: The gyro fault counters, in the order :meth:`AttitudeFilter.gyro_faults` gives them
+_STUCK, _GYROLOST = ISTATE.offset("stuck"), ISTATE.offset("gyro_lost")
+GYRO_FAULT_COUNTERS = ("gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost")
+_FAULT_OFFSETS = tuple(_COUNTER_OFFSETS[n] for n in GYRO_FAULT_COUNTERS)
 
 
 class StepReport(NamedTuple):
@@ -335,6 +339,14 @@ class AttitudeFilter:
         c["rejected"] = {s: c[f"rejected_{s}"] for s in ("sun", "mag", "gyro")}
         c["invalid"] = {s: c[f"invalid_{s}"] for s in ("sun", "mag", "gyro")}
         return c
+
+    def gyro_faults(self) -> tuple:
+        """``(gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost)`` counts, and the axes
+        isolated now and whether the whole gyro is lost now: cheap enough for every step (the
+        flight loop's FDIR reporting)."""
+        XI = self._XI
+        return (tuple(int(XI[o]) for o in _FAULT_OFFSETS),
+                tuple(bool(XI[_STUCK + i]) for i in range(3)), bool(XI[_GYROLOST]))
 
     def last_nis(self, sensor: str) -> float:
         """The last NIS computed for ``sensor`` (``gyro``, ``mag``, ``sun``), fused or gated."""

@@ -102,6 +102,9 @@ def filter_tuning(cfg: FlightConfig):
         sun_timeout_s=s.sun.valid_window_s if s.sun is not None else 0.5,
         gyro_range_rad_s=s.gyro.range_rad_s,
         mag_range_T=math.sqrt(3.0) * s.mag.range_T,
+        gyro_fdir=cfg.filter.gyro_fdir,
+        estimate_mag_bias=cfg.filter.estimate_mag_bias,
+        estimate_dipole=cfg.filter.estimate_dipole,
     )
 
 

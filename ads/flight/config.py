@@ -169,12 +169,19 @@ class FilterConfig:
     ``gate_prob``: chi-square innovation gate probability. ``consider_mag_bias``: carry the
     magnetometer's residual bias ([sensors.mag] bias_sigma_T) as Schmidt consider states, so the
     reported covariance covers it (docs/filters.md); off folds it into the white noise instead,
-    which makes the filter overconfident (3-sigma holds only 20-50 % of the time)."""
+    which makes the filter overconfident (3-sigma holds only 20-50 % of the time).
+    ``gyro_fdir``, ``estimate_mag_bias``, ``estimate_dipole``: the options beyond the paper
+    (docs/filters.md): gyro fault detection, isolation and recovery; the magnetometer bias as
+    estimated states; the residual magnetic dipole in the dynamics model. Off by default: the
+    shipped configuration is the paper's hybrid with the consider block."""
 
     name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided", "fused"))
     q_dy_rad2_s3: float = _f(2.8e-8, "rad^2/s^3", gt=0)
     gate_prob: float = _f(0.999, "", gt=0.5, lt=1.0)
     consider_mag_bias: bool = _f(True)
+    gyro_fdir: bool = _f(False)
+    estimate_mag_bias: bool = _f(False)
+    estimate_dipole: bool = _f(False)
 
 
 @dataclass(frozen=True)

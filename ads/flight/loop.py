@@ -178,6 +178,9 @@ class FlightLoop:
         self._base = {"fused": 0, "sun": 0, "mag": 0, "gyro": 0, "resets": 0}
         self._cmd_resets = 0
         self._mode = "init"
+        # gyro FDIR state last reported (AttitudeFilter.gyro_faults) and counts of earlier filters
+        self._faults = ((0, 0, 0, 0), (False, False, False), False)
+        self._fault_base = [0, 0, 0, 0]
         # telemetry schedule
         rates = cfg.link.rates_hz
         self._est_period = 1.0 / rates.estimate
@@ -400,6 +403,49 @@ class FlightLoop:
             self._gyro.status.invalid += 1
         self.lstatus.steps += 1
         self.step += 1
+        faults = f.gyro_faults()
+        if faults != self._faults:
+            self._on_gyro_faults(self._faults, faults, t)
+
+    def _on_gyro_faults(self, old: tuple, new: tuple, t: float) -> None:
+        """The filter's gyro FDIR changed something: a STATUSTEXT per event (repeats limited),
+        the counters and flags into ADS_FILTER_STATUS, an immediate status on isolation and
+        loss."""
+        (c0, axes0, lost0), (c1, axes1, lost1) = old, new
+        self._faults = new
+        names = "xyz"
+        urgent = False
+        for i in range(3):
+            if axes1[i] and not axes0[i]:
+                self._text(f"gyro {names[i]} axis faulty (stuck) at t={t:.1f} s: replaced by the "
+                           f"dynamics model", SEV_WARNING)
+                urgent = True
+            elif axes0[i] and not axes1[i]:
+                self._text(f"gyro {names[i]} axis moving again at t={t:.1f} s: taken back",
+                           SEV_NOTICE)
+        if c1[1] > c0[1]:
+            self._text(f"gyro spike replaced by the model at t={t:.1f} s ({c1[1]} in all)",
+                       SEV_WARNING)
+        if c1[2] > c0[2]:
+            self._text(f"gyro bias jump detected at t={t:.1f} s: bias re-learnt ({c1[2]} in all)",
+                       SEV_WARNING)
+        if lost1 and not lost0:
+            self._text(f"gyro lost at t={t:.1f} s: attitude on the dynamics model (gyro-less)",
+                       SEV_CRITICAL)
+            urgent = True
+        elif lost0 and not lost1:
+            self._text(f"gyro back at t={t:.1f} s", SEV_NOTICE)
+        fs = self.fstatus
+        fs.gyro_faults, fs.gyro_spikes, fs.gyro_bias_jumps, fs.gyro_lost = (
+            self._fault_base[k] + c1[k] for k in range(4))
+        fl = fs.flags & ~(mavlink.ADS_STATUS_FLAGS_GYRO_AXIS_FAULT | mavlink.ADS_STATUS_FLAGS_GYRO_LOST)
+        if any(axes1):
+            fl |= mavlink.ADS_STATUS_FLAGS_GYRO_AXIS_FAULT
+        if lost1:
+            fl |= mavlink.ADS_STATUS_FLAGS_GYRO_LOST
+        fs.flags = fl
+        if urgent:
+            self._send_status(t)
 
     def _ref(self, t: float) -> None:
         if t != self._ref_t:
@@ -678,6 +724,9 @@ class FlightLoop:
         b["gyro"] += c["rejected"]["gyro"]
         b["resets"] += c["resets"]
         self._cmd_resets += 1
+        for k in range(4):
+            self._fault_base[k] += self._faults[0][k]
+        self._faults = ((0, 0, 0, 0), (False, False, False), False)
         self.filter = self.make_filter()
         self._apply_q_dy()
         self.filter.force_mode(self._forced)

@@ -277,6 +277,10 @@ class FilterStatus:
     cmd_rejected_unsigned: int = 0
     cmd_rejected_badsig: int = 0
     cmd_invalid: int = 0
+    gyro_faults: int = 0
+    gyro_spikes: int = 0
+    gyro_bias_jumps: int = 0
+    gyro_lost: int = 0
 
 
 @dataclass(slots=True)
@@ -387,7 +391,9 @@ def filter_status_message(mav, s: FilterStatus):
         min(s.rejected_dyn, _UINT32), s.flags & _UINT16, min(s.mode_changes, _UINT16),
         min(s.resets, _UINT16), min(s.cmd_accepted, _UINT16), min(s.cmd_rejected_unsigned, _UINT16),
         min(s.cmd_rejected_badsig, _UINT16), min(s.nis_dof, _UINT8), _mode_code(s.mode),
-        MODE_REQUESTS.get(s.mode_request, 0), min(s.cmd_invalid, _UINT16))
+        MODE_REQUESTS.get(s.mode_request, 0), min(s.cmd_invalid, _UINT16),
+        min(s.gyro_faults, _UINT16), min(s.gyro_spikes, _UINT16), min(s.gyro_bias_jumps, _UINT16),
+        min(s.gyro_lost, _UINT16))
 
 
 def sensor_status_message(mav, s: SensorStatus):
@@ -486,7 +492,9 @@ def _decode_filter_status(m) -> FilterStatus:
         rejected_sun=m.rejected_sun, rejected_mag=m.rejected_mag, rejected_dyn=m.rejected_dyn,
         flags=m.flags, mode_changes=m.mode_changes, resets=m.resets, cmd_accepted=m.cmd_accepted,
         cmd_rejected_unsigned=m.cmd_rejected_unsigned, cmd_rejected_badsig=m.cmd_rejected_badsig,
-        cmd_invalid=getattr(m, "cmd_invalid", 0))
+        cmd_invalid=getattr(m, "cmd_invalid", 0), gyro_faults=getattr(m, "gyro_faults", 0),
+        gyro_spikes=getattr(m, "gyro_spikes", 0), gyro_bias_jumps=getattr(m, "gyro_bias_jumps", 0),
+        gyro_lost=getattr(m, "gyro_lost", 0))
 
 
 def _decode_sensor_status(m) -> SensorStatus:

@@ -101,6 +101,12 @@
       <entry value="64" name="ADS_STATUS_FLAGS_DYNAMICS">
         <description>The filter carries the dynamics state d_omega_dy (9-state covariance).</description>
       </entry>
+      <entry value="128" name="ADS_STATUS_FLAGS_GYRO_AXIS_FAULT">
+        <description>A gyro axis is declared faulty now (stuck or frozen) and replaced by the dynamics model.</description>
+      </entry>
+      <entry value="256" name="ADS_STATUS_FLAGS_GYRO_LOST">
+        <description>The whole gyro is lost now: the attitude is carried on the dynamics model (gyro-less mode).</description>
+      </entry>
     </enum>
     <enum name="ADS_VECTORS_FLAGS" bitmask="true">
       <description>Flags in ADS_VECTORS.flags.</description>
@@ -175,6 +181,10 @@
       <field type="uint8_t" name="mode_request" enum="ADS_MODE_REQUEST">Mode asked for from the ground (0 automatic).</field>
       <extensions/>
       <field type="uint16_t" name="cmd_invalid">Signed (or allowed) commands refused for a bad parameter or unknown id.</field>
+      <field type="uint16_t" name="gyro_faults">Gyro FDIR: axes declared faulty (stuck or frozen) since start, each event.</field>
+      <field type="uint16_t" name="gyro_spikes">Gyro FDIR: single-sample spikes of an axis replaced by the dynamics model since start.</field>
+      <field type="uint16_t" name="gyro_bias_jumps">Gyro FDIR: bias jumps of an axis detected (bias re-learnt) since start.</field>
+      <field type="uint16_t" name="gyro_lost">Times the whole gyro was lost (gyro-less mode on the dynamics) since start.</field>
     </message>
     <message id="47003" name="ADS_SENSOR_STATUS">
       <description>Health counters of one sensor head, one message per head (sensor_kind, sensor_id).</description>

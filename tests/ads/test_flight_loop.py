@@ -392,3 +392,40 @@ def test_vectors_rate_and_no_stale_sun(samples, scn):
     assert after and all(np.all(np.isnan(v.sun_B)) for v in after)   # sun gone: no stale arrow
     assert all(v.sun_age_s > v.t_s - 20.01 for v in after)           # its age keeps counting
     assert all(np.all(np.isfinite(v.sun_I)) and np.all(np.isfinite(v.mag_B)) for v in after)
+
+
+def test_a_stuck_gyro_axis_is_told_counted_and_flagged_in_the_telemetry(samples, scn):
+    """The gyro's y axis frozen from t = 20 s (FDIR on): a STATUSTEXT names the axis, the
+    ADS_FILTER_STATUS after it carries the count and the GYRO_AXIS_FAULT flag (packed and parsed
+    again by pymavlink)."""
+    import dataclasses
+
+    from ads.telemetry.codec import mavlink
+
+    frozen = {}
+
+    def freeze(s):
+        if isinstance(s, Sample) and s.kind is SensorKind.GYRO and s.t_s >= 20.0:
+            v = np.array(s.value, dtype=float)
+            v[1] = frozen.setdefault("y", v[1])
+            return dataclasses.replace(s, value=v)
+        return s
+
+    link = Capture()
+    loop, _ = _run([freeze(s) for s in samples], scn, link=link,
+                   overrides=("filter.gyro_fdir=true",))
+    texts = [t for t in link.texts() if "gyro y axis faulty" in t]
+    assert len(texts) == 1, link.texts()
+    assert "t=20.4 s" in texts[0] or "t=20.5 s" in texts[0], texts
+    mav = codec.new_mav(None)
+    rx = codec.new_mav(None)
+    status = []
+    for m in link.of("ADS_FILTER_STATUS"):
+        for p in rx.parse_buffer(m.pack(mav)) or []:
+            status.append(codec.decode(p))
+    last = status[-1]
+    assert last.gyro_faults == 1
+    assert last.flags & mavlink.ADS_STATUS_FLAGS_GYRO_AXIS_FAULT
+    assert not last.flags & mavlink.ADS_STATUS_FLAGS_GYRO_LOST
+    before = [s for s in status if s.t_s < 20.0]
+    assert before and all(s.gyro_faults == 0 for s in before)

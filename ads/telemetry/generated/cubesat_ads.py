@@ -427,8 +427,12 @@ ADS_STATUS_FLAGS_SIGNING = 32
 enums["ADS_STATUS_FLAGS"][32] = EnumEntry("ADS_STATUS_FLAGS_SIGNING", """MAVLink 2 signing is on: commands are accepted only when signed.""")
 ADS_STATUS_FLAGS_DYNAMICS = 64
 enums["ADS_STATUS_FLAGS"][64] = EnumEntry("ADS_STATUS_FLAGS_DYNAMICS", """The filter carries the dynamics state d_omega_dy (9-state covariance).""")
-ADS_STATUS_FLAGS_ENUM_END = 65
-enums["ADS_STATUS_FLAGS"][65] = EnumEntry("ADS_STATUS_FLAGS_ENUM_END", """""")
+ADS_STATUS_FLAGS_GYRO_AXIS_FAULT = 128
+enums["ADS_STATUS_FLAGS"][128] = EnumEntry("ADS_STATUS_FLAGS_GYRO_AXIS_FAULT", """A gyro axis is declared faulty now (stuck or frozen) and replaced by the dynamics model.""")
+ADS_STATUS_FLAGS_GYRO_LOST = 256
+enums["ADS_STATUS_FLAGS"][256] = EnumEntry("ADS_STATUS_FLAGS_GYRO_LOST", """The whole gyro is lost now: the attitude is carried on the dynamics model (gyro-less mode).""")
+ADS_STATUS_FLAGS_ENUM_END = 257
+enums["ADS_STATUS_FLAGS"][257] = EnumEntry("ADS_STATUS_FLAGS_ENUM_END", """""")
 
 # ADS_VECTORS_FLAGS
 enums["ADS_VECTORS_FLAGS"] = Enum()
@@ -6752,22 +6756,22 @@ class MAVLink_ads_filter_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_ADS_FILTER_STATUS
     msgname = "ADS_FILTER_STATUS"
-    fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid"]
-    ordered_fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid"]
-    fieldtypes = ["uint64_t", "float", "float", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t"]
+    fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid", "gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost"]
+    ordered_fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid", "gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost"]
+    fieldtypes = ["uint64_t", "float", "float", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
     fieldenums_by_name: Dict[str, str] = {"flags": "ADS_STATUS_FLAGS", "mode": "ADS_FILTER_MODE", "mode_request": "ADS_MODE_REQUEST"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
-    native_format = bytearray(b"<QffIIIIHHHHHHBBBH")
-    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    native_format = bytearray(b"<QffIIIIHHHHHHBBBHHHHH")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
     crc_extra = 191
-    unpacker = struct.Struct("<QffIIIIHHHHHHBBBH")
+    unpacker = struct.Struct("<QffIIIIHHHHHHBBBHHHHH")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0):
+    def __init__(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0):
         MAVLink_message.__init__(self, MAVLink_ads_filter_status_message.id, MAVLink_ads_filter_status_message.msgname)
         self._fieldnames = MAVLink_ads_filter_status_message.fieldnames
         self._instance_field = MAVLink_ads_filter_status_message.instance_field
@@ -6789,9 +6793,13 @@ class MAVLink_ads_filter_status_message(MAVLink_message):
         self.mode = mode
         self.mode_request = mode_request
         self.cmd_invalid = cmd_invalid
+        self.gyro_faults = gyro_faults
+        self.gyro_spikes = gyro_spikes
+        self.gyro_bias_jumps = gyro_bias_jumps
+        self.gyro_lost = gyro_lost
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.nis, self.q_dy, self.fused_total, self.rejected_sun, self.rejected_mag, self.rejected_dyn, self.flags, self.mode_changes, self.resets, self.cmd_accepted, self.cmd_rejected_unsigned, self.cmd_rejected_badsig, self.nis_dof, self.mode, self.mode_request, self.cmd_invalid), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.nis, self.q_dy, self.fused_total, self.rejected_sun, self.rejected_mag, self.rejected_dyn, self.flags, self.mode_changes, self.resets, self.cmd_accepted, self.cmd_rejected_unsigned, self.cmd_rejected_badsig, self.nis_dof, self.mode, self.mode_request, self.cmd_invalid, self.gyro_faults, self.gyro_spikes, self.gyro_bias_jumps, self.gyro_lost), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17715,7 +17723,7 @@ class MAVLink(object):
         """
         self.send(self.ads_covariance_encode(time_usec, p_upper, n_states, step), force_mavlink1=force_mavlink1)
 
-    def ads_filter_status_encode(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0) -> MAVLink_ads_filter_status_message:
+    def ads_filter_status_encode(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0) -> MAVLink_ads_filter_status_message:
         """
         Filter status: mode, innovation statistics, fused and rejected
         measurement counts per sensor, commands from the ground.
@@ -17737,11 +17745,15 @@ class MAVLink(object):
         mode                      : Filter mode. (type:uint8_t, values:ADS_FILTER_MODE)
         mode_request              : Mode asked for from the ground (0 automatic). (type:uint8_t, values:ADS_MODE_REQUEST)
         cmd_invalid               : Signed (or allowed) commands refused for a bad parameter or unknown id. (type:uint16_t)
+        gyro_faults               : Gyro FDIR: axes declared faulty (stuck or frozen) since start, each event. (type:uint16_t)
+        gyro_spikes               : Gyro FDIR: single-sample spikes of an axis replaced by the dynamics model since start. (type:uint16_t)
+        gyro_bias_jumps           : Gyro FDIR: bias jumps of an axis detected (bias re-learnt) since start. (type:uint16_t)
+        gyro_lost                 : Times the whole gyro was lost (gyro-less mode on the dynamics) since start. (type:uint16_t)
 
         """
-        return MAVLink_ads_filter_status_message(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid)
+        return MAVLink_ads_filter_status_message(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid, gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost)
 
-    def ads_filter_status_send(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, force_mavlink1: bool = False) -> None:
+    def ads_filter_status_send(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, force_mavlink1: bool = False) -> None:
         """
         Filter status: mode, innovation statistics, fused and rejected
         measurement counts per sensor, commands from the ground.
@@ -17763,9 +17775,13 @@ class MAVLink(object):
         mode                      : Filter mode. (type:uint8_t, values:ADS_FILTER_MODE)
         mode_request              : Mode asked for from the ground (0 automatic). (type:uint8_t, values:ADS_MODE_REQUEST)
         cmd_invalid               : Signed (or allowed) commands refused for a bad parameter or unknown id. (type:uint16_t)
+        gyro_faults               : Gyro FDIR: axes declared faulty (stuck or frozen) since start, each event. (type:uint16_t)
+        gyro_spikes               : Gyro FDIR: single-sample spikes of an axis replaced by the dynamics model since start. (type:uint16_t)
+        gyro_bias_jumps           : Gyro FDIR: bias jumps of an axis detected (bias re-learnt) since start. (type:uint16_t)
+        gyro_lost                 : Times the whole gyro was lost (gyro-less mode on the dynamics) since start. (type:uint16_t)
 
         """
-        self.send(self.ads_filter_status_encode(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid), force_mavlink1=force_mavlink1)
+        self.send(self.ads_filter_status_encode(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid, gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost), force_mavlink1=force_mavlink1)
 
     def ads_sensor_status_encode(self, time_usec: int, age: float, samples: int, invalid: int, rejected: int, late: int, out_of_order: int, seq_gaps: int, silent_events: int, sensor_kind: int, sensor_id: int, health: int, driver_errors: int = 0) -> MAVLink_ads_sensor_status_message:
         """
