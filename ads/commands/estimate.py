@@ -59,6 +59,14 @@ def add_arguments(p) -> None:
     p.add_argument("--no-consider-mag-bias", dest="consider_mag_bias", action="store_false",
                    help="fold the magnetometer bias into R as white noise (the paper's form; "
                         "overconfident attitude sigma)")
+    p.add_argument("--gyro-fdir", action="store_true",
+                   help="gyro fault detection, isolation and recovery (stuck, spike, bias jump, "
+                        "whole gyro lost; docs/filters.md)")
+    p.add_argument("--estimate-mag-bias", action="store_true",
+                   help="estimate the magnetometer bias as states (instead of only considering it)")
+    p.add_argument("--estimate-dipole", action="store_true",
+                   help="residual magnetic dipole states in the dynamics model (hybrid, dynamics, "
+                        "fused)")
     p.add_argument("--out", default=None, help="write the estimate CSV here")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
@@ -85,8 +93,12 @@ def run(args) -> int:
     grade = args.grade or log.meta.get("grade", "default")
     try:
         rates = rates_from(log.meta, log.t)
-        tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=args.q_dy,
-                                         consider_mag_bias=getattr(args, "consider_mag_bias", True))
+        tuning = FilterTuning.from_suite(
+            suite(grade, **rates), q_dy=args.q_dy,
+            consider_mag_bias=getattr(args, "consider_mag_bias", True),
+            gyro_fdir=getattr(args, "gyro_fdir", False),
+            estimate_mag_bias=getattr(args, "estimate_mag_bias", False),
+            estimate_dipole=getattr(args, "estimate_dipole", False))
         sun_I, mag_I = references(log, args.epoch)
     except ValueError as exc:
         print(f"ads estimate: {args.log}: {exc}")

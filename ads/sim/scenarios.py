@@ -18,6 +18,10 @@ Scenarios
     For the flight demo: ``duration_s`` (default 900 s) starting ``lead_s`` (120 s) before the
     first eclipse entry after ``epoch``; otherwise as ``orbit``. The epoch is shifted to the start
     by :meth:`Scenario.resolve` and the shift recorded in the log header.
+``stress``
+    The ``pass`` with every sensor fault of :data:`ads.sim.stress.STRESS` written into its
+    measurements at a stated time (sun dropout, a wrong sun vector flagged valid, magnetometer
+    dropout, NaN and spike, gyro NaN, a stuck axis, a spike, a bias jump, a whole-gyro loss).
 
 Orbit and epoch
 ---------------
@@ -84,6 +88,7 @@ class Scenario:
     start: str = "epoch"          # "epoch" or "before-eclipse"
     lead_s: float = 120.0
     epoch_shift_s: float = 0.0    # set by resolve() for start="before-eclipse"
+    faults: str = "none"          # sensor faults written into the measurements (ads.sim.stress)
 
     def with_(self, **overrides) -> "Scenario":
         """A copy with the given fields replaced; unknown names raise, ``None`` keeps the value."""
@@ -115,6 +120,10 @@ class Scenario:
                                  f"the gyro's")
         if self.max_step_s <= 0:
             raise ValueError("max_step_s must be > 0")
+        from ads.sim.stress import SCHEDULES
+
+        if self.faults not in SCHEDULES:
+            raise ValueError(f"unknown fault schedule {self.faults!r}; known: {sorted(SCHEDULES)}")
 
     def resolve(self) -> "Scenario":
         """Validate and fix derived values (UTC epoch, the eclipse-relative start of ``pass``)."""
@@ -190,6 +199,8 @@ SCENARIOS: dict[str, Scenario] = {
         eclipse_model="none", sun_faces="all"),
     "orbit": Scenario(name="orbit", duration_s=round(_PERIOD_TABLE1, 1)),
     "pass": Scenario(name="pass", duration_s=900.0, start="before-eclipse"),
+    # the pass with every sensor fault of ads.sim.stress.STRESS at its stated time
+    "stress": Scenario(name="stress", duration_s=900.0, start="before-eclipse", faults="stress"),
 }
 
 

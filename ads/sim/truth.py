@@ -289,8 +289,18 @@ class _Engine:
                     r_I=env.r_I, v_I=env.v_I, mag_row=mag_row, sun_row=sun_row)
 
     def chunks(self, rows: int) -> Iterator[dict]:
+        """Chunks of ``rows`` base steps; the scenario's sensor faults (ads.sim.stress) written
+        into their measurements."""
+        faults = None
+        if self.scn.faults != "none":
+            from ads.sim.stress import SCHEDULES, apply_chunk
+
+            faults, state = SCHEDULES[self.scn.faults], {}
         while self.k < self.K_total:
-            yield self.chunk(rows)
+            c = self.chunk(rows)
+            if faults:
+                apply_chunk(c, faults, state)
+            yield c
 
 
 def _resolve(scenario) -> Scenario:
@@ -342,7 +352,7 @@ def simulate_batch(scenario, seeds: Sequence, keep_heads: bool = False,
         if keep_heads:
             heads[:, k0:k1] = c["sun_heads_B"]
         t[k0:k1] = c["t"]
-    return SimResult(
+    res = SimResult(
         t=t,
         sun_I=np.broadcast_to(shared["sun_I"], (N,) + shared["sun_I"].shape),
         mag_I=np.broadcast_to(shared["mag_I"], (N,) + shared["mag_I"].shape),
@@ -352,6 +362,7 @@ def simulate_batch(scenario, seeds: Sequence, keep_heads: bool = False,
         mag_row=shared["mag_row"], sun_row=shared["sun_row"],
         mag_bias_B=eng.mag_bias.copy(), scenario=eng.scn, seeds=list(seeds),
         sun_heads_B=heads, **cat)
+    return res
 
 
 def simulate(scenario, seed=0, keep_heads: bool = True) -> SimResult:

@@ -278,3 +278,63 @@ def test_dipole_states_nees_is_not_overconfident_through_an_eclipse():
     lo, hi = stats.chi2.ppf([0.025, 0.975], 6 * N) / N
     for k, m in means.items():
         assert 0.5 * lo <= m <= hi, (k, m, (lo, hi), means)
+
+
+# --- the stress scenario ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def stress():
+    return simulate(get_scenario("stress"), seed=5, keep_heads=False)
+
+
+def test_the_stress_scenario_writes_each_fault_at_its_stated_time(stress):
+    from ads.sim.stress import STRESS
+
+    sim, t = stress, stress.t
+    clean = simulate(get_scenario("pass"), seed=5, keep_heads=False)
+    assert dict((n, (a, b)) for n, a, b in STRESS)["gyro-lost"] == (600.0, 660.0)
+    lost = (t >= 600.0) & (t < 660.0)
+    assert np.all(np.isnan(sim.gyro_B[lost])) and np.all(np.isfinite(clean.gyro_B[lost]))
+    k = int(np.searchsorted(t, 400.0))
+    assert sim.gyro_B[k, 0] - clean.gyro_B[k, 0] == pytest.approx(0.5)
+    late = t >= 700.0
+    np.testing.assert_allclose(sim.gyro_B[late, 2] - clean.gyro_B[late, 2], math.radians(0.5))
+    stuck = (t >= 300.0) & (t < 360.0)
+    assert np.ptp(sim.gyro_B[stuck, 1]) == 0.0
+    np.testing.assert_array_equal(sim.q_ib, clean.q_ib)          # the truth is untouched
+
+
+@pytest.mark.parametrize("name, bound_deg", [("hybrid+fdir", 3.0), ("hybrid+all", 1.5)])
+def test_through_the_stress_scenario_the_error_stays_bounded_and_every_fault_is_counted(
+        stress, name, bound_deg):
+    """Every fault of ads.sim.stress.STRESS in one pass. The paper's hybrid alone loses the
+    attitude at the bias jump (measured: 180 deg, 51 resets; asserted below); with the FDIR
+    the error stays under ``bound_deg`` (measured 2.27 and 0.98 deg, seed 5)."""
+    sim = stress
+    kind, tu = resolve(name, tuning_for({"name": "stress", "grade": "default"},
+                                        consider_mag_bias=True))
+    f = make_filter(kind, tu)
+    err = np.full(sim.t.size, np.nan)
+    for k in range(sim.t.size):
+        step_all(f, sim, k)
+        if f.initialized:
+            err[k] = math.degrees(float(r.attitude_error_angle(sim.q_ib[k], f.q_ib)))
+    c = f.counters
+    assert np.nanmax(err[int(np.searchsorted(sim.t, 10.0)):]) < bound_deg
+    assert c["resets"] == 0
+    assert c["gyro_faults"] == 1 and c["gyro_bias_jumps"] == 1 and c["gyro_lost"] == 1
+    assert c["gyro_spikes"] >= 1 and c["dead_reckoned"] > 0
+    assert c["rejected"]["sun"] + c["sun_inconsistent"] >= 1        # the wrong sun vector
+    assert c["invalid"]["mag"] > 0 and c["invalid"]["gyro"] > 0
+
+
+def test_the_paper_hybrid_alone_does_not_survive_the_stress_scenario(stress):
+    """The reason for the FDIR (the counterpart of the test above)."""
+    sim = stress
+    f = make_filter("hybrid", tuning_for({"name": "stress", "grade": "default"},
+                                         consider_mag_bias=True))
+    worst = 0.0
+    for k in range(sim.t.size):
+        step_all(f, sim, k)
+        if f.initialized and sim.t[k] > 450.0:
+            worst = max(worst, math.degrees(float(r.attitude_error_angle(sim.q_ib[k], f.q_ib))))
+    assert worst > 10.0
