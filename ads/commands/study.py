@@ -124,6 +124,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=8,
                    help="Monte Carlo runs per cell (default 8: Q_dy chosen on 4, errors from 4)")
     p.add_argument("--quick", action="store_true", help="a 2x2x2 map for a smoke test")
+    p.add_argument("--torques", choices=("sinusoid", "physical"), default="sinusoid",
+                   help="sinusoid: the paper's magnetic sinusoid, levels in N m, the paper's "
+                        "filters (default); physical: gravity gradient, residual dipole, drag and "
+                        "solar pressure, levels the dipole's strength (A m^2), the paper's hybrid "
+                        "beside its dipole / magnetometer-bias options")
     p.add_argument("--from", dest="from_archive", metavar="CAMPAIGN_JSON", default=None,
                    help="do not run: decide and draw from the per-run errors of an earlier "
                         "campaign.json")

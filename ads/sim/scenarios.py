@@ -89,6 +89,7 @@ class Scenario:
     lead_s: float = 120.0
     epoch_shift_s: float = 0.0    # set by resolve() for start="before-eclipse"
     faults: str = "none"          # sensor faults written into the measurements (ads.sim.stress)
+    dipole_A_m2: float = 1e-2     # residual dipole strength of the physical torques (Table 2's D)
 
     def with_(self, **overrides) -> "Scenario":
         """A copy with the given fields replaced; unknown names raise, ``None`` keeps the value."""
@@ -120,6 +121,8 @@ class Scenario:
                                  f"the gyro's")
         if self.max_step_s <= 0:
             raise ValueError("max_step_s must be > 0")
+        if not (0.0 <= self.dipole_A_m2 < 10.0):
+            raise ValueError(f"dipole_A_m2 = {self.dipole_A_m2!r} out of range [0, 10) A m^2")
         from ads.sim.stress import SCHEDULES
 
         if self.faults not in SCHEDULES:
@@ -181,6 +184,10 @@ class Scenario:
             "max_step_s": f"{self.max_step_s:g}",
             "control_Nm": " ".join(f"{c:g}" for c in self.control_Nm),
         })
+        if self.disturbance == "physical":
+            m["dipole_A_m2"] = f"{self.dipole_A_m2:g}"
+        if self.faults != "none":
+            m["faults"] = self.faults
         if self.epoch_shift_s:
             m["epoch_shift_s"] = f"{self.epoch_shift_s:.3f}"
         return m

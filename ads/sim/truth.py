@@ -164,7 +164,7 @@ class _Engine:
             self.mag_bias[i] = self.mag.hard_iron(r_init)
             self.u[:, i] = _unit(r_init.standard_normal(3))
             self.phase[i] = r_init.uniform(0.0, 2.0 * math.pi)
-            self.m_dip[:, i] = TABLE2.D_A_m2 * _unit(r_init.standard_normal(3))
+            self.m_dip[:, i] = scn.dipole_A_m2 * _unit(r_init.standard_normal(3))
         self.y = y
         self.k = 0
 

@@ -55,6 +55,14 @@ TAUS = (1e-8, 1e-7, 5e-7, 1e-6)
 ECLIPSES_S = (300.0, 900.0, 2100.0)
 Q_GRID = (1e-8, 1e-6, 1e-4)
 FILTERS = ("conventional", "bias-aided", "dynamics", "hybrid", "fused")
+FILTERS_PAPER = FILTERS
+# --torques physical: the physical torques, the residual dipole's strength as the level
+PHYS_FILTERS = ("conventional", "hybrid", "hybrid+dipole", "hybrid+magb", "hybrid+both")
+DIPOLES = (1e-3, 1e-2, 1e-1)
+# the dipole states model most of the torque: their Q_dy goes lower than the paper's filters'
+PHYS_Q_GRID = (1e-10, 1e-9, 2.8e-8)
+LEVEL = {"sinusoid": ("tau_Nm", "disturbance amplitude (N m)"),
+         "physical": ("dipole_A_m2", "residual dipole (A m^2)")}
 SUN_S = 300.0
 MIN_MARGIN_DEG = 0.01   # a win smaller than this is no win for an attitude requirement of 10 deg
 
@@ -69,17 +77,23 @@ def _stack(sims: list) -> SimpleNamespace:
 
 
 def regime_task(grade: str, taus: tuple, n_runs: int, seed_root: int, q_grid: tuple,
-                eclipses_s: tuple, progress=None, consider_mag_bias: bool = True) -> dict:
-    """One gyro grade and some disturbance amplitudes: simulate, run every filter, return per-run
-    eclipse max errors ``{filter: (n_q, n_tau, n_ecl, n_runs)}`` (deg)."""
+                eclipses_s: tuple, progress=None, consider_mag_bias: bool = True,
+                torques: str = "sinusoid", filters: tuple = FILTERS) -> dict:
+    """One gyro grade and some disturbance levels (``taus``: the sinusoid's amplitudes, N m, or
+    with ``torques="physical"`` the residual dipole's strengths, A m^2): simulate, run every
+    filter, return per-run eclipse max errors ``{filter: (n_q, n_tau, n_ecl, n_runs)}`` (deg)."""
     from ads.sim.truth import simulate_batch
 
     duration = SUN_S + max(eclipses_s)
-    scns = [{"name": "paper-1000s", "grade": grade, "tau_Nm": float(t), "duration_s": duration}
-            for t in taus]
+    if torques == "physical":
+        scns = [{"name": "paper-1000s", "grade": grade, "disturbance": "physical",
+                 "dipole_A_m2": float(d), "duration_s": duration} for d in taus]
+    else:
+        scns = [{"name": "paper-1000s", "grade": grade, "tau_Nm": float(t), "duration_s": duration}
+                for t in taus]
     seeds = [RunSeed(seed_root, i).sequence() for i in range(n_runs)]
     sim = _stack([simulate_batch(batched.make_scenario(s), seeds) for s in scns])
-    specs = [(f, tuple(q_grid) if batched.uses_q_dy(f) else (None,)) for f in FILTERS]
+    specs = [(f, tuple(q_grid) if batched.uses_q_dy(f) else (None,)) for f in filters]
     windows = {f"{L:g}": (SUN_S, SUN_S + L) for L in eclipses_s}
     out = batched.evaluate(scns[0], seed_root, range(len(taus) * n_runs), specs,
                            progress=progress, sim=sim, windows=windows,
@@ -92,21 +106,33 @@ def regime_task(grade: str, taus: tuple, n_runs: int, seed_root: int, q_grid: tu
     return res
 
 
-def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=TAUS,
-               eclipses_s=ECLIPSES_S, q_grid=Q_GRID, workers: int = 1, dask_address=None,
-               progress: bool = True, consider_mag_bias: bool = True) -> dict:
-    """Run the map; returns ``{"errors": {grade: {filter: (n_q, n_tau, n_ecl, n_runs)}}, ...}``."""
+def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=None,
+               eclipses_s=ECLIPSES_S, q_grid=None, workers: int = 1, dask_address=None,
+               progress: bool = True, consider_mag_bias: bool = True,
+               torques: str = "sinusoid") -> dict:
+    """Run the map; returns ``{"errors": {grade: {filter: (n_q, n_tau, n_ecl, n_runs)}}, ...}``.
+    ``torques``: ``"sinusoid"`` (the paper's magnetic sinusoid, levels ``taus`` in N m, the
+    paper's filters) or ``"physical"`` (gravity gradient, residual dipole, drag, solar pressure;
+    levels the dipole's strength in A m^2; the paper's hybrid beside its options)."""
+    if torques not in LEVEL:
+        raise ValueError(f"torques must be one of {sorted(LEVEL)}")
+    filters = PHYS_FILTERS if torques == "physical" else FILTERS
+    if taus is None:
+        taus = DIPOLES if torques == "physical" else TAUS
+    if q_grid is None:
+        q_grid = PHYS_Q_GRID if torques == "physical" else Q_GRID
     if n_runs < 2:
         raise ValueError("the regime map needs >= 2 runs per cell (Q_dy chosen on even runs, "
                          "reported on odd runs)")
-    n_cfg = sum(len(q_grid) if batched.uses_q_dy(f) else 1 for f in FILTERS)
+    n_cfg = sum(len(q_grid) if batched.uses_q_dy(f) else 1 for f in filters)
     steps = int(round((SUN_S + max(eclipses_s)) * 10))
     # Two tasks per grade (half of the amplitudes each) keep two workers busy.
     halves = [tuple(taus[: (len(taus) + 1) // 2]), tuple(taus[(len(taus) + 1) // 2:])]
     halves = [h for h in halves if h]
     tasks = [Task(regime_task, dict(grade=g, taus=h, n_runs=n_runs, seed_root=seed_root,
                                     q_grid=tuple(q_grid), eclipses_s=tuple(eclipses_s),
-                                    consider_mag_bias=consider_mag_bias),
+                                    consider_mag_bias=consider_mag_bias, torques=torques,
+                                    filters=filters),
                   cost=n_cfg * len(h) * n_runs * steps, label=g)
              for g in grades for h in halves]
     t0 = time.perf_counter()
@@ -121,6 +147,7 @@ def run_regime(n_runs: int = 8, seed_root: int = 2016, grades=GRADES, taus=TAUS,
     return {"errors": errors, "grades": list(grades), "taus": list(taus),
             "eclipses_s": list(eclipses_s), "q_grid": list(q_grid), "n_runs": n_runs,
             "seed_root": seed_root, "consider_mag_bias": consider_mag_bias,
+            "torques": torques, "filters": list(filters),
             "elapsed_s": time.perf_counter() - t0}
 
 
@@ -135,17 +162,19 @@ def decide(res: dict) -> list[dict]:
     on the held-out runs. ``<filter>_gain_vs_conv_deg`` (+ SE): each filter's paired advantage
     over the conventional MEKF (positive: better)."""
     rows = []
+    filters = tuple(res.get("filters", FILTERS_PAPER))
+    key = LEVEL[res.get("torques", "sinusoid")][0]
     for g in res["grades"]:
         for i, tau in enumerate(res["taus"]):
             for j, L in enumerate(res["eclipses_s"]):
                 per = {}
-                for f in FILTERS:
+                for f in filters:
                     arr = res["errors"][g][f][:, i, j, :]            # (n_q, n_runs)
                     train, test = arr[:, 0::2], arr[:, 1::2]
                     k = int(np.argmin(train.mean(axis=1)))
                     q = res["q_grid"][k] if batched.uses_q_dy(f) else None
                     per[f] = {"q_dy": q, "test": test[k], "mean_deg": float(test[k].mean())}
-                order = sorted(FILTERS, key=lambda f: per[f]["mean_deg"])
+                order = sorted(filters, key=lambda f: per[f]["mean_deg"])
                 best, second = order[0], order[1]
                 d = per[second]["test"] - per[best]["test"]
                 se = _se(d)
@@ -156,15 +185,15 @@ def decide(res: dict) -> list[dict]:
                 # Resolved: more than two standard errors AND more than a practical 0.01 deg.
                 resolved = bool(dc.mean() > max(2.0 * _se(dc), MIN_MARGIN_DEG))
                 row = {
-                    "grade": g, "tau_Nm": tau, "eclipse_s": L, "winner": best,
+                    "grade": g, key: tau, "eclipse_s": L, "winner": best,
                     "runner_up": second, "resolved": resolved,
                     "winner_deg": per[best]["mean_deg"],
                     "margin_deg": float(d.mean()), "margin_se_deg": se,
                     "vs": ref, "vs_margin_deg": float(dc.mean()), "vs_margin_se_deg": _se(dc),
-                    **{f"{f}_deg": per[f]["mean_deg"] for f in FILTERS},
-                    **{f"{f}_q_dy": per[f]["q_dy"] for f in FILTERS if batched.uses_q_dy(f)},
+                    **{f"{f}_deg": per[f]["mean_deg"] for f in filters},
+                    **{f"{f}_q_dy": per[f]["q_dy"] for f in filters if batched.uses_q_dy(f)},
                 }
-                for f in FILTERS:
+                for f in filters:
                     if f != "conventional":
                         dd = per["conventional"]["test"] - per[f]["test"]
                         row[f"{f}_gain_vs_conv_deg"] = float(dd.mean())
@@ -176,6 +205,9 @@ def decide(res: dict) -> list[dict]:
 def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> dict:
     from ads.study import plots
 
+    filters = tuple(res.get("filters", FILTERS_PAPER))
+    key, level_label = LEVEL[res.get("torques", "sinusoid")]
+    unit = level_label.split("(")[-1].rstrip(")")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0].keys())
@@ -186,20 +218,21 @@ def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> d
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
-    md = ["| gyro | tau (N m) | eclipse (s) | winner | " + " | ".join(FILTERS) + " |",
-          "|---|---|---|---|" + "---|" * len(FILTERS)]
+    md = [f"| gyro | {key} ({unit}) | eclipse (s) | winner | " + " | ".join(filters) + " |",
+          "|---|---|---|---|" + "---|" * len(filters)]
     for r in rows:
         win = r["winner"] + ("" if r["resolved"] else " (tie)")
         cells = []
-        for f in FILTERS:
+        for f in filters:
             v = f"{r[f + '_deg']:.2f}"
             if batched.uses_q_dy(f):
                 v += f" @{r[f + '_q_dy']:.0e}"
             cells.append(f"**{v}**" if f == r["winner"] else v)
-        md.append(f"| {GRADE_LABEL.get(r['grade'], r['grade'])} | {r['tau_Nm']:.0e} | "
+        md.append(f"| {GRADE_LABEL.get(r['grade'], r['grade'])} | {r[key]:.0e} | "
                   f"{r['eclipse_s']:.0f} | {win} | " + " | ".join(cells) + " |")
     (out_dir / "regime.md").write_text(
-        f"Regime map: held-out mean of the max attitude error in eclipse (deg), {res['n_runs']} "
+        f"Regime map ({res.get('torques', 'sinusoid')} torques): held-out mean of the max "
+        f"attitude error in eclipse (deg), {res['n_runs']} "
         f"runs per cell (Q_dy chosen on the even runs, value shown as @Q_dy, errors from the odd "
         f"runs). (tie): the winner's paired advantage over the conventional MEKF (over the "
         f"runner-up where the conventional MEKF wins) is under 2 standard errors.\n\n"
@@ -211,14 +244,14 @@ def write_outputs(res: dict, rows: list[dict], out_dir: Path, command: str) -> d
     for r in rows:
         p = res["eclipses_s"].index(r["eclipse_s"])
         i = res["grades"].index(r["grade"])
-        j = res["taus"].index(r["tau_Nm"])
-        winners[p, i, j] = FILTERS.index(r["winner"])
+        j = res["taus"].index(r[key])
+        winners[p, i, j] = filters.index(r["winner"])
         vals[p, i, j] = r["winner_deg"]
         tie[p, i, j] = not r["resolved"]
     path = plots.regime_heatmap(
         out_dir / "regime_map.png", winners, [GRADE_LABEL.get(g, g) for g in res["grades"]],
         [f"{t:.0e}" for t in res["taus"]], [f"eclipse {L:.0f} s" for L in res["eclipses_s"]],
-        list(FILTERS), vals, xlabel="disturbance amplitude (N m)", ylabel="gyro grade",
+        list(filters), vals, xlabel=level_label, ylabel="gyro grade",
         title=f"Filter with the lowest mean max attitude error in eclipse (deg in cell), "
               f"{res['n_runs']} runs/cell\nfaded, ~: not better than the conventional MEKF by "
               f"> 2 SE and 0.01 deg", ties=tie)
@@ -248,10 +281,12 @@ def run_cli(args) -> int:
         res.setdefault("elapsed_s", 0.0)
         rows = decide(res)
         return _report(args, res, rows)
-    kw = {}
+    kw = {"torques": getattr(args, "torques", "sinusoid")}
     if args.quick:
-        kw = dict(grades=("default", "low-cost"), taus=(1e-8, 1e-6), eclipses_s=(300.0, 900.0),
-                  q_grid=(1e-7, 1e-3))
+        phys = kw["torques"] == "physical"
+        kw.update(grades=("default", "low-cost"), eclipses_s=(300.0, 900.0),
+                  q_grid=(1e-9, 2.8e-8) if phys else (1e-7, 1e-3),
+                  taus=(1e-3, 1e-1) if phys else (1e-8, 1e-6))
     res = run_regime(n_runs=args.runs, seed_root=args.seed, workers=args.workers,
                      dask_address=args.dask, progress=not args.no_progress,
                      consider_mag_bias=args.consider_mag_bias, **kw)
@@ -264,6 +299,8 @@ def _report(args, res: dict, rows: list) -> int:
         paths = write_outputs(res, rows, Path(args.out), "ads study " + " ".join(sys.argv[2:]))
         print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     consider = res.get("consider_mag_bias", False)
+    filters = tuple(res.get("filters", FILTERS_PAPER))
+    key = LEVEL[res.get("torques", "sinusoid")][0]
     print(f"regime: {len(rows)} cells x {res['n_runs']} runs in {res['elapsed_s']:.1f} s; "
           f"magnetometer bias {'as consider states (flight configuration)' if consider else 'in R (paper form)'}",
           file=sys.stderr)
@@ -274,13 +311,13 @@ def _report(args, res: dict, rows: list) -> int:
     else:
         wins: dict = {}
         for r in rows:
-            key = r["winner"] if r["resolved"] else "unresolved (~)"
-            wins[key] = wins.get(key, 0) + 1
-        print(f"{'gyro':<20}{'tau':>8}{'ecl s':>7}  {'winner':<14}{'deg':>7}  "
-              + "".join(f"{f:>13}" for f in FILTERS))
+            w = r["winner"] if r["resolved"] else "unresolved (~)"
+            wins[w] = wins.get(w, 0) + 1
+        print(f"{'gyro':<20}{key.split('_')[0]:>8}{'ecl s':>7}  {'winner':<14}{'deg':>7}  "
+              + "".join(f"{f:>15}" for f in filters))
         for r in rows:
-            print(f"{GRADE_LABEL.get(r['grade'], r['grade']):<20}{r['tau_Nm']:>8.0e}"
+            print(f"{GRADE_LABEL.get(r['grade'], r['grade']):<20}{r[key]:>8.0e}"
                   f"{r['eclipse_s']:>7.0f}  {r['winner'] + ('' if r['resolved'] else '~'):<14}"
-                  f"{r['winner_deg']:>7.2f}  " + "".join(f"{r[f + '_deg']:>13.2f}" for f in FILTERS))
+                  f"{r['winner_deg']:>7.2f}  " + "".join(f"{r[f + '_deg']:>15.2f}" for f in filters))
         print("wins:", ", ".join(f"{k} {v}" for k, v in sorted(wins.items(), key=lambda x: -x[1])))
     return 0

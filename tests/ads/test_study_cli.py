@@ -89,6 +89,36 @@ def test_regime_small_map(tmp_path):
     assert "winner" in (tmp_path / "regime.md").read_text()
 
 
+def test_regime_small_map_with_the_physical_torques(tmp_path):
+    """--torques physical: the dipole's strength as the level, the hybrid's options as the
+    filters, the residual dipole actually in the truth (a stronger dipole, a larger torque)."""
+    res = regime.run_regime(n_runs=2, seed_root=3, grades=("default",), taus=(1e-3, 1e-1),
+                            eclipses_s=(5.0, 20.0), q_grid=(1e-9, 2.8e-8), progress=False,
+                            torques="physical")
+    assert res["filters"] == list(regime.PHYS_FILTERS)
+    rows = regime.decide(res)
+    assert len(rows) == 4 and all("dipole_A_m2" in r for r in rows)
+    for r in rows:
+        assert r["winner_deg"] == min(r[f + "_deg"] for f in regime.PHYS_FILTERS)
+        assert r["hybrid+dipole_q_dy"] in (1e-9, 2.8e-8)
+    paths = regime.write_outputs(res, rows, tmp_path, "test")
+    assert "dipole_A_m2 (A m^2)" in (tmp_path / "regime.md").read_text()
+    again = regime.decide(regime.from_archive(paths["campaign"]))
+    assert [r["winner"] for r in again] == [r["winner"] for r in rows]
+
+
+def test_the_physical_torques_scale_with_the_dipole_strength():
+    from ads.sim.scenarios import get_scenario
+    from ads.sim.truth import simulate
+
+    tau = {}
+    for d in (1e-3, 1e-1):
+        sim = simulate(get_scenario("paper-1000s", disturbance="physical", dipole_A_m2=d,
+                                    duration_s=20.0), seed=4, keep_heads=False)
+        tau[d] = float(np.median(np.linalg.norm(sim.tau_B, axis=-1)))
+    assert 30.0 < tau[1e-1] / tau[1e-3] < 100.0, tau      # dipole dominated at 1e-1
+
+
 def test_orbit_short(tmp_path):
     out = orbit.orbit_task(seed_root=1, run=0, filters=("conventional", "hybrid"), q_dy=None,
                            grade="default", duration_s=60.0)
