@@ -23,50 +23,21 @@ pymavlink does not fill them in for messages it cannot decode.
 from __future__ import annotations
 
 import enum
-import hashlib
 import logging
 import select
-import struct
 import time
 import types
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-from ads.telemetry.signing import KEY_BYTES, signing_timestamp
+from ads.telemetry.signing import KEY_BYTES, check_signature, signing_timestamp
 
 log = logging.getLogger("ground.receiver")
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
-_SIGN_TS = struct.Struct("<IH")   # 48-bit signing timestamp, little-endian
-
-
-def _check_signature(mav, msgbuf, src_system: int, src_component: int) -> bool:
-    """MAVLink 2 signature check with the hash verified *before* the stream's timestamp is kept.
-
-    pymavlink 2.4.50's ``check_signature`` records a stream's timestamp before it compares the
-    hash, so one forged packet with a later timestamp on a genuine stream's (link id, system,
-    component) makes every genuine packet after it look replayed (ads/flight/link.py notes the
-    same). The ground replaces it on its own parser with this one; otherwise the same rules:
-    a timestamp must grow per stream, and a new stream may be at most one minute behind ours.
-    """
-    sig = mav.signing
-    digest = hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-    if digest != bytes(msgbuf[-6:]):
-        return False
-    tlow, thigh = _SIGN_TS.unpack(bytes(msgbuf[-12:-6]))
-    timestamp = tlow + (thigh << 32)
-    stream = (msgbuf[-13], src_system, src_component)
-    prev = sig.stream_timestamps.get(stream)
-    if prev is not None and timestamp <= prev:
-        return False                      # replayed or reordered
-    if prev is None and timestamp + 6000 * 1000 < sig.timestamp:
-        return False                      # a new stream more than a minute in the past
-    sig.stream_timestamps[stream] = timestamp
-    sig.timestamp = max(sig.timestamp, timestamp)
-    return True
 
 
 def _attach(conn, key: bytes | None, *, live: bool = True) -> None:
@@ -89,7 +60,8 @@ def _attach(conn, key: bytes | None, *, live: bool = True) -> None:
         sig.sign_outgoing = False
         sig.allow_unsigned_callback = None   # reject every unsigned packet
         sig.timestamp = signing_timestamp(time.time()) if live else 0
-        conn.mav.check_signature = types.MethodType(_check_signature, conn.mav)
+        # the hash before the timestamp: a forged packet changes no stream's timestamp
+        conn.mav.check_signature = types.MethodType(check_signature, conn.mav)
 
 
 @enum.unique

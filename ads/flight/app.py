@@ -214,7 +214,8 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
         if link:
             key = load_key(cfg.link.signing_key_file) if cfg.link.signing_key_file else None
             tl = TelemetryLink(cfg.link.url, sysid=cfg.link.sysid, baud=cfg.link.baud, key=key,
-                               link_id=cfg.link.signing_link_id)
+                               link_id=cfg.link.signing_link_id,
+                               allow_unsigned_commands=cfg.link.allow_unsigned_commands)
         reader = open_reader(cfg, rawlog)
     except Exception:
         if tl is not None:

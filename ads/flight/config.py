@@ -61,7 +61,7 @@ class GyroConfig:
     rrw_rad_s_sqrt_s: float = _f(ads_config.GYRO_DEFAULT.rrw_rad_s_sqrt_s, "rad/s^1.5", ge=0)
     bias_init_sigma_rad_s: float = _f(ads_config.GYRO_DEFAULT.bias_init_sigma_rad_s, "rad/s", gt=0)
     range_rad_s: float = _f(ads_config.GYRO_DEFAULT.range_rad_s, "rad/s", gt=0)
-    watchdog_s: float = _f(0.5, "s", gt=0)
+    watchdog_s: float = _f(0.5, "s", gt=0, le=3600)
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class MagConfig:
     noise_T: float = _f(ads_config.MAG_DEFAULT.noise_T, "T", gt=0)
     bias_sigma_T: float = _f(ads_config.MAG_DEFAULT.bias_sigma_T, "T", ge=0)  # residual hard iron
     range_T: float = _f(ads_config.MAG_DEFAULT.range_T, "T", gt=0)
-    watchdog_s: float = _f(1.0, "s", gt=0)
+    watchdog_s: float = _f(1.0, "s", gt=0, le=3600)
 
 
 @dataclass(frozen=True)
@@ -98,10 +98,10 @@ class SunConfig:
     noise_rad: float = _f(ads_config.SUN_DEFAULT.noise_rad, "rad", gt=0)
     fov_half_angle_rad: float = _f(ads_config.SUN_DEFAULT.fov_half_angle_rad, "rad", gt=0, le=math.pi)
     heads: tuple = _lst(_default_heads, item=SunHeadConfig)
-    watchdog_s: float = _f(1.0, "s", gt=0)
+    watchdog_s: float = _f(1.0, "s", gt=0, le=3600)
     # The sun is "valid" (sun mode) while a sun vector was fused within this window: the
     # filter's sun timeout (ads.filters.FilterTuning.sun_timeout_s).
-    valid_window_s: float = _f(0.5, "s", gt=0)
+    valid_window_s: float = _f(0.5, "s", gt=0, le=3600)
 
 
 @dataclass(frozen=True)
@@ -120,13 +120,13 @@ class CanConfig:
     # instead of interface/channel/bitrate when not empty (what ``ads sim`` prints for a pty).
     spec: str = _f("")
     channel: str = _f("can0")
-    bitrate: int = _f(1_000_000, "bit/s", gt=0)
+    bitrate: int = _f(1_000_000, "bit/s", gt=0, le=8_000_000)
 
 
 @dataclass(frozen=True)
 class SerialConfig:
     port: str = _f("/dev/ttyS1")
-    baudrate: int = _f(115_200, "Bd", gt=0)
+    baudrate: int = _f(115_200, "Bd", gt=0, le=20_000_000)
 
 
 @dataclass(frozen=True)
@@ -148,13 +148,16 @@ class RatesConfig:
 class LinkConfig:
     """MAVLink 2 link. ``url`` is a pymavlink connection string: ``udpout:HOST:PORT``,
     ``udpin:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, or a serial device path with
-    ``baud``. An empty ``signing_key_file`` turns signing off."""
+    ``baud``. An empty ``signing_key_file`` turns signing off. Commands are acted on only when
+    signed, unless ``allow_unsigned_commands`` is true (no key: a bench or a simulation); with
+    neither, telemetry goes out unsigned and every command is refused and counted."""
 
     url: str = _f("udpout:127.0.0.1:14550")
-    baud: int = _f(57_600, "Bd", gt=0)
+    baud: int = _f(57_600, "Bd", gt=0, le=20_000_000)
     sysid: int = _f(1, "", ge=1, le=255)
     signing_key_file: str = _f("")
     signing_link_id: int = _f(1, "", ge=0, le=255)
+    allow_unsigned_commands: bool = _f(False)
     # The same STATUSTEXT at most once per this much wall time; repeats are counted and one
     # summary per interval says how many (ads/flight/statustext.py). 0 sends every one.
     statustext_repeat_s: float = _f(10.0, "s", ge=0, le=3600)
@@ -207,12 +210,13 @@ class LoopConfig:
     long (and not at all once its watchdog declares it silent). A sample older than the newest
     time already processed is late: dropped and counted. With no sample at all for
     ``wall_watchdog_s`` (wall time), every sensor is declared silent, since sensor time itself
-    has stopped."""
+    has stopped. ``read_timeout_s`` is the longest one wait for the drivers lasts: the loop sees
+    a stop request (SIGINT, SIGTERM) within it, so it is at most 1 s."""
 
     reorder_hold_wall_s: float = _f(0.25, "s", ge=0, le=5)
-    max_buffered: int = _f(4096, "", ge=8)
-    wall_watchdog_s: float = _f(2.0, "s", gt=0)
-    read_timeout_s: float = _f(0.05, "s", gt=0)
+    max_buffered: int = _f(4096, "", ge=8, le=1_000_000)
+    wall_watchdog_s: float = _f(2.0, "s", gt=0, le=3600)
+    read_timeout_s: float = _f(0.05, "s", gt=0, le=1.0)
 
 
 @dataclass(frozen=True)
@@ -223,7 +227,7 @@ class LogConfig:
 
     enabled: bool = _f(True)
     dir: str = _f("rawlog")
-    rotate_bytes: int = _f(16 * 1024 * 1024, "B", ge=4096)
+    rotate_bytes: int = _f(16 * 1024 * 1024, "B", ge=4096, le=1 << 40)
     flush_interval_s: float = _f(0.5, "s", gt=0, le=1.0)
     can_format: str = _f("asc", choices=("asc", "blf"))
     csv: bool = _f(True)
@@ -357,11 +361,37 @@ def _validate(cfg: FlightConfig) -> None:
     if clash:
         k, v = next(iter(clash.items()))
         raise ConfigError(f"[sensors] CAN id 0x{k:X} used by {' and '.join(v)}")
+    _check_url(cfg.link.url)
+    if cfg.link.allow_unsigned_commands and cfg.link.signing_key_file:
+        raise ConfigError("[link] allow_unsigned_commands = true with a signing_key_file: with a "
+                          "key only signed commands are acted on; drop one of the two")
     r = cfg.link.rates_hz
     for name in ("status", "vectors"):
         if getattr(r, name) > r.estimate:
             raise ConfigError(f"[link.rates_hz] {name} = {getattr(r, name)} faster than "
                               f"estimate = {r.estimate}")
+
+
+#: pymavlink connection schemes the flight link accepts, each followed by HOST:PORT
+_URL_SCHEMES = ("udpout", "udpin", "udp", "tcp", "tcpin")
+
+
+def _check_url(url: str) -> None:
+    """A pymavlink connection string: SCHEME:HOST:PORT with a port 1..65535, or a serial device
+    path (``/dev/ttyUSB0``, ``COM3``). pymavlink itself takes any other word for a serial port."""
+    where = f"[link] url = {url!r}"
+    scheme, sep, rest = url.partition(":")
+    if sep and scheme in _URL_SCHEMES:
+        host, sep2, port = rest.rpartition(":")
+        if not sep2 or not host:
+            raise ConfigError(f"{where}: expected {scheme}:HOST:PORT")
+        if not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ConfigError(f"{where}: port {port!r} out of range (1..65535)")
+        return
+    if url.startswith("/") or (url[:3].upper() == "COM" and url[3:].isdigit()):
+        return
+    raise ConfigError(f"{where}: not a link: want udpout:HOST:PORT, udpin:HOST:PORT, "
+                      f"tcp:HOST:PORT, tcpin:HOST:PORT or a serial device path (/dev/ttyUSB0)")
 
 
 def from_dict(table: dict, source: str = "<dict>") -> FlightConfig:
@@ -390,6 +420,10 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None) -> 
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        line = exc.object[:exc.start].count(b"\n") + 1
+        raise ConfigError(f"{p}:{line}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at "
+                          f"offset {exc.start})") from None
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -5,20 +5,27 @@ Any pymavlink connection string works (``udpout:127.0.0.1:14550``, ``udpin:0.0.0
 speaks the ``cubesat_ads`` dialect in MAVLink 2 (:func:`ads.telemetry.codec.attach`) as system
 ``sysid``, component 1 (what QGroundControl needs to create a vehicle).
 
-Signing (optional; the key file is read by :func:`ads.telemetry.signing.load_key`, the same
-reader the ground uses): with a key, every outgoing packet is signed and an incoming command
-(COMMAND_LONG, COMMAND_INT, SETUP_SIGNING) is acted on only if correctly signed. pymavlink calls
+Commands are acted on only when correctly signed, unless the link is made with
+``allow_unsigned_commands=True`` (the configuration's ``[link] allow_unsigned_commands = true``,
+said in so many words; for a bench or a simulation). Without a key and without that flag the link
+sends unsigned telemetry and refuses every command, counted in ``rejected_unsigned``.
+
+Signing (the key file is read by :func:`ads.telemetry.signing.load_key`, the same reader the
+ground uses): with a key, every outgoing packet is signed and an incoming command (COMMAND_LONG,
+COMMAND_INT, SETUP_SIGNING) is acted on only if correctly signed. pymavlink calls
 ``allow_unsigned_callback`` for each packet that is unsigned *or* failed the signature check;
 :meth:`TelemetryLink._allow_unsigned` tells the two apart by pymavlink's ``badsig_count`` (it is
 incremented just before the callback for a bad signature), counts them, rejects every badly signed
 packet and every unsigned command, and lets other unsigned traffic (a GCS's HEARTBEAT) through.
 A rejected packet never reaches :meth:`poll`: pymavlink turns it into BAD_DATA, counted here too.
+The signature check is :func:`ads.telemetry.signing.check_signature` (the ground's too), not
+pymavlink 2.4.50's, which keeps a forged packet's timestamp: one badly signed command stamped a
+year ahead would otherwise make every later genuine command of that stream look replayed.
 
-Known limitation of pymavlink 2.4.50's ``check_signature``: it records a stream's timestamp before
-checking the hash, so a forged packet with a far-future timestamp on a genuine stream's
-(link id, system, component) can make later genuine packets of that stream look replayed. They
-are then rejected and counted (never acted on), so this is a denial-of-service, not a way in;
-a ground station recovers by using a new link id.
+Binding: ``udpout:HOST:PORT`` sockets are bound, before anything is sent, to the one local
+address that routes to HOST (127.0.0.1 for a loopback ground), not to every interface as the
+operating system would on the first send; ``udpin:``/``tcpin:`` bind the address the URL names.
+A URL that cannot be opened raises :class:`LinkError` (a ``ValueError``) with one line naming it.
 
 Errors writing to the port (serial unplugged, TCP peer gone) are counted in ``tx_dropped`` and
 never raised into the flight loop. UDP sends are fire-and-forget (mavutil swallows ``sendto``
@@ -27,24 +34,32 @@ errors); the ground counts losses from MAVLink sequence numbers.
 
 from __future__ import annotations
 
+import socket
 import time
+import types
 from dataclasses import dataclass
 
 from ads.telemetry import codec
-from ads.telemetry.signing import KEY_BYTES, signing_timestamp
+from ads.telemetry.signing import KEY_BYTES, check_signature, signing_timestamp
 
 mavlink = codec.mavlink
 
 # Message ids that command the vehicle: never accepted unsigned while signing is on.
 COMMAND_MSG_IDS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
                              mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
+
+
+class LinkError(ValueError):
+    """The link's URL cannot be opened (bad configuration: raised, one line naming the URL)."""
+
+
 @dataclass(slots=True)
 class LinkCounters:
     """Receive-side accounting of the link (the flight status reports these)."""
 
     rx_packets: int = 0
     rx_bad_data: int = 0          # BAD_DATA from the parser (CRC, framing, rejected signature)
-    rejected_unsigned: int = 0    # unsigned commands while signing is on
+    rejected_unsigned: int = 0    # unsigned commands (signing on, or unsigned commands not allowed)
     rejected_badsig: int = 0      # badly signed packets of any kind
     rejected_badsig_cmd: int = 0  # ... of which commands
     tx_dropped: int = 0
@@ -60,28 +75,40 @@ class TelemetryLink:
     baud : serial baud rate (serial devices only).
     key : 32-byte signing key, or None for no signing.
     link_id : MAVLink 2 signing link id of this link.
+    allow_unsigned_commands : act on unsigned commands when there is no key (never with a key).
     """
 
     def __init__(self, url: str, sysid: int = 1, baud: int = 57600, key: bytes | None = None,
-                 link_id: int = 1):
+                 link_id: int = 1, allow_unsigned_commands: bool = False):
         from pymavlink import mavutil  # heavy: imported where the link is made
 
+        if key is not None and len(key) != KEY_BYTES:
+            raise ValueError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
         self.url = url
         self.sysid = sysid
         self.counters = LinkCounters()
-        self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=sysid,
-                                               source_component=1, autoreconnect=True)
+        try:
+            self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=sysid,
+                                                   source_component=1, autoreconnect=True)
+        except (OSError, ValueError) as exc:   # serial.SerialException is an OSError
+            raise LinkError(f"[link] url = {url!r}: cannot open: {_reason(exc)}") from None
+        try:
+            _bind_udpout(self.conn)
+        except (OSError, OverflowError) as exc:
+            self.conn.close()
+            raise LinkError(f"[link] url = {url!r}: cannot bind to the address that reaches it: "
+                            f"{_reason(exc)}") from None
         self.mav = codec.attach(self.conn, sysid, 1)
         self.mav.file = self  # writes go through self.write, which counts errors
         self.signing = key is not None
+        self.allow_unsigned_commands = bool(allow_unsigned_commands) and key is None
         self._seen_badsig = 0
         if key is not None:
-            if len(key) != KEY_BYTES:
-                raise ValueError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
             self.conn.setup_signing(key, sign_outgoing=True,
                                     allow_unsigned_callback=self._allow_unsigned,
                                     initial_timestamp=signing_timestamp(time.time()),
                                     link_id=link_id)
+            self.conn.mav.check_signature = types.MethodType(check_signature, self.conn.mav)
 
     # -------------------------------------------------------------------------- sending
     def write(self, buf: bytes) -> None:
@@ -142,7 +169,8 @@ class TelemetryLink:
             if cmd is None:
                 cmd = codec.Command("command_int" if t == "COMMAND_INT" else "unknown", None,
                                     m.command, m.get_srcSystem(), m.get_srcComponent(), cmd_signed(m))
-            if self.signing and not cmd.signed:  # cannot happen through pymavlink; belt and braces
+            if not cmd.signed and not self.allow_unsigned_commands:
+                # with a key pymavlink has dropped these already; without one, this refuses them
                 self.counters.rejected_unsigned += 1
                 continue
             out.append(cmd)
@@ -153,6 +181,28 @@ class TelemetryLink:
             self.conn.close()
         except OSError:
             pass
+
+
+def _reason(exc: BaseException) -> str:
+    return getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+
+
+def _bind_udpout(conn) -> None:
+    """Bind a ``udpout:`` socket to the local address that routes to its destination (a UDP
+    ``connect`` on a scratch socket asks the kernel which one), so it never listens on
+    0.0.0.0. Other connections are left as pymavlink made them."""
+    from pymavlink import mavutil
+
+    if not isinstance(conn, mavutil.mavudp) or conn.udp_server or conn.broadcast:
+        return
+    host, port = conn.destination_addr
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((socket.gethostbyname(host), port))
+        local = probe.getsockname()[0]
+    finally:
+        probe.close()
+    conn.port.bind((local, 0))
 
 
 def cmd_signed(msg) -> bool:

@@ -49,8 +49,9 @@ def pair():
     codec.attach(ground)
     links = []
 
-    def make(key=None):
-        link = TelemetryLink(f"udpout:127.0.0.1:{port}", sysid=42, key=key)
+    def make(key=None, allow_unsigned_commands=False):
+        link = TelemetryLink(f"udpout:127.0.0.1:{port}", sysid=42, key=key,
+                             allow_unsigned_commands=allow_unsigned_commands)
         links.append(link)
         link.send(codec.heartbeat_message(link.mav, "sun"))
         hb = _recv(ground, "HEARTBEAT")  # the ground learns where the flight side is
@@ -78,17 +79,91 @@ def test_heartbeat_is_mavlink2_from_component_1_and_custom_messages_decode(pair)
     assert codec.decode(m).steps == 60
 
 
-def test_without_signing_an_unsigned_command_is_accepted(pair):
+def test_without_signing_an_unsigned_command_is_accepted_only_when_allowed_in_so_many_words(pair):
     ground, make = pair
-    link, _ = make(key=None)
+    link, _ = make(key=None, allow_unsigned_commands=True)
     ground.mav.send(codec.command_message(ground.mav, "set_q_dy", 0.01, target_system=42))
     (cmd,) = _poll(link)
     assert cmd.kind == "set_q_dy" and cmd.value == pytest.approx(0.01) and not cmd.signed
 
 
+def test_without_a_key_commands_are_refused_and_counted_by_default(pair):
+    """No key and no allow_unsigned_commands: telemetry flows, every command is refused."""
+    ground, make = pair
+    link, hb = make(key=None)
+    assert not hb.get_header().incompat_flags & 1           # unsigned telemetry still flows
+    for kind, value in (("set_q_dy", 0.01), ("reset", None), ("force_mode", "eclipse")):
+        ground.mav.send(codec.command_message(ground.mav, kind, value, target_system=42))
+    assert _poll(link, timeout=0.5, want=3) == []
+    assert link.counters.rejected_unsigned == 3
+
+
+def test_a_forged_far_future_command_does_not_lock_out_the_real_ones(pair):
+    """A badly signed command stamped a year ahead on the ground's own stream (link id, system,
+    component), then correctly signed ones: those act (pymavlink alone would keep the forged
+    timestamp and refuse them as replayed)."""
+    import time as _time
+
+    from ads.telemetry.signing import signing_timestamp
+
+    ground, make = pair
+    link, _ = make(key=KEY)
+    ground.setup_signing(KEY, sign_outgoing=True, link_id=2)
+    ground.mav.send(codec.command_message(ground.mav, "reset", target_system=42))
+    (first,) = _poll(link)
+    assert first.kind == "reset" and first.signed
+
+    forger = mavutil.mavlink_connection(_flight_addr(link), source_system=255, source_component=190)
+    try:
+        codec.attach(forger)
+        year_ahead = signing_timestamp(_time.time() + 365 * 86400)
+        forger.setup_signing(WRONG, sign_outgoing=True, link_id=2, initial_timestamp=year_ahead)
+        forger.mav.send(codec.command_message(forger.mav, "force_mode", "eclipse", target_system=42))
+        assert _poll(link, timeout=0.3) == []
+        assert link.counters.rejected_badsig == 1 and link.counters.rejected_badsig_cmd == 1
+    finally:
+        forger.close()
+    # the flight side kept nothing of it: its own clock and the stream's are where they were
+    assert link.conn.mav.signing.timestamp < year_ahead
+    assert link.conn.mav.signing.stream_timestamps[(2, 255, 190)] < year_ahead
+
+    for kind, value in (("force_mode", "eclipse"), ("set_q_dy", 1e-9)):
+        ground.mav.send(codec.command_message(ground.mav, kind, value, target_system=42))
+    cmds = _poll(link, want=2)
+    assert [(c.kind, c.signed) for c in cmds] == [("force_mode", True), ("set_q_dy", True)]
+    assert link.counters.rejected_badsig == 1
+
+
+def test_udpout_command_socket_binds_only_the_loopback_address_it_names(pair):
+    """udpout:127.0.0.1:P binds 127.0.0.1 before anything is sent (the OS would bind 0.0.0.0 on
+    the first send, and then take datagrams sent to any address of the machine)."""
+    ground, make = pair
+    link, _ = make(key=None, allow_unsigned_commands=True)
+    host, port = link.conn.port.getsockname()
+    assert host == "127.0.0.1" and port != 0
+    fresh = TelemetryLink(f"udpout:127.0.0.1:{_free_udp_port()}", sysid=3)
+    try:
+        assert fresh.conn.port.getsockname()[0] == "127.0.0.1"   # bound at creation
+    finally:
+        fresh.close()
+
+
+@pytest.mark.parametrize("url,message", [
+    ("garbage", "[link] url = 'garbage': cannot open"),
+    ("udpout:127.0.0.1:99999", "[link] url = 'udpout:127.0.0.1:99999'"),
+    ("udpout:no-such-host.invalid:14550", "no-such-host.invalid"),
+])
+def test_a_link_that_cannot_be_opened_is_one_clear_error(url, message):
+    from ads.flight.link import LinkError
+
+    with pytest.raises(LinkError) as exc:
+        TelemetryLink(url, sysid=1)
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
 def test_commands_for_another_system_are_ignored(pair):
     ground, make = pair
-    link, _ = make(key=None)
+    link, _ = make(key=None, allow_unsigned_commands=True)
     ground.mav.send(codec.command_message(ground.mav, "reset", target_system=43))
     assert _poll(link, timeout=0.2) == []
 
@@ -188,7 +263,7 @@ def test_a_stock_gcs_gets_the_common_dialects_results_over_udp(pair):
     from .test_flight_loop import make_loop
 
     ground, make = pair
-    link, _ = make(key=None)
+    link, _ = make(key=None, allow_unsigned_commands=True)
     loop = make_loop(reader=None, scn=get_scenario("orbit", duration_s=1.0), link=link)
     R = codec.mavlink
     ground.mav.command_long_send(42, 1, R.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)

@@ -131,7 +131,10 @@ def test_the_wrong_key_fails_every_signature_and_bad_input_exits_2(tmp_path):
     assert r.returncode == 1
     d = json.loads(r.stdout)["by_link"]["1"]
     assert d["bad_signature"] == d["packets"] and d["good"] == 0
-    r = _cli(tmp_path / "missing.tlog")
+    private = tmp_path / "signing.key"     # mode 0600: no permission warning on stderr
+    private.write_bytes(KEY_FILE.read_bytes())
+    private.chmod(0o600)
+    r = _cli(tmp_path / "missing.tlog", private)
     assert r.returncode == 2 and "missing.tlog" in r.stderr and len(r.stderr.splitlines()) == 1
     r = _cli(PASS, tmp_path / "missing.key")
     assert r.returncode == 2 and "missing.key" in r.stderr and len(r.stderr.splitlines()) == 1
