@@ -12,8 +12,14 @@ bare word taken as a string); precedence: defaults < file < --set. Examples:
 Telemetry (docs/telemetry.md): HEARTBEAT 1 Hz from component 1, ATTITUDE_QUATERNION(_COV),
 STATUSTEXT, and the cubesat_ads dialect (estimate, covariance, sun and field vectors,
 filter/sensor/loop status).
-Stops on SIGINT/SIGTERM, after --duration seconds of sensor time, or after --idle-exit seconds
-without any sensor data. Exit status: 0 done, 2 configuration error.
+Commands are acted on only when signed ([link] signing_key_file); with no key every command is
+refused and counted, unless the configuration sets [link] allow_unsigned_commands = true.
+
+Stops on SIGINT/SIGTERM (within [loop] read_timeout_s; a second signal stops at once), after
+--duration seconds of sensor time, or after --idle-exit wall seconds without sensor data, counted
+from the last sample, or from the start of the loop while none has arrived. Exit status: 0 done,
+2 configuration error (bad value, a port, link or log directory that cannot be opened), 130
+stopped by a second signal.
 """
 
 from __future__ import annotations
@@ -21,15 +27,30 @@ from __future__ import annotations
 HELP = "run the flight estimator loop with MAVLink telemetry"
 
 
+def _seconds(text: str) -> float:
+    import argparse
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="flight configuration (TOML); default: the shipped example")
     parser.add_argument("--set", metavar="TABLE.KEY=VALUE", action="append", default=[],
                         dest="overrides", help="override one configuration key (repeatable)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
+    parser.add_argument("--duration", type=_seconds, default=None, metavar="S",
                         help="stop after this much sensor time (s)")
-    parser.add_argument("--idle-exit", type=float, default=None, metavar="S",
-                        help="stop when no sensor data has arrived for this many wall seconds")
+    parser.add_argument("--idle-exit", type=_seconds, default=None, metavar="S",
+                        help="stop when no sensor data has arrived for this many wall seconds, "
+                             "counted from the last sample, or from the start of the loop while "
+                             "no sample has arrived")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
                         help="raw-log directory (overrides [log] dir)")
     parser.add_argument("--print-config", action="store_true",
@@ -57,14 +78,24 @@ def run(args) -> int:
     from ads.flight.app import build
     from ads.telemetry.signing import KeyFileError
 
+    if not cfg.link.signing_key_file and not cfg.link.allow_unsigned_commands:
+        print(f"ads fly: {cfg.source}: [link] no signing_key_file: telemetry unsigned and every "
+              f"command refused (allow_unsigned_commands = true accepts unsigned ones)",
+              file=sys.stderr)
     try:
         flight = build(cfg, log_dir=args.log_dir)
     except (fc.ConfigError, KeyFileError, ValueError) as exc:
         print(f"ads fly: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the raw-log directory, a device: the environment, not the code
+        what = f"{exc.filename}: " if exc.filename else ""
+        print(f"ads fly: {what}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     loop = flight.loop
 
     def stop(signum, frame):
+        if loop.stop_requested:       # a second signal: stop now (the finally below closes)
+            raise KeyboardInterrupt
         loop.stop_requested = True
 
     signal.signal(signal.SIGTERM, stop)
@@ -74,6 +105,9 @@ def run(args) -> int:
     finally:
         flight.close()
     ls = loop.lstatus
+    if args.idle_exit is not None and ls.steps == 0 and not loop.stop_requested:
+        print(f"ads fly: no sensor data in {args.idle_exit:g} s: nothing flown", file=sys.stderr)
+        return 1
     print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
           f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "
           f"raw log {flight.rawlog.session if flight.rawlog else 'off'}", file=sys.stderr)

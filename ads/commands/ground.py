@@ -73,8 +73,18 @@ def run(args) -> int:
     except (LinkError, ValueError, OSError) as exc:     # bad configuration: say what, exit 2
         print(f"ads ground: {exc}", file=sys.stderr)
         return 2
-    recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
-    sinks = open_recording(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
+    recorder = sinks = None
+    try:    # an output that cannot be written is said in one line before anything is received
+        recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
+        sinks = open_recording(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
+    except (OSError, RuntimeError) as exc:   # Rerun raises RuntimeError naming the path
+        where = f"--tlog {args.tlog}" if recorder is None and args.tlog else \
+            f"--rrd {args.rrd}" if args.rrd else "the Rerun sink"
+        print(f"ads ground: {where}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
+        receiver.close()
+        return 2
     view = None
     if sinks is not None:
         from ground.view import TelemetryView

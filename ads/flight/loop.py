@@ -210,7 +210,8 @@ class FlightLoop:
     def run(self, duration_s: float | None = None, idle_exit_s: float | None = None) -> int:
         """Run until stopped (:attr:`stop_requested`, e.g. by a signal handler), until
         ``duration_s`` of sensor time has been processed, or until no sample has arrived for
-        ``idle_exit_s`` wall seconds after the first one. Returns 0."""
+        ``idle_exit_s`` wall seconds (counted from the last sample, or from the start while none
+        has arrived). Returns 0."""
         timeout = self.cfg.loop.read_timeout_s
         wall_watchdog = self.cfg.loop.wall_watchdog_s
         start_wall = self.wall()
@@ -234,6 +235,9 @@ class FlightLoop:
                     if idle_exit_s is not None and idle > idle_exit_s:
                         log.info("no sensor data for %.1f s: stopping", idle)
                         break
+                elif idle_exit_s is not None and now - start_wall > idle_exit_s:
+                    log.warning("no sensor data at all in %.1f s: stopping", now - start_wall)
+                    break
                 self._service(now)
                 if duration_s is not None and self.t_first == self.t_first \
                         and self.t_done - self.t_first >= duration_s:

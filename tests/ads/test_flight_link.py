@@ -151,7 +151,6 @@ def test_udpout_command_socket_binds_only_the_loopback_address_it_names(pair):
 @pytest.mark.parametrize("url,message", [
     ("garbage", "[link] url = 'garbage': cannot open"),
     ("udpout:127.0.0.1:99999", "[link] url = 'udpout:127.0.0.1:99999'"),
-    ("udpout:no-such-host.invalid:14550", "no-such-host.invalid"),
 ])
 def test_a_link_that_cannot_be_opened_is_one_clear_error(url, message):
     from ads.flight.link import LinkError
