@@ -7,14 +7,9 @@ import sys
 
 import pytest
 
+from .test_flight_link import _free_udp_port
 
-def _free_udp_port() -> int:
-    import socket
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+
 
 
 @pytest.mark.parametrize("args,needle", [

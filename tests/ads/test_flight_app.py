@@ -92,13 +92,6 @@ def test_ads_fly_non_utf8_config_is_one_line_naming_file_and_line(tmp_path):
 
 
 # ---- signals and --idle-exit on a real `ads fly` (virtual CAN, a serial pty, UDP loopback) ----
-def _free_udp_port() -> int:
-    import socket
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @pytest.fixture
