@@ -19,8 +19,9 @@ import numpy as np
 from ads.filters import MODE_NAMES, ROW
 from ads.filters.core import HAS_GYRO, HAS_MAG, HAS_SUN, HAS_TAU
 
-__all__ = ["ESTIMATE_COLUMNS", "SUN_GAP_S", "rates_from", "references", "log_inputs", "run_log",
-           "write_estimates", "sun_invalid_rows", "error_stats"]
+__all__ = ["ESTIMATE_COLUMNS", "SUN_GAP_S", "TRUTH_NORM_TOL", "TruthError", "rates_from",
+           "references", "log_inputs", "run_log", "write_estimates", "sun_invalid_rows",
+           "truth_rows", "error_stats"]
 
 #: CSV name of each vector field of the estimate row (the contract's short names)
 _CSV_PREFIX = {"q_ib": "q", "omega_B": "w", "bias_B": "bias", "domega_B": "dw",
@@ -32,6 +33,14 @@ ESTIMATE_COLUMNS = (("t",) + tuple(f"{_CSV_PREFIX[f]}_{e}" for f in _NUMERIC_FIE
                     + ("mode", "nis", "rejected"))
 SUN_GAP_S = 2.0   # sun judged invalid after this long without a valid sun sample (no eclipse column)
 _MODE = ROW.offset("mode")
+# A truth quaternion whose norm is further than this from 1 is not a rotation: refused. Truth
+# written by ``ads sim`` is unit to 1e-11 (12 digits); 4 written digits still give 1e-4.
+TRUTH_NORM_TOL = 1e-3
+
+
+class TruthError(ValueError):
+    """Truth quaternion columns that are not rotations (zero or non-unit rows): statistics
+    against them would be meaningless, so none are made."""
 
 
 def rates_from(meta: dict, t) -> dict:
@@ -141,14 +150,39 @@ def sun_invalid_rows(log):
     return (t - t_last) > SUN_GAP_S
 
 
+def truth_rows(q_ib, where: str = "truth") -> np.ndarray:
+    """The rows of truth quaternions ``q_ib`` ``(K, 4)`` that statistics may use: ``(K,)`` bool.
+
+    A row with any non-finite component (an empty cell: no truth that step) is skipped (False);
+    the caller says how many. A finite row whose norm is not 1 within :data:`TRUTH_NORM_TOL`
+    (all zeros, a scaled or garbled quaternion) raises :class:`TruthError` naming ``where``, the
+    count and the first such row, since an error angle against it means nothing.
+    """
+    q = np.asarray(q_ib, dtype=float)
+    finite = np.all(np.isfinite(q), axis=1)
+    norm = np.sqrt(np.sum(np.where(finite[:, None], q, 0.0) ** 2, axis=1))
+    bad = finite & (np.abs(norm - 1.0) > TRUTH_NORM_TOL)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise TruthError(f"{where}: truth quaternion q_w, q_x, q_y, q_z not a unit quaternion in "
+                         f"{int(bad.sum())} of {len(q)} rows (first: row {k + 1}, norm "
+                         f"{norm[k]:.6g}): no error statistics")
+    return finite
+
+
 def error_stats(log, rows):
-    """Error statistics (deg) over the initialised rows and the sun-invalid ones, or None."""
+    """Error statistics (deg) over the initialised rows and the sun-invalid ones, or None.
+
+    Only rows with a finite truth quaternion count (:func:`truth_rows`; ``truth_rows_skipped``
+    says how many had none); zero or non-unit truth raises :class:`TruthError`."""
     from ads.rotations import attitude_error_angle
 
     if log.q_ib is None:
         return None
-    ok = rows[:, _MODE] != 0
-    err = np.degrees(attitude_error_angle(log.q_ib, rows[:, ROW.slice("q_ib")]))
+    has_truth = truth_rows(log.q_ib, getattr(log, "path", "") or "truth")
+    ok = (rows[:, _MODE] != 0) & has_truth
+    q_true = np.where(has_truth[:, None], log.q_ib, np.array([1.0, 0.0, 0.0, 0.0]))
+    err = np.degrees(attitude_error_angle(q_true, rows[:, ROW.slice("q_ib")]))
     dark = sun_invalid_rows(log) & ok
 
     def mx(e):
@@ -159,4 +193,5 @@ def error_stats(log, rows):
 
     return {"max_deg": mx(err[ok]), "rms_deg": rms(err[ok]),
             "max_deg_sun_invalid": mx(err[dark]), "rms_deg_sun_invalid": rms(err[dark]),
-            "rows_sun_invalid": int(dark.sum())}
+            "rows_sun_invalid": int(dark.sum()), "rows": int(ok.sum()),
+            "truth_rows_skipped": int((~has_truth).sum())}

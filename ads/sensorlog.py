@@ -6,7 +6,8 @@ the simulator, the filters and the study stay pure and exchange :class:`SensorLo
 The contract
 ------------
 One row per time step, a header row first, comma separated; lines starting with ``#`` are
-comments (anywhere in the file); blank lines are skipped. Columns (units SI, frames in brackets):
+comments (anywhere in the file); blank lines are skipped; a UTF-8 byte-order mark before the
+first line (what spreadsheet programs write) is ignored. Columns (units SI, frames in brackets):
 
 ======================================  =====================================================
 ``t``                                   mission time, s (required; must not decrease)
@@ -21,7 +22,9 @@ comments (anywhere in the file); blank lines are skipped. Columns (units SI, fra
 ``tau_x, tau_y, tau_z``                 optional: known control torque, N m [body]
 ======================================  =====================================================
 
-A measurement cell is empty or ``nan`` when that sensor gave nothing that step. Extra columns are
+A measurement cell is empty or ``nan`` when that sensor gave nothing that step. A number is
+written in decimal ASCII (``-1.5``, ``2e-7``, ``nan``, ``inf``); Python's other spellings
+(``1_0``, non-ASCII digits) are refused, as numpy's reader refuses them. Extra columns are
 ignored by the reader: not parsed, any text allowed (their names are in :attr:`SensorLog.extra`).
 
 Choice made here: the contract names ``t`` as required and lists the measurement columns; we
@@ -154,10 +157,17 @@ def _skip(line: str, meta: dict) -> bool:
     return False
 
 
+_NUMBER_RE = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|nan|inf|infinity)",
+                        re.IGNORECASE | re.ASCII)
+
+
 def _number(cell: str) -> float:
+    """One cell: empty is NaN; otherwise a decimal number (module docstring), else ValueError."""
     s = cell.strip()
     if s == "":
         return math.nan
+    if not _NUMBER_RE.fullmatch(s):
+        raise ValueError(s)
     return float(s)
 
 
@@ -204,6 +214,8 @@ def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLU
             raw = f.read()
     except OSError as exc:
         raise SensorLogError(path, None, f"cannot read: {exc.strerror or exc}") from None
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]                      # a UTF-8 byte-order mark (spreadsheet export)
     if b"\r" in raw:
         raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
 

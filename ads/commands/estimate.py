@@ -69,7 +69,10 @@ def run(args) -> int:
     import time
 
     from ads.config import suite
-    from ads.estimation import error_stats, rates_from, references, run_log, write_estimates
+    import sys
+
+    from ads.estimation import (TruthError, error_stats, rates_from, references, run_log,
+                                write_estimates)
     from ads.filters import FilterTuning, make_filter
     from ads.sensorlog import SensorLogError, read_log
 
@@ -77,10 +80,10 @@ def run(args) -> int:
     try:
         log = read_log(args.log)
     except SensorLogError as exc:
-        print(f"ads estimate: {exc}")
+        print(f"ads estimate: {exc}", file=sys.stderr)
         return 2
     if len(log) == 0:
-        print(f"ads estimate: {args.log}: no data rows")
+        print(f"ads estimate: {args.log}: no data rows", file=sys.stderr)
         return 2
     grade = args.grade or log.meta.get("grade", "default")
     try:
@@ -89,7 +92,7 @@ def run(args) -> int:
                                          consider_mag_bias=getattr(args, "consider_mag_bias", True))
         sun_I, mag_I = references(log, args.epoch)
     except ValueError as exc:
-        print(f"ads estimate: {args.log}: {exc}")
+        print(f"ads estimate: {args.log}: {exc}", file=sys.stderr)
         return 2
     filt = make_filter(args.filter, tuning)
     t_read = time.perf_counter() - t0
@@ -102,7 +105,11 @@ def run(args) -> int:
             "consider_mag_bias": tuning.consider_mag_bias,
         })
     c = filt.counters
-    stats = error_stats(log, rows)
+    try:
+        stats = error_stats(log, rows)
+    except TruthError as exc:     # the estimates are written; errors against it would lie
+        print(f"ads estimate: {exc}", file=sys.stderr)
+        return 2
     result = {"filter": args.filter, "grade": grade, "q_dy": tuning.q_dy_rad2_s3,
               "consider_mag_bias": tuning.consider_mag_bias}
     keys = ("max_deg", "rms_deg", "max_deg_sun_invalid", "rms_deg_sun_invalid")
@@ -115,7 +122,8 @@ def run(args) -> int:
         "time_skipped": c["time_skipped"], "resets": c["resets"], "gaps": c["gaps"],
         "numeric": c["numeric"], "stuck_events": c["stuck_events"],
         "sun_inconsistent": c["sun_inconsistent"], "mode_switches": c["mode_switches"],
-        "rows": len(log), "backend": filt.backend, "seconds": round(time.perf_counter() - t0, 3),
+        "rows": len(log), "truth_rows_skipped": stats["truth_rows_skipped"] if stats else 0,
+        "backend": filt.backend, "seconds": round(time.perf_counter() - t0, 3),
     })
     if args.json:
         print(json.dumps(result))
@@ -133,6 +141,9 @@ def run(args) -> int:
         print(f"  whole log            {f(result['max_deg'])}  {f(result['rms_deg'])}")
         print(f"  sun invalid          {f(result['max_deg_sun_invalid'])}  "
               f"{f(result['rms_deg_sun_invalid'])}   ({stats['rows_sun_invalid']} rows)")
+        if stats["truth_rows_skipped"]:
+            print(f"  {stats['truth_rows_skipped']} rows without a finite truth quaternion "
+                  f"skipped")
     print(f"steps {c['steps']}, rejected {result['rejected']} {c['rejected']}, "
           f"invalid {c['invalid']}, resets {c['resets']}, gaps {c['gaps']}, "
           f"numeric {c['numeric']}, stuck events {c['stuck_events']}")

@@ -82,7 +82,7 @@ def test_without_reference_columns_the_onboard_models_are_used(capsys, tmp_path,
     noepoch.write_text("\n".join(ln for ln in bare.read_text().splitlines()
                                  if not ln.startswith("# epoch")) + "\n")
     assert main(["estimate", str(noepoch)]) == 2
-    assert "--epoch" in capsys.readouterr().out
+    assert "--epoch" in capsys.readouterr().err
     res2 = run_json(capsys, noepoch, "--filter", "conventional", "--epoch", "2025-03-20T12:00:00Z")
     assert res2["max_deg"] == pytest.approx(res["max_deg"], abs=1e-9)
 
@@ -110,9 +110,11 @@ def test_nan_measurements_are_skipped_and_counted(capsys, tmp_path, log_path):
 
 
 def one_line_error(capsys, path):
+    """Exit 2, one line on stderr, nothing on stdout."""
     assert main(["estimate", str(path)]) == 2
-    out = capsys.readouterr().out.strip()
-    assert len(out.splitlines()) == 1, out
+    cap = capsys.readouterr()
+    out = cap.err.strip()
+    assert len(out.splitlines()) == 1 and cap.out == "", (cap.out, cap.err)
     return out
 
 
@@ -211,3 +213,55 @@ def test_consider_mag_bias_flag(capsys, tmp_path, log_path):
         sig[want] = np.median([float(r[14]) for r in rows if r[14]])
     # the consider block adds the bias's share of the attitude uncertainty (200 nT on ~25 uT)
     assert sig[True] > 2.0 * sig[False], sig
+
+
+def test_all_zero_truth_quaternions_are_refused_not_reported_perfect(capsys, tmp_path, log_path):
+    bad = tmp_path / "zero_truth.csv"
+
+    def zero(header, rows):
+        cols = [header.index(c) for c in ("q_w", "q_x", "q_y", "q_z")]
+        for r in rows:
+            for i in cols:
+                r[i] = "0"
+        return header, rows
+
+    rewrite(log_path, bad, zero)
+    out = one_line_error(capsys, bad)
+    assert f"{bad}: truth quaternion q_w, q_x, q_y, q_z not a unit quaternion in 4000 of 4000 " \
+           f"rows (first: row 1, norm 0)" in out
+    assert "0.000" not in out
+
+
+def test_a_scaled_truth_row_is_refused_with_its_count(capsys, tmp_path, log_path):
+    bad = tmp_path / "scaled_truth.csv"
+
+    def scale(header, rows):
+        i = header.index("q_w")
+        for r in rows[100:103]:
+            r[i] = repr(2.0 * float(r[i]) + 0.5)
+        return header, rows
+
+    rewrite(log_path, bad, scale)
+    out = one_line_error(capsys, bad)
+    assert "in 3 of 4000 rows (first: row 101" in out
+
+
+def test_one_nan_truth_row_is_skipped_and_counted_not_every_statistic_na(capsys, tmp_path,
+                                                                         log_path):
+    ref = run_json(capsys, log_path, "--filter", "hybrid")
+    bad = tmp_path / "nan_truth.csv"
+
+    def blank(header, rows):
+        i = header.index("q_x")
+        rows[2000][i] = "nan"
+        rows[2500][i] = ""
+        return header, rows
+
+    rewrite(log_path, bad, blank)
+    res = run_json(capsys, bad, "--filter", "hybrid")
+    assert res["truth_rows_skipped"] == 2 and ref["truth_rows_skipped"] == 0
+    for k in ("max_deg", "rms_deg", "max_deg_sun_invalid", "rms_deg_sun_invalid"):
+        assert res[k] is not None and res[k] == pytest.approx(ref[k], rel=0.05, abs=1e-3), k
+    assert main(["estimate", str(bad), "--filter", "hybrid"]) == 0
+    text = capsys.readouterr().out
+    assert "n/a" not in text and "2 rows without a finite truth quaternion skipped" in text

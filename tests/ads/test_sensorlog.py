@@ -106,6 +106,47 @@ def test_non_numeric_cell_names_line_and_column(tmp_path):
     assert "\n" not in str(ei.value)
 
 
+def test_a_utf8_byte_order_mark_is_ignored(tmp_path):
+    """What spreadsheet programs write first: not part of the first column's name."""
+    body = "# grade: default\n" + HEADER + "\n" + _row(0.0, 1, 2, 3) + "\n" + _row(0.1, 4, 5, 6) + "\n"
+    p = tmp_path / "bom.csv"
+    p.write_bytes(b"\xef\xbb\xbf" + body.encode())
+    log = read_log(p)
+    np.testing.assert_array_equal(log.t, [0.0, 0.1])
+    np.testing.assert_array_equal(log.gyro_B[1], [4, 5, 6])
+    assert log.meta == {"grade": "default"}
+    p.write_bytes(b"\xef\xbb\xbf" + body.split("\n", 1)[1].encode())   # BOM before the header
+    assert len(read_log(p)) == 2
+
+
+@pytest.mark.parametrize("cell", ["1_0", "1_000.5", "\u0661\u0662", "0x10", "1e", "--1", "1.2.3"])
+def test_python_only_number_spellings_are_refused_naming_line_and_column(tmp_path, cell):
+    """``float()`` reads ``1_0`` as 10 and Arabic-Indic digits as numbers; the contract does not."""
+    lines = [HEADER] + [_row(0.1 * k, 1, 2, 3) for k in range(5)]
+    bad = lines[3].split(",")
+    bad[REQUIRED_COLUMNS.index("gyro_y")] = cell
+    lines[3] = ",".join(bad)
+    p = tmp_path / "u.csv"
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    with pytest.raises(SensorLogError) as ei:
+        read_log(p)
+    assert str(ei.value) == f"{p}:4: column 'gyro_y': not a number: {cell!r}"
+
+
+def test_ads_estimate_csv_errors_go_to_stderr_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    lines = [HEADER] + [_row(0.1 * k, 1, 2, 3) for k in range(5)]
+    lines[2] = lines[2].replace("0.1,1,", "0.1,1_0,", 1)
+    p = tmp_path / "u.csv"
+    p.write_text("\n".join(lines) + "\n")
+    r = subprocess.run([sys.executable, "-m", "ads", "estimate", str(p)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip() == f"ads estimate: {p}:3: column 'gyro_x': not a number: '1_0'"
+
+
 def test_time_backwards_and_wrong_field_count(tmp_path):
     lines = [HEADER] + [_row(t, 1, 2, 3) for t in (0.0, 0.1, 0.2, 0.15, 0.3)]
     p = _write(tmp_path / "b.csv", "\n".join(lines))
