@@ -274,10 +274,21 @@ def match_times(t_a: np.ndarray, t_b: np.ndarray, tol_s: float) -> tuple[np.ndar
 
 def truth_errors(t_s, q_ib, init_mask, truth, settle_s: float = SETTLE_S):
     """Per-estimate error against truth: ``(t, err_deg, eclipse, used)`` for the matched rows;
-    ``used`` marks the rows that count in the statistics (initialised and settled)."""
+    ``used`` marks the rows that count in the statistics (initialised and settled). Truth rows
+    without a finite quaternion are skipped and counted (a warning says how many); zero or
+    non-unit truth raises :class:`ads.estimation.TruthError` (:func:`ads.estimation.truth_rows`)."""
+    from ads.estimation import truth_rows
+
+    has_truth = truth_rows(truth.q_ib, getattr(truth, "path", "") or "truth")
+    if not has_truth.all():
+        logging.getLogger("replay").warning("%s: %d of %d truth rows without a finite quaternion "
+                                            "skipped", getattr(truth, "path", "") or "truth",
+                                            int((~has_truth).sum()), len(has_truth))
     tt = np.asarray(truth.t, dtype=float)
     dt = np.median(np.diff(tt)) if tt.size > 1 else 1.0
     ia, ib = match_times(t_s, tt, 0.5 * dt)
+    keep = has_truth[ib]
+    ia, ib = ia[keep], ib[keep]
     err = np.degrees(attitude_error_angle(truth.q_ib[ib], np.asarray(q_ib)[ia]))
     ecl = (truth.eclipse[ib] > 0.5) if truth.eclipse is not None else np.zeros(len(ib), bool)
     init = np.asarray(init_mask)[ia]

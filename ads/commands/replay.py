@@ -9,7 +9,9 @@
       Re-run the estimator offline on an onboard raw log: a raw-log session directory (its
       processed samples, or with --source raw its CAN log and serial capture decoded by the
       drivers), one of its files, or a sensor-log CSV. Settings default to the session's own
-      config.toml; --filter/--q-dy change them. With --tlog, compares with the onboard estimates;
+      config.toml; --filter/--q-dy change them. A session without its config.toml is refused
+      (its sensor noise, ranges and orbit are unknown) unless --config FILE or
+      --shipped-config says which settings to use. With --tlog, compares with the onboard estimates;
       with truth (--truth, a truth.csv up to two directories above the log, or the CSV's own
       q_* columns), against
       truth, split into sun and eclipse. Writes DIR/estimates.csv (the estimate CSV, docs/conventions.md),
@@ -90,8 +92,12 @@ def add_arguments(p) -> None:
     s.add_argument("--truth", metavar="TRUTH.csv",
                    help="truth log (default: truth.csv in the log's directory, its parent or "
                         "grandparent, or the CSV's q_* columns)")
-    s.add_argument("--config", metavar="FILE",
-                   help="flight configuration (default: the session's config.toml)")
+    cg = s.add_mutually_exclusive_group()
+    cg.add_argument("--config", metavar="FILE",
+                    help="flight configuration (default: the session's config.toml)")
+    cg.add_argument("--shipped-config", action="store_true",
+                    help="use the shipped example configuration (ads/flight/flight.toml) for a "
+                         "session that has no config.toml")
     s.add_argument("--source", choices=("auto", "samples", "raw"), default="auto",
                    help="session directory: processed samples (auto) or the decoded CAN/serial "
                         "captures (raw)")
@@ -184,10 +190,22 @@ def _run_can(args) -> int:
 def _run_sensors(args) -> int:
     import json
 
+    from replay import readers
     from replay.session import replay_sensors
 
+    config = args.config
+    if config is None:
+        src = readers.open_raw_log(args.log, args.source)
+        if src.kind != readers.KIND_CONTRACT and src.config is None:
+            if not args.shipped_config:
+                raise ValueError(f"{args.log}: no config.toml beside the raw log, so the settings "
+                                 f"it was flown with are unknown; give --config FILE, or "
+                                 f"--shipped-config for the shipped example")
+            from ads.flight.config import example_path
+
+            config = example_path()
     res = replay_sensors(args.log, filter_name=args.filter, q_dy=args.q_dy, tlog=args.tlog,
-                         truth=args.truth, config=args.config, source=args.source,
+                         truth=args.truth, config=config, source=args.source,
                          out=args.out, settle_s=args.settle)
     if args.json:
         print(json.dumps(res.summary()))
