@@ -17,8 +17,9 @@ refused and counted, unless the configuration sets [link] allow_unsigned_command
 
 Stops on SIGINT/SIGTERM (within [loop] read_timeout_s; a second signal stops at once), after
 --duration seconds of sensor time, or after --idle-exit wall seconds without sensor data, counted
-from the last sample, or from the start of the loop while none has arrived. Exit status: 0 done,
-2 configuration error (bad value, a port, link or log directory that cannot be opened), 130
+from the last sample, or from the start of the loop while none has arrived (--start-timeout sets
+that first wait apart). Exit status: 0 done, 1 stopped with no sensor data ever received, 2
+configuration error (bad value, a port, link or log directory that cannot be opened), 130
 stopped by a second signal.
 """
 
@@ -51,6 +52,9 @@ def add_arguments(parser) -> None:
                         help="stop when no sensor data has arrived for this many wall seconds, "
                              "counted from the last sample, or from the start of the loop while "
                              "no sample has arrived")
+    parser.add_argument("--start-timeout", type=_seconds, default=None, metavar="S",
+                        help="while no sample has arrived, stop after this many wall seconds "
+                             "from the start of the loop (default: the --idle-exit value)")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
                         help="raw-log directory (overrides [log] dir)")
     parser.add_argument("--print-config", action="store_true",
@@ -101,12 +105,14 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     try:
-        loop.run(duration_s=args.duration, idle_exit_s=args.idle_exit)
+        loop.run(duration_s=args.duration, idle_exit_s=args.idle_exit,
+                 start_timeout_s=args.start_timeout)
     finally:
         flight.close()
     ls = loop.lstatus
-    if args.idle_exit is not None and ls.steps == 0 and not loop.stop_requested:
-        print(f"ads fly: no sensor data in {args.idle_exit:g} s: nothing flown", file=sys.stderr)
+    first_wait = args.start_timeout if args.start_timeout is not None else args.idle_exit
+    if first_wait is not None and ls.steps == 0 and not loop.stop_requested:
+        print(f"ads fly: no sensor data in {first_wait:g} s: nothing flown", file=sys.stderr)
         return 1
     print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
           f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "

@@ -207,11 +207,14 @@ class FlightLoop:
         self._last_nis = (math.nan, 0)
 
     # ============================================================================== run
-    def run(self, duration_s: float | None = None, idle_exit_s: float | None = None) -> int:
+    def run(self, duration_s: float | None = None, idle_exit_s: float | None = None,
+            start_timeout_s: float | None = None) -> int:
         """Run until stopped (:attr:`stop_requested`, e.g. by a signal handler), until
         ``duration_s`` of sensor time has been processed, or until no sample has arrived for
-        ``idle_exit_s`` wall seconds (counted from the last sample, or from the start while none
-        has arrived). Returns 0."""
+        ``idle_exit_s`` wall seconds since the last one. While none has arrived yet, the wait is
+        ``start_timeout_s`` from the start (``idle_exit_s`` when None). Returns 0."""
+        if start_timeout_s is None:
+            start_timeout_s = idle_exit_s
         timeout = self.cfg.loop.read_timeout_s
         wall_watchdog = self.cfg.loop.wall_watchdog_s
         start_wall = self.wall()
@@ -235,7 +238,7 @@ class FlightLoop:
                     if idle_exit_s is not None and idle > idle_exit_s:
                         log.info("no sensor data for %.1f s: stopping", idle)
                         break
-                elif idle_exit_s is not None and now - start_wall > idle_exit_s:
+                elif start_timeout_s is not None and now - start_wall > start_timeout_s:
                     log.warning("no sensor data at all in %.1f s: stopping", now - start_wall)
                     break
                 self._service(now)

@@ -165,6 +165,17 @@ def test_ads_fly_idle_exit_fires_when_no_sample_ever_arrives(quiet_fly):
     assert "no sensor data in 2 s: nothing flown" in err and "Traceback" not in err
 
 
+def test_ads_fly_start_timeout_sets_the_first_wait_apart(quiet_fly):
+    import time
+
+    proc, sock = quiet_fly("--idle-exit", "1", "--start-timeout", "6")
+    _wait_heartbeat(proc, sock)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 1 and "no sensor data in 6 s: nothing flown" in err, err
+    assert time.monotonic() - t0 > 3.0       # not stopped at the 1 s idle exit
+
+
 def test_ads_fly_help_says_what_idle_exit_counts_from():
     r = subprocess.run([sys.executable, "-m", "ads", "fly", "--help"], capture_output=True,
                        text=True, timeout=60)
