@@ -112,7 +112,8 @@ def run(args) -> int:
     ls = loop.lstatus
     first_wait = args.start_timeout if args.start_timeout is not None else args.idle_exit
     if first_wait is not None and ls.steps == 0 and not loop.stop_requested:
-        print(f"ads fly: no sensor data in {first_wait:g} s: nothing flown", file=sys.stderr)
+        print(f"ads fly: nothing flown: no filter step, no usable sensor data in {first_wait:g} s",
+              file=sys.stderr)
         return 1
     print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
           f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "

@@ -162,7 +162,7 @@ def test_ads_fly_idle_exit_fires_when_no_sample_ever_arrives(quiet_fly):
     proc, sock = quiet_fly("--idle-exit", "2")
     _, err = proc.communicate(timeout=240)
     assert proc.returncode == 1, err
-    assert "no sensor data in 2 s: nothing flown" in err and "Traceback" not in err
+    assert "nothing flown: no filter step, no usable sensor data in 2 s" in err and "Traceback" not in err
 
 
 def test_ads_fly_start_timeout_sets_the_first_wait_apart(quiet_fly):
@@ -172,7 +172,7 @@ def test_ads_fly_start_timeout_sets_the_first_wait_apart(quiet_fly):
     _wait_heartbeat(proc, sock)
     t0 = time.monotonic()
     _, err = proc.communicate(timeout=240)
-    assert proc.returncode == 1 and "no sensor data in 6 s: nothing flown" in err, err
+    assert proc.returncode == 1 and "nothing flown: no filter step, no usable sensor data in 6 s" in err, err
     assert time.monotonic() - t0 > 3.0       # not stopped at the 1 s idle exit
 
 
