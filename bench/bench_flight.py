@@ -77,7 +77,7 @@ def main(argv=None) -> int:
             [sys.executable, "-m", "ads", "fly", "--set", f"can.spec={specs['can']}",
              "--set", f"serial.port={specs['serial'][len('serial:'):]}",
              "--set", f"link.url=udpout:127.0.0.1:{port}", "--set", f'mission.epoch_utc="{epoch}"',
-             "--idle-exit", "3", "--log-dir", os.path.join(tmp, "rawlog")],
+             "--idle-exit", "3", "--start-timeout", "60", "--log-dir", os.path.join(tmp, "rawlog")],
             stderr=subprocess.DEVNULL, cwd=tmp)
         _, status, usage = os.wait4(fly.pid, 0)
         fly.returncode = os.waitstatus_to_exitcode(status)

@@ -118,7 +118,7 @@ def _start_fly(tmp: Path, specs: dict, port: int, extra=()):
     args = [sys.executable, "-m", "ads", "fly", "--set", f"can.spec={specs['can']}",
             "--set", f"serial.port={specs['serial'][len('serial:'):]}",
             "--set", f"link.url=udpout:127.0.0.1:{port}",
-            *mission_overrides(get_scenario("pass")), "--idle-exit", "4",
+            *mission_overrides(get_scenario("pass")), "--idle-exit", "4", "--start-timeout", "60",
             "--log-dir", str(tmp / "rawlog"), "-v", *extra]
     return subprocess.Popen(args, stderr=open(tmp / "fly.err", "w"), cwd=tmp)
 
