@@ -210,10 +210,14 @@ class FlightLoop:
         self._last_nis = (math.nan, 0)
 
     # ============================================================================== run
-    def run(self, duration_s: float | None = None, idle_exit_s: float | None = None) -> int:
+    def run(self, duration_s: float | None = None, idle_exit_s: float | None = None,
+            start_timeout_s: float | None = None) -> int:
         """Run until stopped (:attr:`stop_requested`, e.g. by a signal handler), until
         ``duration_s`` of sensor time has been processed, or until no sample has arrived for
-        ``idle_exit_s`` wall seconds after the first one. Returns 0."""
+        ``idle_exit_s`` wall seconds since the last one. While none has arrived yet, the wait is
+        ``start_timeout_s`` from the start (``idle_exit_s`` when None). Returns 0."""
+        if start_timeout_s is None:
+            start_timeout_s = idle_exit_s
         timeout = self.cfg.loop.read_timeout_s
         wall_watchdog = self.cfg.loop.wall_watchdog_s
         start_wall = self.wall()
@@ -237,6 +241,9 @@ class FlightLoop:
                     if idle_exit_s is not None and idle > idle_exit_s:
                         log.info("no sensor data for %.1f s: stopping", idle)
                         break
+                elif start_timeout_s is not None and now - start_wall > start_timeout_s:
+                    log.warning("no sensor data at all in %.1f s: stopping", now - start_wall)
+                    break
                 self._service(now)
                 if duration_s is not None and self.t_first == self.t_first \
                         and self.t_done - self.t_first >= duration_s:
