@@ -67,6 +67,14 @@ def add_arguments(p) -> None:
     p.add_argument("--estimate-dipole", action="store_true",
                    help="residual magnetic dipole states in the dynamics model (hybrid, dynamics, "
                         "fused)")
+    p.add_argument("--adaptive", action="store_true",
+                   help="estimate the sun, magnetometer and gyro noise levels online from the "
+                        "samples' second differences (bounded; the estimate CSV's noise_* "
+                        "columns)")
+    p.add_argument("--adaptive-q-dy", action="store_true",
+                   help="with --adaptive, Q_dy too, from the gyro-minus-dynamics innovations "
+                        "(docs/filters.md: it makes the rate model consistent, not the eclipse "
+                        "more accurate)")
     p.add_argument("--out", default=None, help="write the estimate CSV here")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
@@ -101,7 +109,9 @@ def run(args) -> int:
             consider_mag_bias=getattr(args, "consider_mag_bias", True),
             gyro_fdir=getattr(args, "gyro_fdir", False),
             estimate_mag_bias=getattr(args, "estimate_mag_bias", False),
-            estimate_dipole=getattr(args, "estimate_dipole", False))
+            estimate_dipole=getattr(args, "estimate_dipole", False),
+            adaptive=getattr(args, "adaptive", False),
+            adapt_q_dy=getattr(args, "adaptive", False) and getattr(args, "adaptive_q_dy", False))
         sun_I, mag_I = references(log, args.epoch)
     except ValueError as exc:
         print(f"ads estimate: {args.log}: {exc}", file=sys.stderr)

@@ -57,14 +57,14 @@ from ads.filters.layout import (  # the named offsets of every packed array
     I_STUCKN, I_SUNFLAG, M_H, M_P, M_PBAK, M_PHI, M_Q, M_T, M_VEC, NP, N_BLOCKS, O_FLAGGED,
     O_FUSED, O_GAP, O_GATED, O_HELD, O_INCONSISTENT, O_INITIALIZED, O_INVALID, O_NONE,
     O_NUMERIC, O_PROPAGATED, O_STALE, P_ARW2, P_BIASAID, P_CONSIDER, P_CONSW, P_DIPEST,
-    P_DIPRW2, P_DIPSIG, P_DIVCONS, P_DYNECL, P_DYNSUN, P_FDIR, P_FDIRH, P_FDIRK, P_FDIRLEARN, P_FDIRSPIKE,
+    P_ADAPT, P_ADAPTB, P_ADAPTQ, P_ADAPTW, P_DIPRW2, P_DIPSIG, P_DIVCONS, P_DYNECL, P_DYNSUN, P_FDIR, P_FDIRH, P_FDIRK, P_FDIRLEARN, P_FDIRSPIKE,
     P_GATE1, P_GATE2, P_GATE3, P_GRANGE, P_GYROATTECL, P_GYROATTSUN, P_GYROTO, P_IEKFMAX,
     P_IEKFTHR, P_J, P_JINV, P_MAGBEST, P_MAGBRW2, P_MAGBSIG, P_MAGSIG, P_MAXGAP, P_MAXSUB,
     P_MAXTIME, P_MODEDYN, P_MRANGE, P_P0ATT, P_P0BIAS, P_P0DW, P_PAIRW, P_QDY, P_REINIT,
     P_RGYRO, P_RRW2, P_SIGLIM, P_STUCKDYN, P_STUCKSIG, P_STUCKW, P_SUNMAGTOL, P_SUNSIG, P_SUNTO,
     V_DELTA, V_DX, V_KMASK, V_R, V_Y, X_BIAS, X_CUSUMHI, X_CUSUMLO, X_DIP, X_DTNOM, X_DWSUM,
     X_FIELDI, X_GLAST, X_GPREV, X_MAGB, X_MAGBV, X_MAGQ, X_MAGR, X_MAGT, X_NIS_G, X_NIS_M,
-    X_NIS_S, X_Q, X_STEPNIS, X_SUNB, X_SUNR, X_SUNT, X_T, X_TGYRO, X_TSUN, X_W, X_WAID, X_WDY,
+    X_NIS_S, X_NVAR, X_IAEC, X_IAEH, X_IAEN, X_GPREV2, X_QVAR, X_QNIS, X_QN, X_SHIST, X_MHIST, X_Q, X_STEPNIS, X_SUNB, X_SUNR, X_SUNT, X_T, X_TGYRO, X_TSUN, X_W, X_WAID, X_WDY,
 )
 
 # The primitives. These module-level names are the numpy versions; ads.filters.backend rebinds
@@ -401,6 +401,13 @@ def reset_state(X, XI, M, PV):
     X[X_NIS_M] = NAN
     X[X_NIS_S] = NAN
     X[X_STEPNIS] = NAN
+    for i in range(3):
+        X[X_NVAR + i] = 1.0
+        X[X_GPREV2 + i] = NAN
+    X[X_QVAR] = 1.0
+    for i in range(8):
+        X[X_SHIST + i] = NAN
+        X[X_MHIST + i] = NAN
     XI[I_STUCKN] = 40
     la_zero(M, M_P, NP)
     set_active(XI, M, PV, base_mask(PV))
@@ -545,7 +552,7 @@ def enter_dynamics(X, XI, M, PV, has_omega, wx, wy, wz):
         for i in range(3):
             for k in range(3):
                 P[E_DOMEGA + i, E_DOMEGA + k] = P[E_BIAS + i, E_BIAS + k]
-            P[E_DOMEGA + i, E_DOMEGA + i] += PV[P_RGYRO]
+            P[E_DOMEGA + i, E_DOMEGA + i] += PV[P_RGYRO] * X[X_NVAR + 2]
     else:
         X[X_WDY], X[X_WDY + 1], X[X_WDY + 2] = 0.0, 0.0, 0.0
         s2 = PV[P_P0DW] * PV[P_P0DW]
@@ -696,7 +703,7 @@ def prop_conv(X, XI, M, PV, dt, wx, wy, wz):
     fresh_transition(M, XI, 1)
     write_att_blocks(M[M_PHI], E_ATT, E_ATT, E_BIAS, wx, wy, wz, dt, -1.0)
     Q = M[M_Q]
-    arw2 = PV[P_ARW2]
+    arw2 = PV[P_ARW2] * X[X_NVAR + 2]
     rrw2 = PV[P_RRW2]
     q11 = arw2 * dt + rrw2 * dt * dt * dt / 3.0
     q12 = -0.5 * rrw2 * dt * dt
@@ -717,7 +724,7 @@ def prop_dyn(X, XI, M, PV, dt, tx, ty, tz):
     equations.transition_dynamics / process_noise_dynamics."""
     nsub = n_substeps(PV, dt)
     h = dt / nsub
-    qdy = PV[P_QDY]
+    qdy = PV[P_QDY] * X[X_QVAR]
     rrw2 = PV[P_RRW2]
     for _ in range(nsub):
         w0x, w0y, w0z = X[X_WDY], X[X_WDY + 1], X[X_WDY + 2]
@@ -854,7 +861,7 @@ def prop_gyro_attitude(X, XI, M, PV, dt, wx, wy, wz, tx, ty, tz):
     write_att_blocks(A, E_ATT, E_ATT, E_BIAS, wx, wy, wz, dt, -1.0)
     pr = write_rate_block(A, PV, 0.5 * (w0x + w1x), 0.5 * (w0y + w1y), 0.5 * (w0z + w1z), dt)
     Q = M[M_Q]
-    arw2 = PV[P_ARW2]
+    arw2 = PV[P_ARW2] * X[X_NVAR + 2]
     rrw2 = PV[P_RRW2]
     q11 = arw2 * dt + rrw2 * dt * dt * dt / 3.0
     q12 = -0.5 * rrw2 * dt * dt
@@ -863,7 +870,7 @@ def prop_gyro_attitude(X, XI, M, PV, dt, wx, wy, wz, tx, ty, tz):
         Q[E_ATT + i, E_BIAS + i] = q12
         Q[E_BIAS + i, E_ATT + i] = q12
         Q[E_BIAS + i, E_BIAS + i] = rrw2 * dt
-        Q[E_DOMEGA + i, E_DOMEGA + i] = PV[P_QDY] * dt
+        Q[E_DOMEGA + i, E_DOMEGA + i] = PV[P_QDY] * X[X_QVAR] * dt
     if XI[I_ACTIVE] & B_DIPOLE:
         write_dipole_blocks(X, XI, M, PV, dt, pr, pr, False)
     magb_noise(XI, M, PV, dt)
@@ -917,7 +924,7 @@ def fuse_gyro(X, XI, M, PV, y0, y1, y2, with_domega):
         if with_domega:
             H[k, E_DOMEGA + i] = -1.0
         V[V_Y, k] = y0 if i == 0 else (y1 if i == 1 else y2)
-        V[V_R, k] = PV[P_RGYRO]
+        V[V_R, k] = PV[P_RGYRO] * X[X_NVAR + 2]
         k += 1
     if k == 0:
         return O_PROPAGATED
@@ -925,6 +932,8 @@ def fuse_gyro(X, XI, M, PV, y0, y1, y2, with_domega):
     la_gain(M, XI, k)
     d2 = la_nis(M, k)
     X[X_NIS_G] = d2
+    if with_domega and PV[P_ADAPTQ] != 0.0:
+        adapt_qdy(X, PV, d2, k)
     if not d2 <= gate:
         XI[C_REJ_G] += 1
         XI[I_STEPREJ] += 1
@@ -1017,6 +1026,91 @@ def fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz, sigma, is_sun, t, bnorm):
     return O_FUSED
 
 
+def adapt_running_mean(X, PV, j, c, h):
+    """One sample into sensor ``j``'s running means (window adapt_window samples; a plain mean
+    until the window is full); returns the number of samples in them."""
+    n = X[X_IAEN + j] + 1.0
+    if n > PV[P_ADAPTW]:
+        n = PV[P_ADAPTW]
+    X[X_IAEN + j] = n
+    X[X_IAEC + j] += (c - X[X_IAEC + j]) / n
+    X[X_IAEH + j] += (h - X[X_IAEH + j]) / n
+    return n
+
+
+def adapt_set(X, PV, j, v):
+    """The variance scale of sensor ``j`` to ``v``, bounded to [1/adapt_bound, adapt_bound]."""
+    b = PV[P_ADAPTB]
+    if v < 1.0 / b:
+        v = 1.0 / b
+    elif v > b:
+        v = b
+    X[X_NVAR + j] = v
+
+
+def adapt_diff(X, PV, j, o, t, vx, vy, vz, spec, k):
+    """The white noise of a vector sensor (``j`` 0 sun, 1 mag) from the second differences of
+    its samples, ``v_k - 2 v_(k-1) + v_(k-2)`` at equal spacing (the mean square successive
+    difference; von Neumann 1941): its mean square is ``k spec`` at the configured noise
+    (``k`` 12 for a unit vector with ``spec`` its angular variance per axis, 18 for a
+    three-axis field with ``spec`` its per-axis variance). The true vector's change over two
+    samples, ``|v| (omega dt)^2``, is orders of magnitude below the noise of these sensors at
+    their rates. A difference beyond 10 sigma of the current level (a head switch, a spike) is
+    left out. ``o``: the offset of the sensor's sample history in X."""
+    t1, t2 = X[o], X[o + 4]
+    if t1 == t1 and t2 == t2 and t > t1 and abs((t - t1) - (t1 - t2)) <= 0.01 * (t - t1):
+        dx = vx - 2.0 * X[o + 1] + X[o + 5]
+        dy = vy - 2.0 * X[o + 2] + X[o + 6]
+        dz = vz - 2.0 * X[o + 3] + X[o + 7]
+        e = (dx * dx + dy * dy + dz * dz) / (k * spec)
+        if e <= 100.0 * X[X_NVAR + j]:
+            if adapt_running_mean(X, PV, j, e, 0.0) >= 20.0:
+                adapt_set(X, PV, j, X[X_IAEC + j])
+    for i in range(4):
+        X[o + 4 + i] = X[o + i]
+    X[o], X[o + 1], X[o + 2], X[o + 3] = t, vx, vy, vz
+
+
+def adapt_qdy(X, PV, d2, dof):
+    """Q_dy from the eq.-(7) innovations (covariance matching in its scalar form: a consistent
+    filter has ``E[NIS] = dof``): with the gyro's noise known (adapt_gyro), the excess or
+    shortfall of the gyro-minus-dynamics NIS is the rate model's, so the Q_dy scale is driven
+    to that fixed point by ``lambda <- lambda (1 + g (NIS / dof - 1))``, ``g = 2 /
+    adapt_window`` (Sage-Husa's forgetting read as a step size), NIS clipped at 25 dof, the
+    scale bounded like the noise scales."""
+    x = d2 / dof
+    if x > 25.0:
+        x = 25.0
+    n = X[X_QN] + 1.0
+    if n > PV[P_ADAPTW]:
+        n = PV[P_ADAPTW]
+    X[X_QN] = n
+    X[X_QNIS] += (x - X[X_QNIS]) / n
+    v = X[X_QVAR] * (1.0 + 2.0 / PV[P_ADAPTW] * (x - 1.0))
+    b = PV[P_ADAPTB]
+    X[X_QVAR] = 1.0 / b if v < 1.0 / b else (b if v > b else v)
+
+
+def adapt_gyro(X, XI, PV, gx, gy, gz):
+    """The gyro's white noise from the second differences of its raw samples,
+    ``g_k - 2 g_(k-1) + g_(k-2)``: variance ``6 sigma^2`` (the true rate's change over two
+    samples is orders of magnitude below the noise), per axis, axes declared stuck or spiking
+    left out, a difference beyond 10 sigma of the current level left out."""
+    if X[X_GPREV2] != X[X_GPREV2]:
+        return
+    spec = PV[P_RGYRO]
+    lvl = 6.0 * spec * X[X_NVAR + 2]
+    for i in range(3):
+        if XI[I_STUCK + i] or XI[I_SPIKE + i]:
+            continue
+        g = gx if i == 0 else (gy if i == 1 else gz)
+        d = g - 2.0 * X[X_GPREV + i] + X[X_GPREV2 + i]
+        if d * d > 100.0 * lvl:
+            continue
+        if adapt_running_mean(X, PV, 2, d * d / (6.0 * spec), 0.0) >= 20.0:
+            adapt_set(X, PV, 2, X[X_IAEC + 2])
+
+
 def iterate_vector(X, XI, M, PV, dx, bx, by, bz, rx, ry, rz, sigma, bnorm):
     """Iterated EKF (Gauss-Newton) from the same prior P (not yet updated): relinearise about
     ``q (x) dq(delta)``, ``delta <- K_i (y_i + H_i[:, att] delta_att)``, up to iekf_max_iter
@@ -1087,6 +1181,8 @@ def update_sun(X, XI, M, PV, t, b, r, valid):
         return O_INVALID
     if stale_vector(X, XI, PV, t):
         return O_STALE
+    if PV[P_ADAPT] != 0.0:
+        adapt_diff(X, PV, 0, X_SHIST, t, bx, by, bz, PV[P_SUNSIG] * PV[P_SUNSIG], 12.0)
     XI[I_SUNFLAG] = 1
     # attitude-independent consistency with the magnetometer: the angle between the body
     # vectors against the angle between their references. The field sample is the one within
@@ -1127,7 +1223,8 @@ def update_sun(X, XI, M, PV, t, b, r, valid):
             return O_HELD
     if not math.isfinite(X[X_T]):
         return O_STALE
-    return fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz, PV[P_SUNSIG], True, t, 0.0)
+    return fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz,
+                       PV[P_SUNSIG] * math.sqrt(X[X_NVAR]), True, t, 0.0)
 
 
 def update_mag(X, XI, M, PV, t, b, r):
@@ -1144,6 +1241,8 @@ def update_mag(X, XI, M, PV, t, b, r):
         return O_INVALID
     if stale_vector(X, XI, PV, t):
         return O_STALE
+    if PV[P_ADAPT] != 0.0:
+        adapt_diff(X, PV, 1, X_MHIST, t, b[0], b[1], b[2], PV[P_MAGSIG] * PV[P_MAGSIG], 18.0)
     X[X_FIELDI], X[X_FIELDI + 1], X[X_FIELDI + 2] = r[0], r[1], r[2]
     if gyro_lost_at(X, XI, PV, t) and not dead_reckon(X, XI, M, PV, t):
         XI[C_TIMESKIP] += 1
@@ -1163,7 +1262,8 @@ def update_mag(X, XI, M, PV, t, b, r):
             return O_HELD
     if not math.isfinite(X[X_T]):
         return O_STALE
-    return fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz, PV[P_MAGSIG] / nb, False, t, nb)
+    return fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz,
+                       PV[P_MAGSIG] / nb * math.sqrt(X[X_NVAR + 1]), False, t, nb)
 
 
 def fdir_screen(X, XI, M, PV, dt, gx, gy, gz, tx, ty, tz):
@@ -1193,7 +1293,7 @@ def fdir_screen(X, XI, M, PV, dt, gx, gy, gz, tx, ty, tz):
             continue
         b = E_BIAS + i
         w = E_DOMEGA + i
-        s2 = P[b, b] - 2.0 * P[b, w] + P[w, w] + PV[P_RGYRO] + PV[P_QDY] * dt
+        s2 = P[b, b] - 2.0 * P[b, w] + P[w, w] + PV[P_RGYRO] * X[X_NVAR + 2] + PV[P_QDY] * X[X_QVAR] * dt
         r = gi - X[X_BIAS + i] - wi
         z = r / math.sqrt(s2) if s2 > 0.0 else 0.0
         use = gi
@@ -1268,6 +1368,7 @@ def propagate(X, XI, M, PV, t, g, tau, has_tau):
         XI[C_INV_G] += 1
         return O_INVALID
     if not XI[I_INIT]:
+        X[X_GPREV2], X[X_GPREV2 + 1], X[X_GPREV2 + 2] = NAN, NAN, NAN
         X[X_GPREV], X[X_GPREV + 1], X[X_GPREV + 2] = gx, gy, gz
         X[X_GLAST], X[X_GLAST + 1], X[X_GLAST + 2] = gx, gy, gz
         XI[I_HASG] = 1
@@ -1290,6 +1391,7 @@ def propagate(X, XI, M, PV, t, g, tau, has_tau):
         X[X_T] = t
         X[X_TGYRO] = t
         XI[I_GYROLOST] = 0
+        X[X_GPREV2], X[X_GPREV2 + 1], X[X_GPREV2 + 2] = NAN, NAN, NAN
         X[X_GPREV], X[X_GPREV + 1], X[X_GPREV + 2] = gx, gy, gz
         X[X_GLAST], X[X_GLAST + 1], X[X_GLAST + 2] = gx, gy, gz
         for i in range(3):
@@ -1317,6 +1419,8 @@ def propagate(X, XI, M, PV, t, g, tau, has_tau):
         gx, gy, gz = fdir_screen(X, XI, M, PV, dt, gx, gy, gz, tx, ty, tz)
     else:
         XI[I_SPIKE], XI[I_SPIKE + 1], XI[I_SPIKE + 2] = 0, 0, 0
+    if PV[P_ADAPT] != 0.0 and not XI[I_GYROLOST]:
+        adapt_gyro(X, XI, PV, gx, gy, gz)
     out = O_PROPAGATED
     bx, by, bz = X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2]
     if not (XI[I_ACTIVE] & B_DOMEGA):
@@ -1350,6 +1454,7 @@ def propagate(X, XI, M, PV, t, g, tau, has_tau):
         prop_dyn(X, XI, M, PV, dt, tx, ty, tz)
         out = fuse_gyro(X, XI, M, PV, gx - X[X_BIAS] - X[X_WDY], gy - X[X_BIAS + 1] - X[X_WDY + 1],
                         gz - X[X_BIAS + 2] - X[X_WDY + 2], True)
+    X[X_GPREV2], X[X_GPREV2 + 1], X[X_GPREV2 + 2] = X[X_GPREV], X[X_GPREV + 1], X[X_GPREV + 2]
     X[X_GPREV], X[X_GPREV + 1], X[X_GPREV + 2] = gx, gy, gz
     X[X_GLAST], X[X_GLAST + 1], X[X_GLAST + 2] = gx, gy, gz
     XI[I_HASG] = 1
@@ -1489,6 +1594,9 @@ def write_row(X, XI, M, out, o):
     out[o + 16] = X[X_STEPNIS]
     out[o + 17] = XI[I_STEPREJ]
     out[o + 18] = XI[I_MODE]
+    for i in range(3):
+        out[o + 19 + i] = math.sqrt(X[X_NVAR + i])
+    out[o + 22] = X[X_QVAR]
 
 
 def run_rows(X, XI, M, PV, runs, sim_of, T, HAS, G, TAU, MB, MI, SB, SI, SV, OUT, k0):

@@ -340,6 +340,17 @@ class AttitudeFilter:
         c["invalid"] = {s: c[f"invalid_{s}"] for s in ("sun", "mag", "gyro")}
         return c
 
+    @property
+    def noise_scale(self) -> np.ndarray:
+        """Noise sigma in use over the configured one, ``[sun, mag, gyro]`` (1 unless
+        ``tuning.adaptive``)."""
+        return np.sqrt(self._xs("noise_var"))
+
+    @property
+    def qdy_scale(self) -> float:
+        """Q_dy in use over the configured one (1 unless ``tuning.adaptive``)."""
+        return float(self._X[STATE.offset("qdy_var")])
+
     def gyro_faults(self) -> tuple:
         """``(gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost)`` counts, and the axes
         isolated now and whether the whole gyro is lost now: cheap enough for every step (the

@@ -94,6 +94,7 @@ class Layout:
 
 XYZ = ("x", "y", "z")
 WXYZ = ("w", "x", "y", "z")
+SENSOR3 = ("sun", "mag", "gyro")
 
 
 # --- modes and per-call outcomes -------------------------------------------------------------
@@ -184,6 +185,13 @@ STATE = Layout("state", [
     ("field_I", 3, XYZ),        # the field model of the last magnetometer sample, T, ECI
     ("cusum_hi", 3, XYZ), ("cusum_lo", 3, XYZ),  # gyro FDIR: CUSUM of the normalised residual
     ("t_gyro", 1),              # time of the last gyro sample used, s
+    # adaptive noise (FilterTuning.adaptive; ads.filters.core adapt_*): variance scales of the
+    # configured noise per sensor (1: the specs) and of Q_dy, the running means they come from
+    # and the number of samples in each (up to the window)
+    ("noise_var", 3, SENSOR3), ("iae_c", 3, SENSOR3), ("iae_h", 3, SENSOR3), ("iae_n", 3, SENSOR3),
+    ("qdy_var", 1), ("qdy_nis", 1), ("qdy_n", 1),
+    ("g_prev2", 3, XYZ),        # the gyro sample before g_prev (NaN: none)
+    ("sun_hist", 8), ("mag_hist", 8),  # the last two samples (t, x, y, z) of each, newest first
 ])
 # X arrays hold the state twice: [0, STATE.size) live, [X_BAK, NX) the checkpoint that a refused
 # sample rolls back to (:func:`ads.filters.core.step`)
@@ -191,7 +199,8 @@ X_BAK = STATE.size
 NX = 2 * STATE.size
 (X_Q, X_BIAS, X_WDY, X_DWSUM, X_MAGB, X_DIP, X_W, X_WAID, X_GPREV, X_GLAST, X_T, X_TSUN, X_DTNOM,
  X_SUNT, X_SUNB, X_SUNR, X_MAGT, X_MAGBV, X_MAGR, X_MAGQ, X_NIS_G, X_NIS_M, X_NIS_S,
- X_STEPNIS, X_FIELDI, X_CUSUMHI, X_CUSUMLO, X_TGYRO) = (STATE.offset(f) for f in STATE.fields)
+ X_STEPNIS, X_FIELDI, X_CUSUMHI, X_CUSUMLO, X_TGYRO, X_NVAR, X_IAEC, X_IAEH, X_IAEN,
+ X_QVAR, X_QNIS, X_QN, X_GPREV2, X_SHIST, X_MHIST) = (STATE.offset(f) for f in STATE.fields)
 
 # --- counters: cumulative, per run ----------------------------------------------------------
 COUNTERS = Layout("counters", [
@@ -272,6 +281,10 @@ PARAMS = Layout("params", [
     ("gyro_att_sun", 1), ("gyro_att_eclipse", 1),   # rate states active: attitude by the gyro
     ("stuck_to_dynamics", 1), ("mode_by_dynamics", 1),
     ("consider_magb", 1),            # 1: MAGB block carried as consider states
+    ("adaptive", 1),                 # 1: noise levels estimated online from the innovations
+    ("adapt_window", 1),             # samples per sensor in the running means
+    ("adapt_bound", 1),              # the variance scales stay in [1/bound, bound]
+    ("adapt_qdy", 1),                # 1: Q_dy too, from the eq.-(7) innovations
 ])
 (P_J, P_JINV, P_ARW2, P_RRW2, P_RGYRO, P_SUNSIG, P_MAGSIG, P_MAGBSIG, P_QDY, P_P0ATT, P_P0BIAS,
  P_P0DW, P_GATE1, P_GATE2, P_GATE3, P_SUNTO, P_PAIRW, P_SUNMAGTOL, P_CONSW, P_STUCKW, P_STUCKSIG,
@@ -279,7 +292,7 @@ PARAMS = Layout("params", [
  P_MAXTIME, P_MAGBEST, P_MAGBRW2, P_DIPEST, P_DIPSIG, P_DIPRW2, P_FDIR, P_FDIRSPIKE, P_FDIRH,
  P_FDIRK, P_FDIRLEARN, P_GYROTO,
  P_DYNSUN, P_DYNECL, P_BIASAID, P_GYROATTSUN, P_GYROATTECL, P_STUCKDYN, P_MODEDYN,
- P_CONSIDER) = (PARAMS.offset(f) for f in PARAMS.fields)
+ P_CONSIDER, P_ADAPT, P_ADAPTW, P_ADAPTB, P_ADAPTQ) = (PARAMS.offset(f) for f in PARAMS.fields)
 
 # --- matrices ----------------------------------------------------------------------------------
 MATS = Layout("mats", [
@@ -299,4 +312,6 @@ ROW = Layout("estimate row", [
     ("nis", 1),                  # NIS of the last measurement fused since the last step; NaN
     ("rejected", 1),             # measurements gated out since the last step
     ("mode", 1),                 # Mode code
+    ("noise_scale", 3, SENSOR3),  # noise sigma in use / configured, per sensor (1 unless adaptive)
+    ("qdy_scale", 1),            # Q_dy in use / configured (1 unless adaptive)
 ])

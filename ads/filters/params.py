@@ -147,6 +147,10 @@ def pack_params(tuning: FilterTuning, kind: str, spacecraft: SpacecraftSpec = SN
     put("fdir_cusum_k", t.fdir_cusum_k)
     put("fdir_relearn", t.fdir_relearn_s)
     put("gyro_timeout", t.gyro_timeout_s)
+    put("adaptive", 1.0 if t.adaptive else 0.0)
+    put("adapt_window", float(t.adapt_window))
+    put("adapt_bound", t.adapt_bound)
+    put("adapt_qdy", 1.0 if t.adapt_q_dy else 0.0)
     if t.gyro_fdir:
         put("stuck_window", min(t.stuck_window_s, t.fdir_stuck_s))
     if not all(math.isfinite(x) for x in v):

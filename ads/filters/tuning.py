@@ -102,6 +102,12 @@ class FilterTuning:
         its rate model in the sun too when this is on.
         ``gyro_timeout_s``: no usable gyro sample for this long: the gyro is lost; filters with a
         rate model then propagate on the dynamics alone at each vector sample (gyro-less mode).
+        ``adaptive``: the white-noise levels of the sun sensor, the magnetometer and the gyro
+        estimated online from the second differences of each sensor's samples (mean over the
+        last ``adapt_window`` samples), each variance kept within ``[1/adapt_bound,
+        adapt_bound]`` times the configured one. ``adapt_q_dy``: Q_dy too, driven by the
+        eq.-(7) innovations to ``E[NIS] = dof`` (same bounds). docs/filters.md, "Adaptive
+        noise", says what each does and measured.
     """
 
     gyro_arw_rad_sqrt_s: float
@@ -144,6 +150,10 @@ class FilterTuning:
     fdir_stuck_s: float = 0.4
     fdir_relearn_s: float = 2.0
     gyro_timeout_s: float = 0.5
+    adaptive: bool = False
+    adapt_window: int = 200
+    adapt_bound: float = 100.0
+    adapt_q_dy: bool = False
 
     def __post_init__(self):
         for name in ("gyro_arw_rad_sqrt_s", "gyro_dyn_sigma_rad_s", "sun_sigma_rad", "mag_sigma_T",
@@ -167,7 +177,9 @@ class FilterTuning:
                 raise ValueError(f"FilterTuning.{name} must be finite and >= 0, got {v!r}")
         if not 0.5 < self.gate_prob < 1.0:
             raise ValueError(f"FilterTuning.gate_prob must be in (0.5, 1), got {self.gate_prob!r}")
-        for name in ("diverge_consecutive", "iekf_max_iter"):
+        if not (math.isfinite(self.adapt_bound) and self.adapt_bound >= 1.0):
+            raise ValueError(f"FilterTuning.adapt_bound must be >= 1, got {self.adapt_bound!r}")
+        for name in ("diverge_consecutive", "iekf_max_iter", "adapt_window"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"FilterTuning.{name} must be an integer >= 1, got {v!r}")

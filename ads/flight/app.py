@@ -105,6 +105,8 @@ def filter_tuning(cfg: FlightConfig):
         gyro_fdir=cfg.filter.gyro_fdir,
         estimate_mag_bias=cfg.filter.estimate_mag_bias,
         estimate_dipole=cfg.filter.estimate_dipole,
+        adaptive=cfg.filter.adaptive,
+        adapt_q_dy=cfg.filter.adapt_q_dy,
     )
 
 

@@ -175,7 +175,8 @@ class FilterConfig:
     which makes the filter overconfident (3-sigma holds only 20-50 % of the time).
     ``gyro_fdir``, ``estimate_mag_bias``, ``estimate_dipole``: the options beyond the paper
     (docs/filters.md): gyro fault detection, isolation and recovery; the magnetometer bias as
-    estimated states; the residual magnetic dipole in the dynamics model. Off by default: the
+    estimated states; the residual magnetic dipole in the dynamics model. ``adaptive``: the
+    sensors' noise levels estimated online (``adapt_q_dy``: Q_dy too). Off by default: the
     shipped configuration is the paper's hybrid with the consider block."""
 
     name: str = _f("hybrid", choices=("hybrid", "conventional", "dynamics", "bias-aided", "fused"))
@@ -185,6 +186,8 @@ class FilterConfig:
     gyro_fdir: bool = _f(False)
     estimate_mag_bias: bool = _f(False)
     estimate_dipole: bool = _f(False)
+    adaptive: bool = _f(False)
+    adapt_q_dy: bool = _f(False)
 
 
 @dataclass(frozen=True)

@@ -577,6 +577,8 @@ class FlightLoop:
         fs.rejected_mag = b["mag"] + c["rejected"]["mag"]
         fs.rejected_dyn = b["gyro"] + c["rejected"]["gyro"]
         fs.resets = b["resets"] + c["resets"] + self._cmd_resets
+        fs.noise_scale = tuple(f.noise_scale.tolist())
+        fs.q_dy_scale = f.qdy_scale
         fl = fs.flags & ~(mavlink.ADS_STATUS_FLAGS_SUN_VALID | mavlink.ADS_STATUS_FLAGS_MODE_FORCED
                           | mavlink.ADS_STATUS_FLAGS_DYNAMICS)
         if t - self._last_valid_sun_t <= self._sun_window:

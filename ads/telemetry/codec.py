@@ -281,6 +281,8 @@ class FilterStatus:
     gyro_spikes: int = 0
     gyro_bias_jumps: int = 0
     gyro_lost: int = 0
+    noise_scale: tuple = (1.0, 1.0, 1.0)
+    q_dy_scale: float = 1.0
 
 
 @dataclass(slots=True)
@@ -393,7 +395,7 @@ def filter_status_message(mav, s: FilterStatus):
         min(s.cmd_rejected_badsig, _UINT16), min(s.nis_dof, _UINT8), _mode_code(s.mode),
         MODE_REQUESTS.get(s.mode_request, 0), min(s.cmd_invalid, _UINT16),
         min(s.gyro_faults, _UINT16), min(s.gyro_spikes, _UINT16), min(s.gyro_bias_jumps, _UINT16),
-        min(s.gyro_lost, _UINT16))
+        min(s.gyro_lost, _UINT16), [_f(x) for x in s.noise_scale], _f(s.q_dy_scale))
 
 
 def sensor_status_message(mav, s: SensorStatus):
@@ -494,7 +496,9 @@ def _decode_filter_status(m) -> FilterStatus:
         cmd_rejected_unsigned=m.cmd_rejected_unsigned, cmd_rejected_badsig=m.cmd_rejected_badsig,
         cmd_invalid=getattr(m, "cmd_invalid", 0), gyro_faults=getattr(m, "gyro_faults", 0),
         gyro_spikes=getattr(m, "gyro_spikes", 0), gyro_bias_jumps=getattr(m, "gyro_bias_jumps", 0),
-        gyro_lost=getattr(m, "gyro_lost", 0))
+        gyro_lost=getattr(m, "gyro_lost", 0),
+        noise_scale=tuple(float(x) for x in getattr(m, "noise_scale", (1.0, 1.0, 1.0))),
+        q_dy_scale=float(getattr(m, "q_dy_scale", 1.0)))
 
 
 def _decode_sensor_status(m) -> SensorStatus:

@@ -185,6 +185,8 @@
       <field type="uint16_t" name="gyro_spikes">Gyro FDIR: single-sample spikes of an axis replaced by the dynamics model since start.</field>
       <field type="uint16_t" name="gyro_bias_jumps">Gyro FDIR: bias jumps of an axis detected (bias re-learnt) since start.</field>
       <field type="uint16_t" name="gyro_lost">Times the whole gyro was lost (gyro-less mode on the dynamics) since start.</field>
+      <field type="float[3]" name="noise_scale">Noise sigma in use over the configured one: sun, magnetometer, gyro (1 unless the filter adapts its noise).</field>
+      <field type="float" name="q_dy_scale">Q_dy in use over the configured one (1 unless adapted).</field>
     </message>
     <message id="47003" name="ADS_SENSOR_STATUS">
       <description>Health counters of one sensor head, one message per head (sensor_kind, sensor_id).</description>

@@ -338,3 +338,37 @@ def test_the_paper_hybrid_alone_does_not_survive_the_stress_scenario(stress):
         if f.initialized and sim.t[k] > 450.0:
             worst = max(worst, math.degrees(float(r.attitude_error_angle(sim.q_ib[k], f.q_ib))))
     assert worst > 10.0
+
+
+# --- adaptive noise ------------------------------------------------------------------------------
+def _specs_times(tu, f):
+    return replace(tu, sun_sigma_rad=tu.sun_sigma_rad * f, mag_sigma_T=tu.mag_sigma_T * f,
+                   gyro_arw_rad_sqrt_s=tu.gyro_arw_rad_sqrt_s * f,
+                   gyro_dyn_sigma_rad_s=tu.gyro_dyn_sigma_rad_s * f)
+
+
+@pytest.mark.parametrize("factor", [1 / 3, 3.0])
+def test_adaptive_noise_finds_the_sensors_noise_from_specs_3x_off(pass300, factor):
+    """Specs 3x too small and 3x too large for every sensor: the adaptive filter's noise levels
+    come back to those of the right specs (the simulator's noise: the right specs' own estimate
+    is the reference, since two sun heads seeing the sun at once average their noise), and the
+    attitude error through the eclipse is within 15 % of the filter with the right specs."""
+    sim = pass300
+    base = tuning_for({"name": "pass", "grade": "default"}, consider_mag_bias=True)
+    res = {}
+    for name, tu in (("right", base), ("right+adaptive", replace(base, adaptive=True)),
+                     ("off", _specs_times(base, factor)),
+                     ("off+adaptive", replace(_specs_times(base, factor), adaptive=True))):
+        f = make_filter("hybrid", tu)
+        err = np.full(sim.t.size, np.nan)
+        for k in range(sim.t.size):
+            step_all(f, sim, k)
+            if f.initialized:
+                err[k] = math.degrees(float(r.attitude_error_angle(sim.q_ib[k], f.q_ib)))
+        ecl = np.asarray(sim.eclipse, bool)
+        res[name] = (np.nanmax(err[ecl]), f.noise_scale * (factor if "off" in name else 1.0))
+    truth_scale = res["right+adaptive"][1]
+    np.testing.assert_allclose(truth_scale[1:], 1.0, atol=0.1)     # magnetometer, gyro
+    assert 0.7 < truth_scale[0] <= 1.05                              # sun heads averaged
+    np.testing.assert_allclose(res["off+adaptive"][1], truth_scale, rtol=0.05)
+    assert res["off+adaptive"][0] <= 1.15 * res["right"][0], res
