@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "ground": "ground",
     "replay": "replay",
     "dialect": "dialect",
+    "tune": "tune",
 }
 
 

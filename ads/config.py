@@ -33,6 +33,13 @@ def rrw_from_bias_instability(b_rad_s: float, t_s: float = BIAS_CORR_TIME_S) -> 
     return b_rad_s * math.sqrt(3.0 / t_s)
 
 
+def bias_instability_from_rrw(k_rad_s_sqrt_s: float, t_s: float = BIAS_CORR_TIME_S) -> float:
+    """The inverse of :func:`rrw_from_bias_instability`: the ``bias_instability_rad_s`` a
+    :class:`GyroSpec` needs so that its ``rrw_rad_s_sqrt_s`` is ``k_rad_s_sqrt_s`` (a gyro
+    described by its measured RRW, e.g. from an Allan fit, rather than by a datasheet floor)."""
+    return k_rad_s_sqrt_s * math.sqrt(t_s / 3.0)
+
+
 @dataclass(frozen=True)
 class GyroSpec:
     """Rate gyro (3 axes, body-aligned unless the driver's mounting says otherwise)."""
@@ -160,12 +167,17 @@ class SpacecraftSpec:
 
     ``Ix`` is the smallest moment, so body x is the long (20 cm) axis; ``size_m`` follows.
     ``J_kg_m2``: the three principal moments (body axes principal), or the full symmetric 3x3
-    tensor in body axes (kg m^2) as nested tuples.
+    tensor in body axes (kg m^2) as nested tuples (products of inertia allowed).
+    ``residual_dipole_A_m2``: the residual magnetic dipole, A m^2 (Table 2's D = 1e-2): the truth
+    simulator draws a dipole of this magnitude in a random body direction per run; the filters
+    that estimate the dipole take it as their 1-sigma prior per axis (``FilterTuning
+    .dipole_sigma_A_m2``, conservative by sqrt(3)).
     """
 
     J_kg_m2: tuple = (0.003, 0.007, 0.008)
     mass_kg: float = 2.0
     size_m: tuple = (0.20, 0.10, 0.10)
+    residual_dipole_A_m2: float = 1e-2
 
     @property
     def J(self) -> np.ndarray:
@@ -178,6 +190,65 @@ class SpacecraftSpec:
         """The smallest principal moment (kg m^2)."""
         J = np.asarray(self.J_kg_m2, dtype=float)
         return float(J.min()) if J.shape == (3,) else float(np.linalg.eigvalsh(J.reshape(3, 3)).min())
+
+    @property
+    def is_principal(self) -> bool:
+        """True when the body axes are principal axes (J diagonal)."""
+        J = self.J
+        return bool(np.all(J == np.diag(np.diag(J))))
+
+    def check(self) -> None:
+        """Raise ``ValueError`` unless the description is physical (:func:`check_inertia`)."""
+        check_inertia(self.J_kg_m2)
+        for name, v in (("mass_kg", self.mass_kg), ("residual_dipole_A_m2",
+                                                      self.residual_dipole_A_m2)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.mass_kg <= 0.0:
+            raise ValueError(f"mass_kg must be > 0, got {self.mass_kg!r}")
+        size = np.asarray(self.size_m, dtype=float)
+        if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size <= 0.0):
+            raise ValueError(f"size_m must be three lengths > 0 (m), got {list(self.size_m)}")
+
+
+def check_inertia(J_kg_m2) -> np.ndarray:
+    """The (3, 3) inertia tensor of ``J_kg_m2`` (three principal moments or a 3x3 array, kg m^2),
+    checked physical; ``ValueError`` naming the failed condition otherwise.
+
+    A rigid body's tensor is symmetric and positive definite, and its principal moments obey
+    the triangle inequalities ``I_a + I_b >= I_c`` (each moment is an integral of the squared
+    distance to its axis, and ``x^2 + y^2 <= (x^2 + z^2) + (y^2 + z^2)``). Tolerances are
+    relative to the largest moment (1e-9).
+    """
+    try:
+        J = np.asarray(J_kg_m2, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"must be 3 numbers or a 3x3 array of numbers, got {J_kg_m2!r}") from None
+    if J.shape == (3,):
+        J = np.diag(J)
+    if J.shape != (3, 3):
+        raise ValueError(f"must be 3 principal moments or a 3x3 array, got shape {J.shape}")
+    if not np.all(np.isfinite(J)):
+        raise ValueError("must be finite")
+    scale = float(np.abs(J).max())
+    if scale == 0.0:
+        raise ValueError("is zero")
+    tol = 1e-9 * scale
+    asym = float(np.abs(J - J.T).max())
+    if asym > tol:
+        i, j = np.unravel_index(int(np.argmax(np.abs(J - J.T))), J.shape)
+        raise ValueError(f"is not symmetric: J[{i}][{j}] = {J[i, j]:g} but J[{j}][{i}] = "
+                         f"{J[j, i]:g}")
+    J = 0.5 * (J + J.T)
+    ev = np.linalg.eigvalsh(J)
+    if ev.min() <= tol:
+        raise ValueError(f"is not positive definite: principal moments "
+                         f"{', '.join(f'{e:.6g}' for e in ev)} kg m^2")
+    a, b, c = ev            # ascending: the binding inequality is a + b >= c
+    if a + b < c - tol:
+        raise ValueError(f"breaks the triangle inequality of a rigid body: principal moments "
+                         f"{a:.6g} + {b:.6g} < {c:.6g} kg m^2")
+    return J
 
 
 SNUSAT1 = SpacecraftSpec()

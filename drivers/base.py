@@ -127,15 +127,14 @@ class SensorLayout:
 
     @classmethod
     def from_scenario(cls, scenario) -> "SensorLayout":
-        """The layout a simulated scenario's heads have (``ads.sim.scenarios``): its grade, its
+        """The layout a simulated scenario's heads have (``ads.sim.scenarios``): its sensors, its
         rates and its sun faces (``sun_faces="all"`` puts a head on each of the six faces)."""
         from dataclasses import replace
 
-        from ads.config import suite
         from ads.sim.scenarios import SUN_FACES_ALL, get_scenario
 
         scn = get_scenario(scenario) if isinstance(scenario, str) else scenario
-        s = suite(scn.grade, gyro=scn.gyro_hz, mag=scn.mag_hz, sun=scn.sun_hz)
+        s = scn.sensor_suite()
         if scn.sun_faces == "all":
             s = replace(s, sun=replace(s.sun, faces_B=SUN_FACES_ALL))
         return cls.from_suite(s)

@@ -156,12 +156,14 @@ def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
     from ads.filters import make_filter
     from ads.flight.app import filter_tuning, onboard_reference
     from ads.flight.loop import FlightLoop
+    from ads.flight.spacecraft import spacecraft_spec
 
     tuning = filter_tuning(cfg)
+    body = spacecraft_spec(cfg)
     name = cfg.filter.name
     rec = StepRecorder()
     reader = ReplayReader(samples, health=decode_health, speed=speed)
-    loop = FlightLoop(cfg, reader, None, lambda: make_filter(name, tuning),
+    loop = FlightLoop(cfg, reader, None, lambda: make_filter(name, tuning, body),
                       onboard_reference(cfg), None, wall=reader.wall, on_step=rec)
 
     def stop():
@@ -191,21 +193,23 @@ def rerun_flight(samples: list, cfg, *, decode_health: dict | None = None,
                      decode_health=decode_health or {})
 
 
-def rerun_contract(log, filter_name: str = "hybrid", q_dy: float | None = None,
+def rerun_contract(log, filter_name: str | None = "hybrid", q_dy: float | None = None,
                    grade: str | None = None, epoch: str | None = None,
-                   consider_mag_bias: bool = True) -> RunResult:
+                   consider_mag_bias: bool = True, config=None) -> RunResult:
     """Re-run a sensor-log CSV (contract) exactly as ``ads estimate`` does (its defaults too:
-    ``consider_mag_bias`` on; ``tests/replay`` compares the two outputs row for row)."""
-    from ads.config import suite
+    ``consider_mag_bias`` on; the description of ``config``, else the log's header, else the
+    grade: ``ads.flight.spacecraft.estimator_setup``; ``tests/replay`` compares the two outputs
+    row for row)."""
     from ads.estimation import rates_from, references, run_log
-    from ads.filters import FilterTuning, make_filter
+    from ads.filters import make_filter
+    from ads.flight.spacecraft import estimator_setup
 
-    grade = grade or log.meta.get("grade", "default")
     rates = rates_from(log.meta, log.t)
-    tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=q_dy,
-                                     consider_mag_bias=consider_mag_bias)
+    tuning, body, filter_name, _, _ = estimator_setup(
+        log, rates, config=config, grade=grade, q_dy=q_dy, consider_mag_bias=consider_mag_bias,
+        filter_name=filter_name)
     sun_I, mag_I = references(log, epoch)
-    filt = make_filter(filter_name, tuning)
+    filt = make_filter(filter_name, tuning, body)
     rows = run_log(log, filt, sun_I, mag_I)
     return RunResult(np.asarray(log.t, dtype=float), rows, filter_name, tuning.q_dy_rad2_s3,
                      log.path, counters=_plain(filt.counters))

@@ -73,7 +73,7 @@ def replay_sensors(log, *, filter_name: str | None = None, q_dy: float | None = 
         from ads.sensorlog import read_log
 
         contract = read_log(src.path)
-        run = rx.rerun_contract(contract, filter_name or "hybrid", q_dy)
+        run = rx.rerun_contract(contract, filter_name, q_dy, config=config)
         if truth is None and contract.has_truth:
             truth_log, truth = contract, str(src.path)
     else:

@@ -27,6 +27,22 @@ is on by default because it is the consistent filter: with the bias folded into 
 the attitude sigma is several times too small (docs/filters.md: 3-sigma coverage and NEES).
 The study runs either (``ads study ... --consider-mag-bias``).
 
+The spacecraft and its sensors (docs/your-spacecraft.md): with --config FILE, the
+``[spacecraft]`` and ``[sensors.*]`` tables of that configuration file (the one ``ads fly``
+reads; its other tables are accepted and unused) and its ``[filter]`` (name, q_dy, gate,
+consider_mag_bias, estimate_dipole); without it, the description a simulator wrote into the
+log's header (``# config.spacecraft...``, ``# config.sensors...`` lines: the sensors and the
+body, tuned as for a grade); without either, the named --grade (or the log's ``# grade`` line)
+and SNUSAT-1. Flags override the file: --filter, --q-dy, --grade (the sensor noise of that
+grade), --consider-mag-bias. The sensor rates are the log's (its ``# rates_hz`` line, else its
+time column); with --config, ``[sensors.sun] valid_window_s`` must cover 1.5 sun intervals of
+the log.
+
+Tuning check: when the NIS of the fused measurements stays outside its chi-square band over a
+window (``--nis-window`` updates, default 200; ``ads.tuning_check``), a warning names the
+sensor, the window and the direction (noise specs too small or too large) and suggests
+``ads tune allan`` on a bench recording or the adaptive tuning.
+
 Q_dy (--q-dy) is a continuous power spectral density of the unmodelled angular acceleration
 J^-1 d_tau, in rad^2/s^3 per axis; ||Q_dy|| is its spectral norm (the paper's sweep spans 1e-11
 .. 1e-1).
@@ -40,9 +56,13 @@ HELP = "run a filter over a sensor log CSV; write estimates, print attitude erro
 
 def add_arguments(p) -> None:
     p.add_argument("log", metavar="LOG.csv", help="sensor log in the CSV contract")
-    p.add_argument("--filter", default="hybrid",
+    p.add_argument("--filter", default=None,
                    choices=("conventional", "bias-aided", "dynamics", "hybrid", "fused"),
-                   help="filter (default hybrid; fused: this project's gyro + dynamics variant)")
+                   help="filter (default: --config's [filter] name, else hybrid; fused: this "
+                        "project's gyro + dynamics variant)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="configuration file (the TOML of ads fly): [spacecraft], [sensors.*], "
+                        "[filter]; default: the description in the log's header, if any")
     p.add_argument("--q-dy", type=float, default=None, metavar="X",
                    help="Q_dy as a continuous PSD of J^-1 d_tau, rad^2/s^3 per axis (||Q_dy|| = X); "
                         "default 2.8e-8 = (5e-7 N m / 0.003 kg m^2)^2 * 1 s")
@@ -53,12 +73,14 @@ def add_arguments(p) -> None:
                    help="UTC epoch (ISO 8601) of t = 0 for the onboard models when the log has no "
                         "reference columns and no '# epoch' line")
     p.add_argument("--consider-mag-bias", dest="consider_mag_bias", action="store_true",
-                   default=True,
+                   default=None,
                    help="carry the magnetometer's residual bias as a Schmidt consider block of "
                         "the covariance, R of the white noise (default: on, the consistent filter)")
     p.add_argument("--no-consider-mag-bias", dest="consider_mag_bias", action="store_false",
                    help="fold the magnetometer bias into R as white noise (the paper's form; "
                         "overconfident attitude sigma)")
+    p.add_argument("--nis-window", type=int, default=200, metavar="N",
+                   help="updates per window of the tuning check (default 200; 0: no check)")
     p.add_argument("--out", default=None, help="write the estimate CSV here")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
@@ -68,9 +90,9 @@ def run(args) -> int:
     import math
     import time
 
-    from ads.config import suite
-    from ads.estimation import error_stats, rates_from, references, run_log, write_estimates
-    from ads.filters import FilterTuning, make_filter
+    from ads.estimation import (error_stats, log_inputs, rates_from, references, run_log,
+                                write_estimates)
+    from ads.filters import make_filter
     from ads.sensorlog import SensorLogError, read_log
 
     t0 = time.perf_counter()
@@ -82,16 +104,21 @@ def run(args) -> int:
     if len(log) == 0:
         print(f"ads estimate: {args.log}: no data rows")
         return 2
-    grade = args.grade or log.meta.get("grade", "default")
     try:
         rates = rates_from(log.meta, log.t)
-        tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=args.q_dy,
-                                         consider_mag_bias=getattr(args, "consider_mag_bias", True))
+        from ads.flight.spacecraft import estimator_setup
+
+        setup = estimator_setup(log, rates, config=args.config, grade=args.grade, q_dy=args.q_dy,
+                                consider_mag_bias=args.consider_mag_bias,
+                                filter_name=args.filter)
         sun_I, mag_I = references(log, args.epoch)
     except ValueError as exc:
-        print(f"ads estimate: {args.log}: {exc}")
+        print(f"ads estimate: {exc}" if args.config and str(exc).startswith(args.config)
+              else f"ads estimate: {args.log}: {exc}")
         return 2
-    filt = make_filter(args.filter, tuning)
+    tuning, body, filter_name, grade, described = setup
+    args.filter = filter_name
+    filt = make_filter(args.filter, tuning, body)
     t_read = time.perf_counter() - t0
     rows = run_log(log, filt, sun_I, mag_I)
     t_run = time.perf_counter() - t0 - t_read
@@ -99,12 +126,19 @@ def run(args) -> int:
         write_estimates(args.out, log.t, rows, {
             "generator": "ads estimate", "log": args.log, "filter": args.filter, "grade": grade,
             "q_dy_rad2_s3": tuning.q_dy_rad2_s3, "gyro_hz": rates.get("gyro", float("nan")),
-            "consider_mag_bias": tuning.consider_mag_bias,
+            "consider_mag_bias": tuning.consider_mag_bias, "described_by": described,
         })
     c = filt.counters
     stats = error_stats(log, rows)
+    from ads.tuning_check import check_nis
+
+    fit = (check_nis(log_inputs(log, sun_I, mag_I)[1], rows, log.t, window=args.nis_window,
+                     adaptive_available=hasattr(args, "adaptive"))
+           if args.nis_window else None)
     result = {"filter": args.filter, "grade": grade, "q_dy": tuning.q_dy_rad2_s3,
-              "consider_mag_bias": tuning.consider_mag_bias}
+              "consider_mag_bias": tuning.consider_mag_bias, "described_by": described,
+              "inertia_kg_m2": body.J.tolist(),
+              "tuning_check": None if fit is None else fit.as_dict()}
     keys = ("max_deg", "rms_deg", "max_deg_sun_invalid", "rms_deg_sun_invalid")
     for k in keys:
         v = stats[k] if stats else float("nan")
@@ -120,7 +154,9 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{args.log}: {len(log)} rows, filter {args.filter}, grade {grade}, "
+    print(f"{args.log}: {len(log)} rows, filter {args.filter}, sensors and spacecraft: "
+          f"{described}")
+    print(f"  grade {grade}, "
           f"Q_dy {tuning.q_dy_rad2_s3:.3g} rad^2/s^3, magnetometer bias "
           f"{'considered' if tuning.consider_mag_bias else 'in R'}; "
           f"read {t_read:.2f} s, filter {t_run:.2f} s ({filt.backend})")
@@ -136,6 +172,9 @@ def run(args) -> int:
     print(f"steps {c['steps']}, rejected {result['rejected']} {c['rejected']}, "
           f"invalid {c['invalid']}, resets {c['resets']}, gaps {c['gaps']}, "
           f"numeric {c['numeric']}, stuck events {c['stuck_events']}")
+    if fit is not None:
+        for line in fit.lines():
+            print(line)
     if args.out:
         print(f"wrote {args.out}")
     return 0

@@ -52,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="times real time, or 'max' (default 1)")
     p.add_argument("--duration", type=float, default=None, help="override the scenario length, s")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="configuration file (the TOML of ads fly): simulate its [spacecraft] and "
+                        "[sensors.*] (noise, rates, sun heads) instead of SNUSAT-1's default "
+                        "grade; written into the --truth log's header")
     p.add_argument("--can", metavar="IFACE", default=None,
                    help="python-can interface string, e.g. slcan:/dev/ttyACM0@115200, "
                         "virtual:chan0, socketcan:vcan0, slcan:pty (a 'can:' prefix is optional)")
@@ -121,7 +125,12 @@ def run(args) -> int:
         from ads.sim.truth import sample_stream
 
     routes = _routes(args)
-    scn = get_scenario(args.scenario, duration_s=args.duration)
+    from ads.commands.simulate import described_scenario, description_meta
+
+    try:
+        scn = get_scenario(args.scenario, duration_s=args.duration, **described_scenario(args))
+    except ValueError as exc:
+        raise SystemExit(f"ads sim: {exc}")
     layout = SensorLayout.from_scenario(scn)
     fcfg = FaultConfig(**{k: v for k, v in dict(
         dropout=args.dropout, noise_burst=args.noise_burst, stuck_axis=args.stuck_axis,
@@ -168,6 +177,7 @@ def run(args) -> int:
             if w is not None:
                 writers[SensorKind(kind)] = w
         meta = scn.meta(args.seed)
+        meta.update(description_meta(scn, args.config))
         meta.update({"heads": " ".join(f"{k}={v}" for k, v in routes.items()),
                      "layout": " ".join(f"{c.name}@{c.rate_hz:g}Hz" for c in layout.sensors),
                      "faults": fcfg.describe()})

@@ -9,6 +9,13 @@ torque, N m). The resolved scenario (epoch, orbit, seed, grade, rates, models) i
 ``#`` comment lines at the top. Rows are written and flushed every 100 s of simulated time.
 
 Scenarios: paper-1000s, orbit, pass (see ``ads.sim.scenarios``).
+
+With --config FILE (the TOML of ``ads fly``, docs/your-spacecraft.md) the spacecraft
+(``[spacecraft]``: inertia tensor with products of inertia, residual dipole) and the sensors
+(``[sensors.*]``: noise, rates, sun heads) are that file's instead of SNUSAT-1 and --grade; the
+other tables are accepted and unused. Flags override the file (--gyro-hz, --mag-hz, --sun-hz,
+--grade). The description used is written into the log's header as ``# config.TABLE.KEY:
+VALUE`` lines, which ``ads estimate`` reads when it is given no --config.
 """
 
 from __future__ import annotations
@@ -36,6 +43,9 @@ def add_arguments(p) -> None:
     p.add_argument("--disturbance", default=None, help="sinusoid | physical | none")
     p.add_argument("--control", default=None, metavar="TX,TY,TZ",
                    help="known constant control torque, N m, body (written to the tau_* columns)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="configuration file (the TOML of ads fly): its [spacecraft] and "
+                        "[sensors.*] replace SNUSAT-1 and the grade")
     p.add_argument("--out", required=True, help="output CSV path")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
 
@@ -65,11 +75,10 @@ def run(args) -> int:
             control = tuple(float(x) for x in args.control.split(","))
             if len(control) != 3:
                 raise ValueError(f"--control needs three comma-separated values, got {args.control!r}")
+        described = described_scenario(args)
         scn = get_scenario(args.scenario, tau_Nm=args.tau, duration_s=args.duration, tle=tle,
-                           grade=args.grade, gyro_hz=args.gyro_hz, mag_hz=args.mag_hz,
-                           sun_hz=args.sun_hz, field=args.field, disturbance=args.disturbance,
-                           control_Nm=control,
-                           epoch=parse_epoch(args.epoch) if args.epoch else None)
+                           field=args.field, disturbance=args.disturbance, control_Nm=control,
+                           epoch=parse_epoch(args.epoch) if args.epoch else None, **described)
     except (ValueError, OSError) as exc:
         print(f"ads simulate: {exc}")
         return 2
@@ -77,7 +86,8 @@ def run(args) -> int:
     groups = ["sun_I", "mag_I", "q_ib", "omega_B", "eclipse"] + (["tau_B"] if control else [])
     extra = ["bias_x", "bias_y", "bias_z", "tau_d_x", "tau_d_y", "tau_d_z"]
     meta = {"generator": "ads simulate", **scn.meta(args.seed),
-            "frame": "ECI = true equator/equinox of date (TEME-like); body; q_ib body->ECI"}
+            "frame": "ECI = true equator/equinox of date (TEME-like); body; q_ib body->ECI",
+            **description_meta(scn, args.config)}
     rows = 0
     ecl = 0
     with LogWriter(args.out, groups=groups, meta=meta, extra=extra) as w:
@@ -99,3 +109,33 @@ def run(args) -> int:
         print(f"wrote {args.out}: scenario {scn.name}, seed {args.seed}, {rows} rows, "
               f"{scn.duration_s:g} s, sun invalid (eclipse) {100.0 * ecl / max(rows, 1):.1f} % of rows")
     return 0
+
+
+def described_scenario(args) -> dict:
+    """Scenario overrides from --config FILE (spacecraft, sensors, rates) and the flags
+    (``--grade``, ``--gyro-hz``, ``--mag-hz``, ``--sun-hz``), flags winning; shared by
+    ``ads simulate`` and ``ads sim``."""
+    over = {"grade": getattr(args, "grade", None), "gyro_hz": getattr(args, "gyro_hz", None),
+            "mag_hz": getattr(args, "mag_hz", None), "sun_hz": getattr(args, "sun_hz", None)}
+    if getattr(args, "config", None):
+        from ads.flight import config as fc
+        from ads.flight.spacecraft import sensor_suite, spacecraft_spec
+
+        cfg = fc.load(args.config)
+        suite = sensor_suite(cfg)
+        over["spacecraft"] = spacecraft_spec(cfg)
+        if over["grade"] is None:       # --grade replaces the file's sensors
+            over["sensors"] = suite
+        for k in ("gyro", "mag", "sun"):
+            if over[f"{k}_hz"] is None and (k != "sun" or cfg.sensors.sun is not None):
+                over[f"{k}_hz"] = getattr(suite, k).rate_hz
+    return over
+
+
+def description_meta(scn, config_path=None) -> dict:
+    """The header lines of the description a scenario used (``ads.flight.spacecraft.describe``)."""
+    from ads.flight.spacecraft import describe
+
+    meta = {"config_source": config_path} if config_path else {}
+    meta.update(describe(scn.spacecraft, scn.sensor_suite()))
+    return meta

@@ -102,6 +102,8 @@ def filter_tuning(cfg: FlightConfig):
         sun_timeout_s=s.sun.valid_window_s if s.sun is not None else 0.5,
         gyro_range_rad_s=s.gyro.range_rad_s,
         mag_range_T=math.sqrt(3.0) * s.mag.range_T,
+        estimate_dipole=cfg.filter.estimate_dipole,
+        dipole_sigma_A_m2=max(cfg.spacecraft.residual_dipole_A_m2, 1e-9),
     )
 
 
@@ -199,9 +201,12 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
     from ads.flight.rawlog import RawLog
 
     check_can_ids(cfg)
+    from ads.flight.spacecraft import spacecraft_spec
+
     tuning = filter_tuning(cfg)
+    body = spacecraft_spec(cfg)
     name = cfg.filter.name
-    make_filter(name, tuning)  # fail here, before any port is opened, on a bad tuning
+    make_filter(name, tuning, body)  # fail here, before any port is opened, on a bad tuning
     reference = onboard_reference(cfg)
     rawlog = None
     if cfg.log.enabled:
@@ -222,5 +227,6 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
         if rawlog is not None:
             rawlog.discard_if_empty()
         raise
-    loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning), reference, rawlog)
+    loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning, body), reference,
+                      rawlog)
     return Flight(loop, reader, tl, rawlog)

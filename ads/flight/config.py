@@ -31,6 +31,7 @@ except ModuleNotFoundError:  # pragma: no cover - 3.10 installs tomli (pyproject
     import tomli as tomllib
 
 from ads import config as ads_config
+from ads.flight.spacecraft import SpacecraftConfig, parse_spacecraft
 
 EXAMPLE_CONFIG = "flight.toml"
 
@@ -175,6 +176,9 @@ class FilterConfig:
     q_dy_rad2_s3: float = _f(2.8e-8, "rad^2/s^3", gt=0)
     gate_prob: float = _f(0.999, "", gt=0.5, lt=1.0)
     consider_mag_bias: bool = _f(True)
+    # the residual magnetic dipole as states of the rate model ([spacecraft] residual_dipole_A_m2
+    # is its prior; ads.filters.FilterTuning.estimate_dipole)
+    estimate_dipole: bool = _f(False)
 
 
 @dataclass(frozen=True)
@@ -234,6 +238,8 @@ class FlightConfig:
     """The whole flight configuration (``ads fly --config FILE``)."""
 
     mission: MissionConfig = _lst(MissionConfig)
+    # [spacecraft]: parsed by ads.flight.spacecraft.parse_spacecraft (a 3x3 tensor, checked)
+    spacecraft: SpacecraftConfig = _lst(SpacecraftConfig)
     sensors: SensorsConfig = _lst(SensorsConfig)
     can: CanConfig = _lst(CanConfig)
     serial: SerialConfig = _lst(SerialConfig)
@@ -367,7 +373,12 @@ def _validate(cfg: FlightConfig) -> None:
 def from_dict(table: dict, source: str = "<dict>") -> FlightConfig:
     """Build and validate a :class:`FlightConfig` from a parsed TOML table."""
     try:
-        cfg = _build(FlightConfig, table, "")
+        rest = {k: v for k, v in table.items() if k != "spacecraft"}
+        cfg = _build(FlightConfig, rest, "")
+        try:
+            cfg = dataclasses.replace(cfg, spacecraft=parse_spacecraft(table.get("spacecraft")))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         _validate(cfg)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None

@@ -28,7 +28,7 @@ Discrepancies between the paper's equations, tables and text (PAPER.md), stated 
 Physical models (for the simulator; every vector in the body frame, SI)
 -----------------------------------------------------------------------
 * Gravity gradient: ``tau = 3 mu / R^3 (r_B x J r_B)`` with ``r_B`` the unit position vector
-  in the body (Markley & Crassidis, Fundamentals of Spacecraft Attitude Determination and
+  in the body and J the full inertia tensor (products of inertia allowed) (Markley & Crassidis, Fundamentals of Spacecraft Attitude Determination and
   Control, sec. 3.3.6).
 * Residual dipole: ``tau = m_B x B_B`` with ``|m_B| = D`` (Table 2, 1e-2 A m^2).
 * Aerodynamic drag: ``F = -1/2 rho Cd A V^2 v_hat_B`` applied at the centre of pressure,
@@ -179,10 +179,12 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def gravity_gradient_B(r_hat_B: np.ndarray, R_m, J_diag: np.ndarray,
+def gravity_gradient_B(r_hat_B: np.ndarray, R_m, J_kg_m2: np.ndarray,
                        mu: float = MU_EARTH) -> np.ndarray:
-    """``3 mu / R^3 (r_hat_B x J r_hat_B)`` (N m); ``r_hat_B`` (..., 3) unit, J diagonal (3,)."""
-    Jr = r_hat_B * J_diag
+    """``3 mu / R^3 (r_hat_B x J r_hat_B)`` (N m); ``r_hat_B`` (..., 3) unit; ``J_kg_m2`` the
+    principal moments (3,) or the full (3, 3) tensor in body axes (products of inertia)."""
+    J = np.asarray(J_kg_m2, dtype=float)
+    Jr = r_hat_B * J if J.shape == (3,) else np.einsum("ij,...j->...i", J, r_hat_B)
     return (3.0 * mu / np.asarray(R_m, dtype=float) ** 3)[..., None] * _cross(r_hat_B, Jr)
 
 
@@ -222,10 +224,11 @@ def solar_pressure_B(s_hat_B: np.ndarray, lit, p: DisturbanceParams = TABLE2,
     return surface_torque_B(srp_force(s_hat_B, lit, p), p, r_cp_B)
 
 
-def physical_torque_B(r_hat_B, R_m, v_hat_B, speed_m_s, s_hat_B, lit, B_B, m_B, J_diag,
+def physical_torque_B(r_hat_B, R_m, v_hat_B, speed_m_s, s_hat_B, lit, B_B, m_B, J_kg_m2,
                       p: DisturbanceParams = TABLE2) -> np.ndarray:
-    """Sum of the four physical disturbance torques (N m, body), broadcasting over (...)."""
-    return (gravity_gradient_B(r_hat_B, R_m, J_diag)
+    """Sum of the four physical disturbance torques (N m, body), broadcasting over (...);
+    ``J_kg_m2`` (3,) principal moments or (3, 3) tensor."""
+    return (gravity_gradient_B(r_hat_B, R_m, J_kg_m2)
             + magnetic_B(m_B, B_B)
             + aerodynamic_B(v_hat_B, p, speed_m_s)
             + solar_pressure_B(s_hat_B, lit, p))

@@ -33,7 +33,7 @@ import datetime as _dt
 import math
 from dataclasses import dataclass, field, fields, replace
 
-from ads.config import GRADES, ORBIT_TABLE1, OrbitSpec
+from ads.config import GRADES, ORBIT_TABLE1, SNUSAT1, OrbitSpec, SensorSuite, SpacecraftSpec, suite
 from ads.models.environment import ECLIPSE_MODELS, FIELD_MODELS, format_orbit
 
 __all__ = ["Scenario", "SCENARIOS", "get_scenario", "EPOCH_DEFAULT", "DISTURBANCES", "SUN_FACES_ALL"]
@@ -60,6 +60,10 @@ class Scenario:
     per run. ``max_step_s`` bounds the RK4 step (the base step 1/gyro_hz is split evenly).
     ``control_Nm`` is a known constant control torque (body), written to the log's tau columns
     when non-zero. ``sun_faces`` is ``"grade"`` (the sensor grade's faces) or ``"all"``.
+    ``spacecraft``: the body (inertia tensor, products of inertia allowed; residual dipole);
+    ``sensors``: a :class:`~ads.config.SensorSuite` of one's own (noise, rates, sun heads) that
+    replaces the named ``grade``; the scenario's ``*_hz`` are the rates either way
+    (:meth:`sensor_suite`).
     """
 
     name: str
@@ -84,6 +88,8 @@ class Scenario:
     start: str = "epoch"          # "epoch" or "before-eclipse"
     lead_s: float = 120.0
     epoch_shift_s: float = 0.0    # set by resolve() for start="before-eclipse"
+    spacecraft: SpacecraftSpec = SNUSAT1
+    sensors: SensorSuite | None = None
 
     def with_(self, **overrides) -> "Scenario":
         """A copy with the given fields replaced; unknown names raise, ``None`` keeps the value."""
@@ -97,7 +103,11 @@ class Scenario:
     def validate(self) -> None:
         if self.duration_s <= 0:
             raise ValueError(f"scenario {self.name}: duration_s must be > 0")
-        if self.grade not in GRADES:
+        try:
+            self.spacecraft.check()
+        except ValueError as exc:
+            raise ValueError(f"scenario {self.name}: spacecraft: {exc}") from None
+        if self.sensors is None and self.grade not in GRADES:
             raise ValueError(f"unknown sensor grade {self.grade!r}; known: {', '.join(GRADES)}")
         if self.disturbance not in DISTURBANCES:
             raise ValueError(f"unknown disturbance {self.disturbance!r}; known: {DISTURBANCES}")
@@ -115,6 +125,12 @@ class Scenario:
                                  f"the gyro's")
         if self.max_step_s <= 0:
             raise ValueError("max_step_s must be > 0")
+
+    def sensor_suite(self) -> SensorSuite:
+        """The sensors of this scenario at its rates: ``sensors`` if given, else the grade's."""
+        s = self.sensors if self.sensors is not None else suite(self.grade)
+        return SensorSuite(replace(s.gyro, rate_hz=self.gyro_hz), replace(s.mag, rate_hz=self.mag_hz),
+                           replace(s.sun, rate_hz=self.sun_hz))
 
     def resolve(self) -> "Scenario":
         """Validate and fix derived values (UTC epoch, the eclipse-relative start of ``pass``)."""
@@ -158,7 +174,7 @@ class Scenario:
         if seed is not None:
             m["seed"] = str(seed)
         m.update({
-            "grade": self.grade,
+            "grade": self.grade if self.sensors is None else "custom",
             "duration_s": f"{self.duration_s:g}",
             "rates_hz": f"gyro={self.gyro_hz:g} mag={self.mag_hz:g} sun={self.sun_hz:g}",
             "disturbance": self.disturbance,

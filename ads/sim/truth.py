@@ -2,7 +2,9 @@
 
 Dynamics
 --------
-Euler's equation with the diagonal J of paper eq. (9) and quaternion kinematics::
+Euler's equation with the scenario's inertia tensor (``Scenario.spacecraft``: the diagonal J of
+paper eq. (9) by default, any symmetric positive-definite tensor with products of inertia
+otherwise) and quaternion kinematics::
 
     J omega_dot = -omega x J omega + tau_d + tau_c          (eq. 8)
     q_ib_dot    = 1/2 q_ib (x) [0, omega_B]
@@ -21,7 +23,8 @@ Disturbance
   and on [0, 2 pi)). The paper says neither; a fixed random direction and phase per run make the
   100-run ensemble average over them instead of favouring one axis (the inertia is not
   isotropic, so a fixed axis would change the result).
-* ``physical``: gravity gradient, a residual dipole of strength D (Table 2) in a random body
+* ``physical``: gravity gradient (full J), a residual dipole of strength D (Table 2's, or the
+  spacecraft's ``residual_dipole_A_m2``) in a random body
   direction per run, drag and solar pressure (:mod:`ads.models.disturbance`), evaluated at the
   start of each base step from the state and the environment there, and held over the step
   (zero-order hold, <= 0.05 s). The recorded ``tau_B`` is exactly the torque that acted. The
@@ -57,7 +60,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from ads.config import DEG, SNUSAT1, suite
+from ads.config import DEG
 from ads.models.disturbance import (TABLE2, drag_force, gravity_gradient_B, magnetic_B,
                                     srp_force, surface_torque_B)
 from ads.models.environment import Environment
@@ -130,17 +133,25 @@ class _Engine:
         self.N = len(self.seeds)
         if self.N == 0:
             raise ValueError("no seeds given")
-        s = suite(scn.grade, gyro=scn.gyro_hz, mag=scn.mag_hz, sun=scn.sun_hz)
+        s = scn.sensor_suite()
         self.gyro = GyroModel(s.gyro, scn.gyro_hz)
         self.mag = MagModel(s.mag, scn.mag_hz)
         faces = SUN_FACES_ALL if scn.sun_faces == "all" else s.sun.faces_B
         self.sun = SunHeads(s.sun, scn.sun_hz, faces_B=faces)
         self.env = Environment(scn.epoch, scn.tle or scn.orbit, field=scn.field,
                                eclipse=scn.eclipse_model)
-        self.J = np.asarray(SNUSAT1.J_kg_m2, dtype=float)
-        Jx, Jy, Jz = self.J
-        self._euler_c = np.array([(Jy - Jz) / Jx, (Jz - Jx) / Jy, (Jx - Jy) / Jz])[:, None]
-        self._J_inv = (1.0 / self.J)[:, None]
+        sc = scn.spacecraft
+        if sc.is_principal:      # the principal-axes form: fewer operations, the same numbers
+            self.J = np.diag(sc.J).copy()
+            Jx, Jy, Jz = self.J
+            self._euler_c = np.array([(Jy - Jz) / Jx, (Jz - Jx) / Jy, (Jx - Jy) / Jz])[:, None]
+            self._J_inv = (1.0 / self.J)[:, None]
+            self._J_full = None
+        else:                    # products of inertia: the full tensor
+            self.J = sc.J.copy()
+            self._J_full = self.J
+            self._J_inv_full = np.linalg.inv(self.J)
+        self.dipole_A_m2 = float(sc.residual_dipole_A_m2)
         self.keep_heads = keep_heads
         self.K_total = int(round(scn.duration_s * scn.gyro_hz))
         self.dt = 1.0 / scn.gyro_hz
@@ -164,7 +175,7 @@ class _Engine:
             self.mag_bias[i] = self.mag.hard_iron(r_init)
             self.u[:, i] = _unit(r_init.standard_normal(3))
             self.phase[i] = r_init.uniform(0.0, 2.0 * math.pi)
-            self.m_dip[:, i] = TABLE2.D_A_m2 * _unit(r_init.standard_normal(3))
+            self.m_dip[:, i] = self.dipole_A_m2 * _unit(r_init.standard_normal(3))
         self.y = y
         self.k = 0
 
@@ -201,8 +212,13 @@ class _Engine:
         w = y[4:]
         d = np.empty_like(y)
         d[:4] = np.einsum("ijn,jn->in", self._XI_SGN * y[:4][self._XI_IDX], w)
-        # Euler, J diagonal: w_dot_x = ((Jy - Jz) w_y w_z + tau_x) / Jx, and cyclic.
-        d[4:] = self._euler_c * w[[1, 2, 0]] * w[[2, 0, 1]] + self._J_inv * tau
+        if self._J_full is None:
+            # Euler, J diagonal: w_dot_x = ((Jy - Jz) w_y w_z + tau_x) / Jx, and cyclic.
+            d[4:] = self._euler_c * w[[1, 2, 0]] * w[[2, 0, 1]] + self._J_inv * tau
+        else:
+            # Euler, full tensor: w_dot = J^-1 (tau - w x J w)
+            h = self._J_full @ w
+            d[4:] = self._J_inv_full @ (tau - np.cross(w, h, axis=0))
         return d
 
     def _rk4(self, t: float, y: np.ndarray, h: float, tau_hold) -> np.ndarray:

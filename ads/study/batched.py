@@ -92,11 +92,11 @@ def steps_of(params: dict) -> int:
 
 
 def tuning_for(params: dict, consider_mag_bias: bool = False, **overrides) -> FilterTuning:
-    """The filters' tuning matched to the scenario's sensor grade (what ``ads estimate`` does)."""
-    from ads.config import suite
-
+    """The filters' tuning matched to the scenario's sensors (its grade, or its own
+    ``sensors``; what ``ads estimate`` does)."""
     s = make_scenario(params)
-    return FilterTuning.from_suite(suite(s.grade, gyro=s.gyro_hz, mag=s.mag_hz, sun=s.sun_hz),
+    overrides.setdefault("dipole_sigma_A_m2", max(s.spacecraft.residual_dipole_A_m2, 1e-9))
+    return FilterTuning.from_suite(s.sensor_suite(),
                                    consider_mag_bias=consider_mag_bias, **overrides)
 
 
@@ -274,7 +274,8 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
         masks[w] = window & ((t >= a) & (t < b))[None, :]
     out: dict = {}
     configs = [(name, q) for name, q_values in specs for q in tuple(q_values)]
-    res = _run_group(configs, base, sim, masks, progress, record)
+    res = _run_group(configs, base, sim, masks, progress, record,
+                     spacecraft=sim.scenario.spacecraft)
     for name, q_values in specs:
         rows = [configs.index((name, q)) for q in tuple(q_values)]
         out[name] = {key: val[rows] for key, val in res.items()}
