@@ -35,9 +35,10 @@ fitted 0), K is derived from B as ``ads.config`` does for a datasheet
 
 How well: a random walk's Allan deviation at long tau comes from few independent clusters, so K
 is known only as well as the recording is long against the crossover ``tau_c = sqrt(3) N / K``.
-On synthetic white noise plus a random walk (``tests/ads/test_allan.py``) N comes back within
-1 % and K within 5 % for 4 h at 50 Hz with ``tau_c`` near 2.6 s; with ``tau_c`` near 26 s,
-2 h recordings gave K from 0.3x to 1.04x over 24 axes.
+On synthetic white noise plus a random walk (``tests/ads/test_allan.py``) N came back within
+1 % and K within 5 % over 24 axes of 4 h at 50 Hz with ``tau_c`` near 2.6 s (N = 3e-4,
+K = 2e-4); with N = 3e-4, K = 1e-4 (``tau_c`` near 5 s), 2 h at 20 Hz gave K from 0.30x to
+1.04x over 24 axes.
 
 Pure: arrays in, numbers out; :mod:`ads.commands.tune` reads files and draws the plot.
 """

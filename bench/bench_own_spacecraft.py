@@ -9,7 +9,9 @@ inertia included, and residual dipole) with the configuration's sensors (noise, 
 heads). The filter is tuned as ``ads estimate --config`` tunes it (``ads.flight.app
 .filter_tuning`` of the same file, the [spacecraft] tensor in its dynamics model), then with
 every noise spec (gyro ARW and RRW, magnetometer noise and residual bias, sun noise) multiplied
-by 1/3 and by 3. Prints eclipse max / RMS attitude error (deg) per tuning: the mean over the
+by 1/3 and by 3; and, for comparison, the right specs with SNUSAT-1's diagonal J in the dynamics
+model instead of the configured tensor (what the filter ran before the [spacecraft] table).
+Prints eclipse max / RMS attitude error (deg) per tuning: the mean over the
 runs of each run's max and RMS, and the max over the runs. Runs are the campaign's seeds
 (``RunSeed(2016, i)``), simulated once and shared by the three tunings (one batch).
 """
@@ -63,12 +65,15 @@ def main(argv=None) -> int:
     out = {"config": args.config, "runs": args.runs, "filter": args.filter,
            "inertia_kg_m2": body.J.tolist(), "eclipse_s": float(sim.eclipse[0].sum() / sim.scenario.gyro_hz),
            "duration_s": float(sim.scenario.duration_s), "sim_s": round(t_sim, 1), "tunings": {}}
-    for label, k in (("right specs", 1.0), ("specs / 3", 1 / 3), ("specs x 3", 3.0)):
+    from ads.config import SNUSAT1
+
+    for label, k, sc in (("right specs", 1.0, body), ("specs / 3", 1 / 3, body),
+                         ("specs x 3", 3.0, body), ("SNUSAT-1 J", 1.0, SNUSAT1)):
         tu = dataclasses.replace(right, **{f: getattr(right, f) * k for f in SCALED})
         over = {f: getattr(tu, f) for f in fields}
         t1 = time.perf_counter()
         res = batched.evaluate(scn, args.seed, range(args.runs), [(args.filter, (None,))],
-                               sim=sim, tuning_overrides=over,
+                               sim=sim, tuning_overrides=over, spacecraft=sc,
                                consider_mag_bias=tu.consider_mag_bias)[args.filter]
         mx, rms = res["max_deg"][0], res["rms_deg"][0]
         out["tunings"][label] = {

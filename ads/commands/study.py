@@ -3,6 +3,10 @@
   ads study table3 [--json]               Table 3: disturbance torques, computed vs the paper
   ads study sweep  [--runs 100] ...       section 4.1: Figs. 6-7 and Table 4 (Monte Carlo)
   ads study orbit  [--out DIR] [--json]   section 4.2: Figs. 8-9 over one orbit with real eclipse
+
+sweep and orbit take --config FILE (the TOML of ads fly): the spacecraft (inertia tensor,
+residual dipole) and the sensors (noise, rates, sun heads) of that file are simulated and
+the filters tuned for them (orbit: its [filter] q_dy too, unless --q-dy is given).
   ads study regime [--out DIR] [--json]   which filter wins, by gyro grade, disturbance, eclipse
 
 Every campaign runs the filter that flies (the one core of ads.filters, its compiled form when
@@ -76,6 +80,32 @@ def _add_campaign(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="configuration file (the TOML of ads fly): simulate and tune for its "
+                        "[spacecraft] and [sensors.*] (noise, rates, sun heads) instead of "
+                        "SNUSAT-1 and --grade (orbit: its [filter] q_dy unless --q-dy is given)")
+
+
+def _scenario_extra(args) -> None:
+    """``args.scenario_extra``: the spacecraft, sensors and rates of --config as plain data (the
+    campaign archive is JSON); for the orbit study ``args.q_dy`` from its [filter] when not
+    given."""
+    import dataclasses
+
+    from ads.flight import config as fc
+    from ads.flight.spacecraft import sensor_suite, spacecraft_spec
+
+    cfg = fc.load(args.config)
+    suite = sensor_suite(cfg)
+    args.scenario_extra = {
+        "spacecraft": dataclasses.asdict(spacecraft_spec(cfg)),
+        "sensors": dataclasses.asdict(suite), "gyro_hz": suite.gyro.rate_hz,
+        "mag_hz": suite.mag.rate_hz, "sun_hz": suite.sun.rate_hz}
+    if args.study == "orbit" and args.q_dy is None:      # the sweep sweeps its own range
+        args.q_dy = cfg.filter.q_dy_rad2_s3
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="study", metavar="STUDY", required=True)
 
@@ -98,6 +128,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default dynamics,conventional,bias-aided)")
     p.add_argument("--grade", default="default", help="sensor grade from ads.config.GRADES")
     p.add_argument("--duration", type=float, default=None, help="override the run length, s")
+    _add_config(p)
     _add_campaign(p)
 
     p = sub.add_parser("orbit", help="section 4.2: one orbit with real eclipse (Figs. 8-9)")
@@ -105,6 +136,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="Q_dy of the dynamics-aided and hybrid filters (default: the filters' own)")
     p.add_argument("--grade", default="default", help="sensor grade from ads.config.GRADES")
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1: the figure run)")
+    _add_config(p)
     _add_campaign(p)
 
     p = sub.add_parser("regime", help="map of the best filter by gyro grade, disturbance, eclipse")
@@ -118,6 +150,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "config", None):
+        from ads.flight.config import ConfigError
+
+        try:
+            _scenario_extra(args)
+        except ConfigError as exc:
+            print(f"ads study: {exc}", file=sys.stderr)
+            return 2
     if args.study == "table3":
         return _table3(args)
     if args.study == "sweep":

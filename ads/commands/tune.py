@@ -103,7 +103,8 @@ def run(args) -> int:
     deg = 180.0 / math.pi
     lines = [
         "[sensors.gyro]",
-        f"rate_hz = {rate:.6g}",
+        f"# from {Path(args.log.rstrip('/')).name}: {T / 3600:.2f} h at {rate:.6g} Hz (ARW and RRW "
+        f"do not depend on the sample rate)",
         f"arw_rad_sqrt_s = {arw:.5g}       # {arw * deg * 60:.3g} deg/sqrt(h) (worst axis)",
         f"rrw_rad_s_sqrt_s = {rrw:.5g}     # "
         + (f"from the bias instability {bi * deg * 3600:.3g} deg/h (no +1/2 slope in "

@@ -223,7 +223,8 @@ def estimator_setup(log, rates: dict, *, config=None, grade=None, q_dy=None,
     The description is ``config`` (a configuration file: the flight's own tuning of it,
     :func:`ads.flight.app.filter_tuning`, its [filter] included), else the log header's
     ``config.*`` lines (the sensors and the body, tuned as for a grade by
-    :meth:`FilterTuning.from_suite`), else the named ``grade`` (or the log's ``# grade`` line)
+    :meth:`FilterTuning.from_suite`; Q_dy is a tuning, not in the description: the filters'
+    default unless given), else the named ``grade`` (or the log's ``# grade`` line)
     with SNUSAT-1. ``grade``, ``q_dy``, ``consider_mag_bias`` and ``filter_name`` override it
     (None: not given). ``rates``: the log's sensor rates (Hz), which replace the described ones.
     ``ValueError`` on a bad description, naming the file or the log.
@@ -253,6 +254,10 @@ def estimator_setup(log, rates: dict, *, config=None, grade=None, q_dy=None,
     else:
         table = table_from_meta(log.meta)
         if table is None:
+            if not grade and log.meta.get("grade") == "custom":
+                raise ValueError("the log's '# grade: custom' line says it was made with sensors "
+                                 "of a configuration, but its header has no '# config.' lines: "
+                                 "give that configuration (--config FILE) or a --grade")
             grade = grade or log.meta.get("grade", "default")
             tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=q_dy,
                                              consider_mag_bias=consider)

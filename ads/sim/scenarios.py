@@ -33,7 +33,8 @@ import datetime as _dt
 import math
 from dataclasses import dataclass, field, fields, replace
 
-from ads.config import GRADES, ORBIT_TABLE1, SNUSAT1, OrbitSpec, SensorSuite, SpacecraftSpec, suite
+from ads.config import (GRADES, ORBIT_TABLE1, SNUSAT1, GyroSpec, MagSpec, OrbitSpec, SensorSuite,
+                        SpacecraftSpec, SunSpec, suite)
 from ads.models.environment import ECLIPSE_MODELS, FIELD_MODELS, format_orbit
 
 __all__ = ["Scenario", "SCENARIOS", "get_scenario", "EPOCH_DEFAULT", "DISTURBANCES", "SUN_FACES_ALL"]
@@ -50,6 +51,17 @@ def _utc(epoch: _dt.datetime) -> _dt.datetime:
     return epoch.astimezone(_dt.timezone.utc)
 
 
+def _tuples(d: dict) -> dict:
+    """Lists (from JSON) back to the tuples of the frozen specs, nested tables kept as dicts."""
+    def conv(v):
+        if isinstance(v, list):
+            return tuple(conv(x) for x in v)
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+    return {k: conv(v) for k, v in d.items()}
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One simulation set-up. Override fields with :meth:`with_` (``None`` values are ignored).
@@ -63,7 +75,8 @@ class Scenario:
     ``spacecraft``: the body (inertia tensor, products of inertia allowed; residual dipole);
     ``sensors``: a :class:`~ads.config.SensorSuite` of one's own (noise, rates, sun heads) that
     replaces the named ``grade``; the scenario's ``*_hz`` are the rates either way
-    (:meth:`sensor_suite`).
+    (:meth:`sensor_suite`). Both may be given to :meth:`with_` as plain dicts of their fields
+    (``dataclasses.asdict``), as a campaign's JSON parameters carry them.
     """
 
     name: str
@@ -98,6 +111,12 @@ class Scenario:
         if unknown:
             raise ValueError(f"unknown scenario field(s) {sorted(unknown)}")
         kw = {k: v for k, v in overrides.items() if v is not None}
+        if isinstance(kw.get("spacecraft"), dict):      # plain data (a campaign's parameters)
+            kw["spacecraft"] = SpacecraftSpec(**_tuples(kw["spacecraft"]))
+        if isinstance(kw.get("sensors"), dict):
+            d = _tuples(kw["sensors"])
+            kw["sensors"] = SensorSuite(GyroSpec(**d["gyro"]), MagSpec(**d["mag"]),
+                                        SunSpec(**d["sun"]))
         return replace(self, **kw)
 
     def validate(self) -> None:

@@ -235,7 +235,7 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
 def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: Sequence,
              progress: Callable[[int], None] | None = None, record: bool = False,
              tuning_overrides: dict | None = None, sim=None, windows: dict | None = None,
-             consider_mag_bias: bool = False) -> dict:
+             consider_mag_bias: bool = False, spacecraft=None) -> dict:
     """Simulate runs ``run_indices`` of the campaign ``seed_root`` once and run every filter spec.
 
     Parameters
@@ -251,6 +251,7 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
         inside ``[t_start, t_end)``; their metrics come as ``"max_deg@name"``/``"rms_deg@name"``.
     consider_mag_bias : the magnetometer-bias consider block (the flight configuration) or not
         (the paper's form).
+    spacecraft : the body of the filters' dynamics model (None: the simulated one).
 
     Returns
     -------
@@ -275,7 +276,7 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
     out: dict = {}
     configs = [(name, q) for name, q_values in specs for q in tuple(q_values)]
     res = _run_group(configs, base, sim, masks, progress, record,
-                     spacecraft=sim.scenario.spacecraft)
+                     spacecraft=spacecraft or sim.scenario.spacecraft)
     for name, q_values in specs:
         rows = [configs.index((name, q)) for q in tuple(q_values)]
         out[name] = {key: val[rows] for key, val in res.items()}

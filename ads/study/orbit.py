@@ -30,14 +30,16 @@ ORBIT_FILTERS = ("conventional", "dynamics", "hybrid")
 
 def orbit_task(seed_root: int, run: int, filters: tuple, q_dy: float | None, grade: str,
                keep_series: bool = True, duration_s: float | None = None,
-               consider_mag_bias: bool = True) -> dict:
+               consider_mag_bias: bool = True, scenario_extra: dict | None = None) -> dict:
     """Simulate run ``run`` of the orbit scenario and run each filter over it (single-run).
 
     ``duration_s``: shorten the orbit (tests); None: the scenario's one orbit.
+    ``scenario_extra``: more scenario fields (``ads study orbit --config``: the spacecraft and
+    the sensors, as plain dicts, and their rates); the filters get that spacecraft.
     """
     from ads.sim.truth import simulate
 
-    scn = {"name": "orbit", "grade": grade}
+    scn = {"name": "orbit", "grade": grade, **(scenario_extra or {})}
     if duration_s is not None:
         scn["duration_s"] = float(duration_s)
     sim1 = simulate(batched.make_scenario(scn), RunSeed(seed_root, run).sequence(), keep_heads=False)
@@ -49,7 +51,8 @@ def orbit_task(seed_root: int, run: int, filters: tuple, q_dy: float | None, gra
     out = {"t": sim1.t, "eclipse": ecl, "filters": {}}
     for name in filters:
         t0 = time.perf_counter()
-        q, w, _, sig, f = batched.run_single(name, tuning, sim, 0)
+        q, w, _, sig, f = batched.run_single(name, tuning, sim, 0,
+                                             spacecraft=sim1.scenario.spacecraft)
         el = time.perf_counter() - t0
         err = np.degrees(attitude_error_angle(sim1.q_ib, q))
         werr = np.degrees(np.linalg.norm(w - sim1.omega_B, axis=-1))
@@ -88,10 +91,11 @@ def _with_run_axis(sim):
 
 def run_orbit(n_runs: int = 1, seed_root: int = 2016, filters=ORBIT_FILTERS, q_dy=None,
               grade: str = "default", workers: int = 1, dask_address=None, progress=True,
-              consider_mag_bias: bool = True) -> list:
+              consider_mag_bias: bool = True, scenario_extra: dict | None = None) -> list:
     tasks = [Task(orbit_task, dict(seed_root=seed_root, run=i, filters=tuple(filters), q_dy=q_dy,
                                    grade=grade, keep_series=(i == 0),
-                                   consider_mag_bias=consider_mag_bias),
+                                   consider_mag_bias=consider_mag_bias,
+                                   scenario_extra=scenario_extra),
                   cost=len(filters) * 109860, label=f"run {i}") for i in range(n_runs)]
     return run_tasks(tasks, workers=workers, dask_address=dask_address, progress=progress,
                      desc="orbit")
@@ -128,22 +132,25 @@ def write_figures(first: dict, out_dir: Path) -> dict:
 
 def run_cli(args) -> int:
     t0 = time.perf_counter()
+    extra = getattr(args, "scenario_extra", None)
     results = run_orbit(args.runs, args.seed, ORBIT_FILTERS, args.q_dy, args.grade, args.workers,
                         args.dask, progress=not args.no_progress,
-                        consider_mag_bias=args.consider_mag_bias)
+                        consider_mag_bias=args.consider_mag_bias, scenario_extra=extra)
     elapsed = time.perf_counter() - t0
     summ = summary(results)
     first = results[0]
     ecl = first["eclipse"]
-    info = {"eclipse_s": float(ecl.sum() / 20.0), "duration_s": float(first["t"][-1] + 0.05),
+    dt = float(first["t"][1] - first["t"][0])
+    info = {"eclipse_s": float(ecl.sum() * dt), "duration_s": float(first["t"][-1] + dt),
             "q_dy": args.q_dy if args.q_dy is not None else batched.tuning_for(
-                {"name": "orbit", "grade": args.grade}).q_dy_rad2_s3}
+                {"name": "orbit", "grade": args.grade, **(extra or {})}).q_dy_rad2_s3}
     if args.out:
         out_dir = Path(args.out)
         out_dir.mkdir(parents=True, exist_ok=True)
         paths = write_figures(first, out_dir)
         rec = archive_record(command="ads study " + " ".join(sys.argv[2:]),
                              params=dict(scenario="orbit", grade=args.grade, filters=ORBIT_FILTERS,
+                                         scenario_extra=extra, config=getattr(args, "config", None),
                                          n_runs=args.runs, seed_root=args.seed, **info),
                              root_seed=args.seed, n_runs=args.runs, results=summ,
                              timing_s=elapsed)

@@ -205,7 +205,8 @@ def write_outputs(res: SweepResult, out_dir: Path, command: str = "") -> dict:
 
 def run_cli(args) -> int:
     filters = [f.strip() for f in args.filters.split(",") if f.strip()]
-    scenario = {"name": "paper-1000s", "grade": args.grade}
+    scenario = {"name": "paper-1000s", "grade": args.grade,
+                **(getattr(args, "scenario_extra", None) or {})}
     if args.duration:
         scenario["duration_s"] = float(args.duration)
     res = run_sweep(args.tau, args.q_dy, filters, n_runs=args.runs, seed_root=args.seed,

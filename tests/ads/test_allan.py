@@ -94,7 +94,8 @@ def test_cli_prints_paste_ready_toml_and_writes_the_png(tmp_path, capsys):
     worst = max(a["arw_rad_sqrt_s"] for a in out["axes"].values())
     assert cfg.sensors.gyro.arw_rad_sqrt_s == pytest.approx(worst, rel=1e-4)
     assert cfg.sensors.gyro.arw_rad_sqrt_s == pytest.approx(N_TRUE, rel=0.10)
-    assert cfg.sensors.gyro.rate_hz == pytest.approx(FS)
+    assert cfg.sensors.gyro.rate_hz == fc.from_dict(fc.tomllib.loads(
+        fc.example_path().read_text())).sensors.gyro.rate_hz      # the flight rate is kept
 
 
 def test_cli_reads_a_raw_log_session_and_refuses_a_gap(tmp_path, capsys):
