@@ -1,6 +1,6 @@
 """Tune the filters from data.
 
-  ads tune allan LOG [--rate HZ] [--png OUT.png] [--json] [--axis x,y,z]
+  ads tune allan LOG [--rate HZ] [--png OUT.png] [--json]
 
 From a static recording of a gyro (the spacecraft or the sensor at rest on a bench, thermally
 settled, for hours: the longer, the better the rate random walk), the overlapping Allan
@@ -13,8 +13,8 @@ axes), and draws a log-log PNG with the data and the fitted lines (default: LOG'
 
 LOG: a CSV with ``t, gyro_x, gyro_y, gyro_z`` (rad/s; other columns ignored; the sensor-log
 contract of docs/conventions.md is one), or an onboard raw-log session directory of ``ads fly``
-(its ``samples_NNNN.csv``, the gyro rows), or one of its files. The rate is the median sample
-interval's unless --rate is given; the samples are taken as evenly spaced (a gap longer than
+(its ``samples_NNNN.csv``, the gyro rows), or one of its files. The rate is one over the median
+sample interval unless --rate is given; the samples are taken as evenly spaced (a gap longer than
 1.5 intervals is an error: the Allan deviation needs a contiguous record).
 
 The Earth's rotation (15 deg/h) is a constant on a static bench and cancels in the Allan
