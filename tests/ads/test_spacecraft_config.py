@@ -181,3 +181,42 @@ def test_estimate_refuses_a_sun_window_shorter_than_the_log_s_sun_interval(tmp_p
     fixed = fc.example_path().read_text().replace("valid_window_s = 0.5", "valid_window_s = 2.0")
     (tmp_path / "f.toml").write_text(fixed)
     assert main(["estimate", str(out), "--config", str(tmp_path / "f.toml")]) == 0
+
+
+def test_sim_heads_of_the_configuration_and_its_description_in_the_truth_log(tmp_path, capsys):
+    """`ads sim --config`: the heads are the file's (rates, five sun heads), and the truth log
+    (a sensor log of the contract) carries the description `ads estimate` then uses."""
+    truth = tmp_path / "truth.csv"
+    assert main(["sim", "--scenario", "orbit", "--config", str(EXAMPLE_3U), "--duration", "30",
+                 "--speed", "max", "--can", "virtual:t12_cfg", "--truth", str(truth),
+                 "--quiet"]) == 0
+    log = read_log(truth)
+    assert log.meta["layout"] == "gyro0@10Hz mag0@5Hz sun0@5Hz sun1@5Hz sun2@5Hz sun3@5Hz sun4@5Hz"
+    assert json.loads(log.meta["config.spacecraft.inertia_kg_m2"])[0][2] == 0.001224
+    res = run_json(capsys, truth)
+    assert res["described_by"] == "the log's header" and res["inertia_kg_m2"][0][2] == 0.001224
+
+
+def test_study_takes_the_configuration_as_plain_scenario_data():
+    """`ads study orbit|sweep --config`: the description rides in the campaign's (JSON)
+    parameters and makes the same Scenario."""
+    import argparse
+    import dataclasses
+
+    from ads.commands.study import _scenario_extra
+    from ads.study import batched
+    from ads.study.orbit import orbit_task
+
+    args = argparse.Namespace(config=str(EXAMPLE_3U), study="orbit", q_dy=None)
+    _scenario_extra(args)
+    assert args.q_dy == 8.1e-9
+    extra = json.loads(json.dumps(args.scenario_extra))          # through the archive
+    scn = batched.make_scenario({"name": "orbit", **extra})
+    cfg = fc.load(EXAMPLE_3U)
+    assert scn.spacecraft == spacecraft_spec(cfg)
+    assert dataclasses.asdict(scn.sensor_suite()) == dataclasses.asdict(sensor_suite(cfg))
+    assert batched.tuning_for({"name": "orbit", **extra}).mag_sigma_T == pytest.approx(
+        float(np.hypot(1.5e-7, 3e-7)))
+    out = orbit_task(2016, 0, ("hybrid",), args.q_dy, "default", keep_series=False,
+                     duration_s=60.0, scenario_extra=extra)
+    assert out["filters"]["hybrid"]["steps"] == 600                # 10 Hz: the file's gyro
