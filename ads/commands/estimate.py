@@ -34,7 +34,8 @@ consider_mag_bias, estimate_dipole); without it, the description a simulator wro
 log's header (``# config.spacecraft...``, ``# config.sensors...`` lines: the sensors and the
 body, tuned as for a grade); without either, the named --grade (or the log's ``# grade`` line)
 and SNUSAT-1. Flags override the file: --filter, --q-dy, --grade (the sensor noise of that
-grade), --consider-mag-bias. The sensor rates are the log's (its ``# rates_hz`` line, else its
+grade), --consider-mag-bias, --gyro-fdir, --estimate-mag-bias, --estimate-dipole (on). The
+sensor rates are the log's (its ``# rates_hz`` line, else its
 time column); with --config, ``[sensors.sun] valid_window_s`` must cover 1.5 sun intervals of
 the log.
 
@@ -79,6 +80,14 @@ def add_arguments(p) -> None:
     p.add_argument("--no-consider-mag-bias", dest="consider_mag_bias", action="store_false",
                    help="fold the magnetometer bias into R as white noise (the paper's form; "
                         "overconfident attitude sigma)")
+    p.add_argument("--gyro-fdir", action="store_true",
+                   help="gyro fault detection, isolation and recovery (stuck, spike, bias jump, "
+                        "whole gyro lost; docs/filters.md)")
+    p.add_argument("--estimate-mag-bias", action="store_true",
+                   help="estimate the magnetometer bias as states (instead of only considering it)")
+    p.add_argument("--estimate-dipole", action="store_true",
+                   help="residual magnetic dipole states in the dynamics model (hybrid, dynamics, "
+                        "fused)")
     p.add_argument("--nis-window", type=int, default=200, metavar="N",
                    help="updates per window of the tuning check (default 200; 0: no check)")
     p.add_argument("--out", default=None, help="write the estimate CSV here")
@@ -90,8 +99,10 @@ def run(args) -> int:
     import math
     import time
 
-    from ads.estimation import (error_stats, log_inputs, rates_from, references, run_log,
-                                write_estimates)
+    import sys
+
+    from ads.estimation import (TruthError, error_stats, log_inputs, rates_from, references,
+                                run_log, write_estimates)
     from ads.filters import make_filter
     from ads.sensorlog import SensorLogError, read_log
 
@@ -99,10 +110,10 @@ def run(args) -> int:
     try:
         log = read_log(args.log)
     except SensorLogError as exc:
-        print(f"ads estimate: {exc}")
+        print(f"ads estimate: {exc}", file=sys.stderr)
         return 2
     if len(log) == 0:
-        print(f"ads estimate: {args.log}: no data rows")
+        print(f"ads estimate: {args.log}: no data rows", file=sys.stderr)
         return 2
     try:
         rates = rates_from(log.meta, log.t)
@@ -110,11 +121,14 @@ def run(args) -> int:
 
         setup = estimator_setup(log, rates, config=args.config, grade=args.grade, q_dy=args.q_dy,
                                 consider_mag_bias=args.consider_mag_bias,
-                                filter_name=args.filter)
+                                filter_name=args.filter,
+                                options={k: True for k in ("gyro_fdir", "estimate_mag_bias",
+                                                           "estimate_dipole")
+                                         if getattr(args, k, False)})
         sun_I, mag_I = references(log, args.epoch)
     except ValueError as exc:
         print(f"ads estimate: {exc}" if args.config and str(exc).startswith(args.config)
-              else f"ads estimate: {args.log}: {exc}")
+              else f"ads estimate: {args.log}: {exc}", file=sys.stderr)
         return 2
     tuning, body, filter_name, grade, described = setup
     args.filter = filter_name
@@ -129,7 +143,11 @@ def run(args) -> int:
             "consider_mag_bias": tuning.consider_mag_bias, "described_by": described,
         })
     c = filt.counters
-    stats = error_stats(log, rows)
+    try:
+        stats = error_stats(log, rows)
+    except TruthError as exc:     # the estimates are written; errors against it would lie
+        print(f"ads estimate: {exc}", file=sys.stderr)
+        return 2
     from ads.tuning_check import check_nis
 
     fit = (check_nis(log_inputs(log, sun_I, mag_I)[1], rows, log.t, window=args.nis_window,
@@ -149,7 +167,8 @@ def run(args) -> int:
         "time_skipped": c["time_skipped"], "resets": c["resets"], "gaps": c["gaps"],
         "numeric": c["numeric"], "stuck_events": c["stuck_events"],
         "sun_inconsistent": c["sun_inconsistent"], "mode_switches": c["mode_switches"],
-        "rows": len(log), "backend": filt.backend, "seconds": round(time.perf_counter() - t0, 3),
+        "rows": len(log), "truth_rows_skipped": stats["truth_rows_skipped"] if stats else 0,
+        "backend": filt.backend, "seconds": round(time.perf_counter() - t0, 3),
     })
     if args.json:
         print(json.dumps(result))
@@ -169,6 +188,9 @@ def run(args) -> int:
         print(f"  whole log            {f(result['max_deg'])}  {f(result['rms_deg'])}")
         print(f"  sun invalid          {f(result['max_deg_sun_invalid'])}  "
               f"{f(result['rms_deg_sun_invalid'])}   ({stats['rows_sun_invalid']} rows)")
+        if stats["truth_rows_skipped"]:
+            print(f"  {stats['truth_rows_skipped']} rows without a finite truth quaternion "
+                  f"skipped")
     print(f"steps {c['steps']}, rejected {result['rejected']} {c['rejected']}, "
           f"invalid {c['invalid']}, resets {c['resets']}, gaps {c['gaps']}, "
           f"numeric {c['numeric']}, stuck events {c['stuck_events']}")

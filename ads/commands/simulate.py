@@ -136,6 +136,9 @@ def description_meta(scn, config_path=None) -> dict:
     """The header lines of the description a scenario used (``ads.flight.spacecraft.describe``)."""
     from ads.flight.spacecraft import describe
 
+    from dataclasses import replace
+
     meta = {"config_source": config_path} if config_path else {}
-    meta.update(describe(scn.spacecraft, scn.sensor_suite()))
+    body = replace(scn.spacecraft, residual_dipole_A_m2=scn.dipole_A_m2)   # the one simulated
+    meta.update(describe(body, scn.sensor_suite()))
     return meta

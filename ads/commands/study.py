@@ -8,6 +8,7 @@ sweep and orbit take --config FILE (the TOML of ads fly): the spacecraft (inerti
 residual dipole) and the sensors (noise, rates, sun heads) of that file are simulated and
 the filters tuned for them (orbit: its [filter] q_dy too, unless --q-dy is given).
   ads study regime [--out DIR] [--json]   which filter wins, by gyro grade, disturbance, eclipse
+  ads study variants [--runs 16]          dipole / magnetometer-bias states, FDIR vs the paper
 
 Every campaign runs the filter that flies (the one core of ads.filters, its compiled form when
 Numba is installed), in its flight configuration by default: the magnetometer's residual bias
@@ -139,10 +140,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _add_config(p)
     _add_campaign(p)
 
+    from ads.study.variants import FILTERS as VARIANT_FILTERS
+
+    p = sub.add_parser("variants", help="the estimation beyond the paper (dipole and "
+                       "magnetometer-bias states, gyro FDIR) against the paper's filters, one orbit")
+    p.add_argument("--runs", type=int, default=16, help="seeds per gyro grade (default 16)")
+    p.add_argument("--grades", default="default,low-cost",
+                   help="comma list of sensor grades (default default,low-cost)")
+    p.add_argument("--filters", default=",".join(VARIANT_FILTERS),
+                   help=f"comma list of filters (default {','.join(VARIANT_FILTERS)})")
+    p.add_argument("--duration", type=float, default=None, help="shorten the orbit, s (tests)")
+    _add_campaign(p)
+
     p = sub.add_parser("regime", help="map of the best filter by gyro grade, disturbance, eclipse")
     p.add_argument("--runs", type=int, default=8,
                    help="Monte Carlo runs per cell (default 8: Q_dy chosen on 4, errors from 4)")
     p.add_argument("--quick", action="store_true", help="a 2x2x2 map for a smoke test")
+    p.add_argument("--torques", choices=("sinusoid", "physical"), default="sinusoid",
+                   help="sinusoid: the paper's magnetic sinusoid, levels in N m, the paper's "
+                        "filters (default); physical: gravity gradient, residual dipole, drag and "
+                        "solar pressure, levels the dipole's strength (A m^2), the paper's hybrid "
+                        "beside its dipole / magnetometer-bias options")
     p.add_argument("--from", dest="from_archive", metavar="CAMPAIGN_JSON", default=None,
                    help="do not run: decide and draw from the per-run errors of an earlier "
                         "campaign.json")
@@ -166,6 +184,10 @@ def run(args: argparse.Namespace) -> int:
         return run_cli(args)
     if args.study == "orbit":
         from ads.study.orbit import run_cli
+
+        return run_cli(args)
+    if args.study == "variants":
+        from ads.study.variants import run_cli
 
         return run_cli(args)
     if args.study == "regime":

@@ -216,7 +216,7 @@ def table_from_meta(meta: dict) -> dict | None:
 
 
 def estimator_setup(log, rates: dict, *, config=None, grade=None, q_dy=None,
-                    consider_mag_bias=None, filter_name=None) -> tuple:
+                    consider_mag_bias=None, filter_name=None, options: dict | None = None) -> tuple:
     """How ``ads estimate`` (and replay of a sensor-log CSV) tunes the filter for a log:
     ``(tuning, spacecraft, filter name, grade label, where the description came from)``.
 
@@ -226,7 +226,8 @@ def estimator_setup(log, rates: dict, *, config=None, grade=None, q_dy=None,
     :meth:`FilterTuning.from_suite`; Q_dy is a tuning, not in the description: the filters'
     default unless given), else the named ``grade`` (or the log's ``# grade`` line)
     with SNUSAT-1. ``grade``, ``q_dy``, ``consider_mag_bias`` and ``filter_name`` override it
-    (None: not given). ``rates``: the log's sensor rates (Hz), which replace the described ones.
+    (None: not given); ``options``: FilterTuning fields set on top (``{"gyro_fdir": True}``).
+    ``rates``: the log's sensor rates (Hz), which replace the described ones.
     ``ValueError`` on a bad description, naming the file or the log.
     """
     from dataclasses import replace
@@ -260,7 +261,7 @@ def estimator_setup(log, rates: dict, *, config=None, grade=None, q_dy=None,
                                  "give that configuration (--config FILE) or a --grade")
             grade = grade or log.meta.get("grade", "default")
             tuning = FilterTuning.from_suite(suite(grade, **rates), q_dy=q_dy,
-                                             consider_mag_bias=consider)
+                                             consider_mag_bias=consider, **(options or {}))
             return tuning, SNUSAT1, filter_name or "hybrid", grade, f"grade {grade}, SNUSAT-1"
         # the sensors and the body the log was made with; the estimator's own defaults else
         for ov in rate_over:
@@ -280,4 +281,6 @@ def estimator_setup(log, rates: dict, *, config=None, grade=None, q_dy=None,
             "sun_sigma_rad", "mag_sigma_T", "mag_bias_sigma_T", "p0_bias_rad_s")})
     if q_dy is not None:
         tuning = replace(tuning, q_dy_rad2_s3=float(q_dy))
+    if options:
+        tuning = replace(tuning, **options)
     return tuning, spacecraft_spec(cfg), filter_name or name, label, described

@@ -18,6 +18,10 @@ Scenarios
     For the flight demo: ``duration_s`` (default 900 s) starting ``lead_s`` (120 s) before the
     first eclipse entry after ``epoch``; otherwise as ``orbit``. The epoch is shifted to the start
     by :meth:`Scenario.resolve` and the shift recorded in the log header.
+``stress``
+    The ``pass`` with every sensor fault of :data:`ads.sim.stress.STRESS` written into its
+    measurements at a stated time (sun dropout, a wrong sun vector flagged valid, magnetometer
+    dropout, NaN and spike, gyro NaN, a stuck axis, a spike, a bias jump, a whole-gyro loss).
 
 Orbit and epoch
 ---------------
@@ -76,7 +80,8 @@ class Scenario:
     ``sensors``: a :class:`~ads.config.SensorSuite` of one's own (noise, rates, sun heads) that
     replaces the named ``grade``; the scenario's ``*_hz`` are the rates either way
     (:meth:`sensor_suite`). Both may be given to :meth:`with_` as plain dicts of their fields
-    (``dataclasses.asdict``), as a campaign's JSON parameters carry them.
+    (``dataclasses.asdict``), as a campaign's JSON parameters carry them. A ``spacecraft`` given
+    to :meth:`with_` sets ``dipole_A_m2`` to its ``residual_dipole_A_m2`` unless that is given too.
     """
 
     name: str
@@ -101,6 +106,8 @@ class Scenario:
     start: str = "epoch"          # "epoch" or "before-eclipse"
     lead_s: float = 120.0
     epoch_shift_s: float = 0.0    # set by resolve() for start="before-eclipse"
+    faults: str = "none"          # sensor faults written into the measurements (ads.sim.stress)
+    dipole_A_m2: float = 1e-2     # residual dipole strength of the physical torques (Table 2's D)
     spacecraft: SpacecraftSpec = SNUSAT1
     sensors: SensorSuite | None = None
 
@@ -117,6 +124,8 @@ class Scenario:
             d = _tuples(kw["sensors"])
             kw["sensors"] = SensorSuite(GyroSpec(**d["gyro"]), MagSpec(**d["mag"]),
                                         SunSpec(**d["sun"]))
+        if "spacecraft" in kw and "dipole_A_m2" not in kw:   # one residual dipole: the body's
+            kw["dipole_A_m2"] = float(kw["spacecraft"].residual_dipole_A_m2)
         return replace(self, **kw)
 
     def validate(self) -> None:
@@ -144,6 +153,12 @@ class Scenario:
                                  f"the gyro's")
         if self.max_step_s <= 0:
             raise ValueError("max_step_s must be > 0")
+        if not (0.0 <= self.dipole_A_m2 < 10.0):
+            raise ValueError(f"dipole_A_m2 = {self.dipole_A_m2!r} out of range [0, 10) A m^2")
+        from ads.sim.stress import SCHEDULES
+
+        if self.faults not in SCHEDULES:
+            raise ValueError(f"unknown fault schedule {self.faults!r}; known: {sorted(SCHEDULES)}")
 
     def sensor_suite(self) -> SensorSuite:
         """The sensors of this scenario at its rates: ``sensors`` if given, else the grade's."""
@@ -207,6 +222,10 @@ class Scenario:
             "max_step_s": f"{self.max_step_s:g}",
             "control_Nm": " ".join(f"{c:g}" for c in self.control_Nm),
         })
+        if self.disturbance == "physical":
+            m["dipole_A_m2"] = f"{self.dipole_A_m2:g}"
+        if self.faults != "none":
+            m["faults"] = self.faults
         if self.epoch_shift_s:
             m["epoch_shift_s"] = f"{self.epoch_shift_s:.3f}"
         return m
@@ -225,6 +244,8 @@ SCENARIOS: dict[str, Scenario] = {
         eclipse_model="none", sun_faces="all"),
     "orbit": Scenario(name="orbit", duration_s=round(_PERIOD_TABLE1, 1)),
     "pass": Scenario(name="pass", duration_s=900.0, start="before-eclipse"),
+    # the pass with every sensor fault of ads.sim.stress.STRESS at its stated time
+    "stress": Scenario(name="stress", duration_s=900.0, start="before-eclipse", faults="stress"),
 }
 
 

@@ -23,8 +23,8 @@ Disturbance
   and on [0, 2 pi)). The paper says neither; a fixed random direction and phase per run make the
   100-run ensemble average over them instead of favouring one axis (the inertia is not
   isotropic, so a fixed axis would change the result).
-* ``physical``: gravity gradient (full J), a residual dipole of strength D (Table 2's, or the
-  spacecraft's ``residual_dipole_A_m2``) in a random body
+* ``physical``: gravity gradient (full J), a residual dipole of strength D
+  (``Scenario.dipole_A_m2``: Table 2's, or the spacecraft's ``residual_dipole_A_m2``) in a random body
   direction per run, drag and solar pressure (:mod:`ads.models.disturbance`), evaluated at the
   start of each base step from the state and the environment there, and held over the step
   (zero-order hold, <= 0.05 s). The recorded ``tau_B`` is exactly the torque that acted. The
@@ -151,7 +151,6 @@ class _Engine:
             self.J = sc.J.copy()
             self._J_full = self.J
             self._J_inv_full = np.linalg.inv(self.J)
-        self.dipole_A_m2 = float(sc.residual_dipole_A_m2)
         self.keep_heads = keep_heads
         self.K_total = int(round(scn.duration_s * scn.gyro_hz))
         self.dt = 1.0 / scn.gyro_hz
@@ -175,7 +174,7 @@ class _Engine:
             self.mag_bias[i] = self.mag.hard_iron(r_init)
             self.u[:, i] = _unit(r_init.standard_normal(3))
             self.phase[i] = r_init.uniform(0.0, 2.0 * math.pi)
-            self.m_dip[:, i] = self.dipole_A_m2 * _unit(r_init.standard_normal(3))
+            self.m_dip[:, i] = scn.dipole_A_m2 * _unit(r_init.standard_normal(3))
         self.y = y
         self.k = 0
 
@@ -305,8 +304,18 @@ class _Engine:
                     r_I=env.r_I, v_I=env.v_I, mag_row=mag_row, sun_row=sun_row)
 
     def chunks(self, rows: int) -> Iterator[dict]:
+        """Chunks of ``rows`` base steps; the scenario's sensor faults (ads.sim.stress) written
+        into their measurements."""
+        faults = None
+        if self.scn.faults != "none":
+            from ads.sim.stress import SCHEDULES, apply_chunk
+
+            faults, state = SCHEDULES[self.scn.faults], {}
         while self.k < self.K_total:
-            yield self.chunk(rows)
+            c = self.chunk(rows)
+            if faults:
+                apply_chunk(c, faults, state)
+            yield c
 
 
 def _resolve(scenario) -> Scenario:
@@ -358,7 +367,7 @@ def simulate_batch(scenario, seeds: Sequence, keep_heads: bool = False,
         if keep_heads:
             heads[:, k0:k1] = c["sun_heads_B"]
         t[k0:k1] = c["t"]
-    return SimResult(
+    res = SimResult(
         t=t,
         sun_I=np.broadcast_to(shared["sun_I"], (N,) + shared["sun_I"].shape),
         mag_I=np.broadcast_to(shared["mag_I"], (N,) + shared["mag_I"].shape),
@@ -368,6 +377,7 @@ def simulate_batch(scenario, seeds: Sequence, keep_heads: bool = False,
         mag_row=shared["mag_row"], sun_row=shared["sun_row"],
         mag_bias_B=eng.mag_bias.copy(), scenario=eng.scn, seeds=list(seeds),
         sun_heads_B=heads, **cat)
+    return res
 
 
 def simulate(scenario, seed=0, keep_heads: bool = True) -> SimResult:

@@ -95,7 +95,6 @@ def tuning_for(params: dict, consider_mag_bias: bool = False, **overrides) -> Fi
     """The filters' tuning matched to the scenario's sensors (its grade, or its own
     ``sensors``; what ``ads estimate`` does)."""
     s = make_scenario(params)
-    overrides.setdefault("dipole_sigma_A_m2", max(s.spacecraft.residual_dipole_A_m2, 1e-9))
     return FilterTuning.from_suite(s.sensor_suite(),
                                    consider_mag_bias=consider_mag_bias, **overrides)
 

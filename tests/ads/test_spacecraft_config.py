@@ -165,7 +165,7 @@ def test_estimate_config_errors_name_the_key(log_3u, tmp_path, capsys):
     bad = EXAMPLE_3U.read_text().replace("rate_hz = 10.0", "rate_hz = 10.0\narw = 1e-4")
     (tmp_path / "bad.toml").write_text(bad)
     assert main(["estimate", str(log_3u), "--config", str(tmp_path / "bad.toml")]) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "[sensors.gyro] unknown key 'arw'" in out and str(tmp_path / "bad.toml") in out
     # keys estimate does not use are accepted: the whole flight file (link, loop, log ...)
     assert main(["estimate", str(log_3u), "--config", str(fc.example_path())]) == 0
@@ -177,7 +177,7 @@ def test_estimate_refuses_a_sun_window_shorter_than_the_log_s_sun_interval(tmp_p
                  "--quiet"]) == 0
     assert main(["estimate", str(out), "--config", str(fc.example_path())]) == 2
     assert "[sensors.sun] valid_window_s = 0.5 s is shorter than 1.5 sun sample intervals" in \
-        capsys.readouterr().out
+        capsys.readouterr().err
     fixed = fc.example_path().read_text().replace("valid_window_s = 0.5", "valid_window_s = 2.0")
     (tmp_path / "f.toml").write_text(fixed)
     assert main(["estimate", str(out), "--config", str(tmp_path / "f.toml")]) == 0
