@@ -30,7 +30,7 @@ The study runs either (``ads study ... --consider-mag-bias``).
 The spacecraft and its sensors (docs/your-spacecraft.md): with --config FILE, the
 ``[spacecraft]`` and ``[sensors.*]`` tables of that configuration file (the one ``ads fly``
 reads; its other tables are accepted and unused) and its ``[filter]`` (name, q_dy, gate,
-consider_mag_bias, estimate_dipole); without it, the description a simulator wrote into the
+consider_mag_bias, gyro_fdir, estimate_mag_bias, estimate_dipole); without it, the description a simulator wrote into the
 log's header (``# config.spacecraft...``, ``# config.sensors...`` lines: the sensors and the
 body, tuned as for a grade); without either, the named --grade (or the log's ``# grade`` line)
 and SNUSAT-1. Flags override the file: --filter, --q-dy, --grade (the sensor noise of that
