@@ -220,3 +220,17 @@ def test_study_takes_the_configuration_as_plain_scenario_data():
     out = orbit_task(2016, 0, ("hybrid",), args.q_dy, "default", keep_series=False,
                      duration_s=60.0, scenario_extra=extra)
     assert out["filters"]["hybrid"]["steps"] == 600                # 10 Hz: the file's gyro
+
+
+def test_the_configured_tensor_is_the_filters_dynamics_model(log_3u, tmp_path, capsys):
+    """Through the eclipse of the 3U's pass the hybrid runs on its rate model: with the 3U's
+    tensor it holds the attitude, with SNUSAT-1's diagonal J (same sensors) it is lost."""
+    text = EXAMPLE_3U.read_text()
+    i, j = text.index("inertia_kg_m2"), text.index("mass_kg")
+    (tmp_path / "wrong_j.toml").write_text(text[:i] + "inertia_kg_m2 = [0.003, 0.007, 0.008]\n"
+                                           + text[j:])
+    right = run_json(capsys, log_3u, "--config", EXAMPLE_3U)
+    wrong = run_json(capsys, log_3u, "--config", tmp_path / "wrong_j.toml")
+    assert right["inertia_kg_m2"][1][2] == 0.005405 and wrong["inertia_kg_m2"][1][2] == 0
+    assert right["max_deg_sun_invalid"] < 3.0                 # 0.82 deg when written
+    assert wrong["max_deg_sun_invalid"] > 10 * right["max_deg_sun_invalid"]   # 179 deg
