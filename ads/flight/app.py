@@ -107,6 +107,7 @@ def filter_tuning(cfg: FlightConfig):
         estimate_dipole=cfg.filter.estimate_dipole,
         adaptive=cfg.filter.adaptive,
         adapt_q_dy=cfg.filter.adapt_q_dy,
+        dipole_sigma_A_m2=max(cfg.spacecraft.residual_dipole_A_m2, 1e-9),
     )
 
 
@@ -204,9 +205,12 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
     from ads.flight.rawlog import RawLog
 
     check_can_ids(cfg)
+    from ads.flight.spacecraft import spacecraft_spec
+
     tuning = filter_tuning(cfg)
+    body = spacecraft_spec(cfg)
     name = cfg.filter.name
-    make_filter(name, tuning)  # fail here, before any port is opened, on a bad tuning
+    make_filter(name, tuning, body)  # fail here, before any port is opened, on a bad tuning
     reference = onboard_reference(cfg)
     rawlog = None
     if cfg.log.enabled:
@@ -228,5 +232,6 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
         if rawlog is not None:
             rawlog.discard_if_empty()
         raise
-    loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning), reference, rawlog)
+    loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning, body), reference,
+                      rawlog)
     return Flight(loop, reader, tl, rawlog)

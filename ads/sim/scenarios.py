@@ -37,7 +37,8 @@ import datetime as _dt
 import math
 from dataclasses import dataclass, field, fields, replace
 
-from ads.config import GRADES, ORBIT_TABLE1, OrbitSpec
+from ads.config import (GRADES, ORBIT_TABLE1, SNUSAT1, GyroSpec, MagSpec, OrbitSpec, SensorSuite,
+                        SpacecraftSpec, SunSpec, suite)
 from ads.models.environment import ECLIPSE_MODELS, FIELD_MODELS, format_orbit
 
 __all__ = ["Scenario", "SCENARIOS", "get_scenario", "EPOCH_DEFAULT", "DISTURBANCES", "SUN_FACES_ALL"]
@@ -54,6 +55,17 @@ def _utc(epoch: _dt.datetime) -> _dt.datetime:
     return epoch.astimezone(_dt.timezone.utc)
 
 
+def _tuples(d: dict) -> dict:
+    """Lists (from JSON) back to the tuples of the frozen specs, nested tables kept as dicts."""
+    def conv(v):
+        if isinstance(v, list):
+            return tuple(conv(x) for x in v)
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+    return {k: conv(v) for k, v in d.items()}
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One simulation set-up. Override fields with :meth:`with_` (``None`` values are ignored).
@@ -64,6 +76,12 @@ class Scenario:
     per run. ``max_step_s`` bounds the RK4 step (the base step 1/gyro_hz is split evenly).
     ``control_Nm`` is a known constant control torque (body), written to the log's tau columns
     when non-zero. ``sun_faces`` is ``"grade"`` (the sensor grade's faces) or ``"all"``.
+    ``spacecraft``: the body (inertia tensor, products of inertia allowed; residual dipole);
+    ``sensors``: a :class:`~ads.config.SensorSuite` of one's own (noise, rates, sun heads) that
+    replaces the named ``grade``; the scenario's ``*_hz`` are the rates either way
+    (:meth:`sensor_suite`). Both may be given to :meth:`with_` as plain dicts of their fields
+    (``dataclasses.asdict``), as a campaign's JSON parameters carry them. A ``spacecraft`` given
+    to :meth:`with_` sets ``dipole_A_m2`` to its ``residual_dipole_A_m2`` unless that is given too.
     """
 
     name: str
@@ -90,6 +108,8 @@ class Scenario:
     epoch_shift_s: float = 0.0    # set by resolve() for start="before-eclipse"
     faults: str = "none"          # sensor faults written into the measurements (ads.sim.stress)
     dipole_A_m2: float = 1e-2     # residual dipole strength of the physical torques (Table 2's D)
+    spacecraft: SpacecraftSpec = SNUSAT1
+    sensors: SensorSuite | None = None
 
     def with_(self, **overrides) -> "Scenario":
         """A copy with the given fields replaced; unknown names raise, ``None`` keeps the value."""
@@ -98,12 +118,24 @@ class Scenario:
         if unknown:
             raise ValueError(f"unknown scenario field(s) {sorted(unknown)}")
         kw = {k: v for k, v in overrides.items() if v is not None}
+        if isinstance(kw.get("spacecraft"), dict):      # plain data (a campaign's parameters)
+            kw["spacecraft"] = SpacecraftSpec(**_tuples(kw["spacecraft"]))
+        if isinstance(kw.get("sensors"), dict):
+            d = _tuples(kw["sensors"])
+            kw["sensors"] = SensorSuite(GyroSpec(**d["gyro"]), MagSpec(**d["mag"]),
+                                        SunSpec(**d["sun"]))
+        if "spacecraft" in kw and "dipole_A_m2" not in kw:   # one residual dipole: the body's
+            kw["dipole_A_m2"] = float(kw["spacecraft"].residual_dipole_A_m2)
         return replace(self, **kw)
 
     def validate(self) -> None:
         if self.duration_s <= 0:
             raise ValueError(f"scenario {self.name}: duration_s must be > 0")
-        if self.grade not in GRADES:
+        try:
+            self.spacecraft.check()
+        except ValueError as exc:
+            raise ValueError(f"scenario {self.name}: spacecraft: {exc}") from None
+        if self.sensors is None and self.grade not in GRADES:
             raise ValueError(f"unknown sensor grade {self.grade!r}; known: {', '.join(GRADES)}")
         if self.disturbance not in DISTURBANCES:
             raise ValueError(f"unknown disturbance {self.disturbance!r}; known: {DISTURBANCES}")
@@ -127,6 +159,12 @@ class Scenario:
 
         if self.faults not in SCHEDULES:
             raise ValueError(f"unknown fault schedule {self.faults!r}; known: {sorted(SCHEDULES)}")
+
+    def sensor_suite(self) -> SensorSuite:
+        """The sensors of this scenario at its rates: ``sensors`` if given, else the grade's."""
+        s = self.sensors if self.sensors is not None else suite(self.grade)
+        return SensorSuite(replace(s.gyro, rate_hz=self.gyro_hz), replace(s.mag, rate_hz=self.mag_hz),
+                           replace(s.sun, rate_hz=self.sun_hz))
 
     def resolve(self) -> "Scenario":
         """Validate and fix derived values (UTC epoch, the eclipse-relative start of ``pass``)."""
@@ -170,7 +208,7 @@ class Scenario:
         if seed is not None:
             m["seed"] = str(seed)
         m.update({
-            "grade": self.grade,
+            "grade": self.grade if self.sensors is None else "custom",
             "duration_s": f"{self.duration_s:g}",
             "rates_hz": f"gyro={self.gyro_hz:g} mag={self.mag_hz:g} sun={self.sun_hz:g}",
             "disturbance": self.disturbance,

@@ -92,11 +92,10 @@ def steps_of(params: dict) -> int:
 
 
 def tuning_for(params: dict, consider_mag_bias: bool = False, **overrides) -> FilterTuning:
-    """The filters' tuning matched to the scenario's sensor grade (what ``ads estimate`` does)."""
-    from ads.config import suite
-
+    """The filters' tuning matched to the scenario's sensors (its grade, or its own
+    ``sensors``; what ``ads estimate`` does)."""
     s = make_scenario(params)
-    return FilterTuning.from_suite(suite(s.grade, gyro=s.gyro_hz, mag=s.mag_hz, sun=s.sun_hz),
+    return FilterTuning.from_suite(s.sensor_suite(),
                                    consider_mag_bias=consider_mag_bias, **overrides)
 
 
@@ -235,7 +234,7 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
 def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: Sequence,
              progress: Callable[[int], None] | None = None, record: bool = False,
              tuning_overrides: dict | None = None, sim=None, windows: dict | None = None,
-             consider_mag_bias: bool = False) -> dict:
+             consider_mag_bias: bool = False, spacecraft=None) -> dict:
     """Simulate runs ``run_indices`` of the campaign ``seed_root`` once and run every filter spec.
 
     Parameters
@@ -251,6 +250,7 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
         inside ``[t_start, t_end)``; their metrics come as ``"max_deg@name"``/``"rms_deg@name"``.
     consider_mag_bias : the magnetometer-bias consider block (the flight configuration) or not
         (the paper's form).
+    spacecraft : the body of the filters' dynamics model (None: the simulated one).
 
     Returns
     -------
@@ -274,7 +274,8 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
         masks[w] = window & ((t >= a) & (t < b))[None, :]
     out: dict = {}
     configs = [(name, q) for name, q_values in specs for q in tuple(q_values)]
-    res = _run_group(configs, base, sim, masks, progress, record)
+    res = _run_group(configs, base, sim, masks, progress, record,
+                     spacecraft=spacecraft or sim.scenario.spacecraft)
     for name, q_values in specs:
         rows = [configs.index((name, q)) for q in tuple(q_values)]
         out[name] = {key: val[rows] for key, val in res.items()}
