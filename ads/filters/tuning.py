@@ -23,6 +23,12 @@ from ads.config import DEG, SNUSAT1, SensorSuite, SUITE_DEFAULT
 
 TAU_D_NOMINAL_N_M = 5e-7                    # Table 3: total disturbance, N m
 Q_DY_DEFAULT = (TAU_D_NOMINAL_N_M / SNUSAT1.J_min_kg_m2) ** 2 * 1.0   # rad^2/s^3, see docstring
+# With the residual dipole in the model (estimate_dipole) Q_dy covers only what is left: Table 3's
+# gravity-gradient, solar-pressure and aerodynamic torques, 1.1e-8 N m, give (1.1e-8 / 0.003)^2
+# = 1.4e-11; 1e-10 adds a margin for the dipole estimate's own error and the field model.
+# Measured flat between 1.4e-11 and 1e-10 (orbit scenario, 8 seeds, both gyro grades;
+# docs/filters.md), while the paper's default 2.8e-8 throws the dipole states' gain away.
+Q_DY_DIPOLE_DEFAULT = 1e-10
 
 
 @dataclass(frozen=True)
@@ -189,7 +195,8 @@ class FilterTuning:
                    consider_mag_bias: bool = False, **overrides) -> "FilterTuning":
         """Tuning matched to a sensor suite of :mod:`ads.config` (the grade the log was made with).
 
-        ``q_dy``: PSD of ``J^-1 d_tau`` in rad^2/s^3 (None: :data:`Q_DY_DEFAULT`).
+        ``q_dy``: PSD of ``J^-1 d_tau`` in rad^2/s^3 (None: :data:`Q_DY_DEFAULT`, or
+        :data:`Q_DY_DIPOLE_DEFAULT` when ``estimate_dipole`` is among the overrides).
         ``consider_mag_bias``: the magnetometer's residual bias (``suite.mag.bias_sigma_T``) as a
         consider block, R of the white noise alone; off: bias and noise combined in R (treated as
         white, which makes the filter overconfident; docs/filters.md).
@@ -205,7 +212,8 @@ class FilterTuning:
             mag_sigma_T=m.noise_T if consider else math.hypot(m.noise_T, m.bias_sigma_T),
             consider_mag_bias=consider,
             mag_bias_sigma_T=m.bias_sigma_T,
-            q_dy_rad2_s3=Q_DY_DEFAULT if q_dy is None else float(q_dy),
+            q_dy_rad2_s3=(float(q_dy) if q_dy is not None else
+                          Q_DY_DIPOLE_DEFAULT if overrides.get("estimate_dipole") else Q_DY_DEFAULT),
             p0_bias_rad_s=max(g.bias_init_sigma_rad_s, 1e-6),
             gyro_range_rad_s=g.range_rad_s,
             mag_range_T=math.sqrt(3.0) * m.range_T,

@@ -23,6 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from ads.filters import FILTER_KINDS, BatchedFilter, FilterTuning, ROW, check_kind, make_filter
+from ads.filters.tuning import Q_DY_DEFAULT, Q_DY_DIPOLE_DEFAULT
 from ads.filters import uses_q_dy as _uses_q_dy
 from ads.filters.state import prepare_inputs
 from ads.filters.core import HAS_GYRO, HAS_MAG, HAS_SUN
@@ -51,9 +52,12 @@ BLOCK_ROWS = 400     # time rows per compiled call (bounds the estimate buffer: 
 
 
 def resolve(name: str, tuning: FilterTuning) -> tuple[str, FilterTuning]:
-    """The kind and tuning of a study filter name (a kind, or a variant of :data:`VARIANTS`)."""
+    """The kind and tuning of a study filter name (a kind, or a variant of :data:`VARIANTS`).
+    A dipole variant on the default Q_dy takes the dipole default (ads.filters.tuning)."""
     if name in VARIANTS:
         kind, over = VARIANTS[name]
+        if over.get("estimate_dipole") and tuning.q_dy_rad2_s3 == Q_DY_DEFAULT:
+            over = {**over, "q_dy_rad2_s3": Q_DY_DIPOLE_DEFAULT}
         return kind, replace(tuning, **over)
     check_kind(name)
     return name, tuning

@@ -59,8 +59,9 @@ FILTERS_PAPER = FILTERS
 # --torques physical: the physical torques, the residual dipole's strength as the level
 PHYS_FILTERS = ("conventional", "hybrid", "hybrid+dipole", "hybrid+magb", "hybrid+both")
 DIPOLES = (1e-3, 1e-2, 1e-1)
-# the dipole states model most of the torque: their Q_dy goes lower than the paper's filters'
-PHYS_Q_GRID = (1e-10, 1e-9, 2.8e-8)
+# the dipole states model most of the torque: their Q_dy goes lower than the paper's filters';
+# a strong dipole (1e-1 A m^2: 10x Table 3's torque) needs a Q_dy well above the paper's
+PHYS_Q_GRID = (1e-10, 1e-9, 2.8e-8, 1e-6)
 LEVEL = {"sinusoid": ("tau_Nm", "disturbance amplitude (N m)"),
          "physical": ("dipole_A_m2", "residual dipole (A m^2)")}
 SUN_S = 300.0

@@ -372,3 +372,17 @@ def test_adaptive_noise_finds_the_sensors_noise_from_specs_3x_off(pass300, facto
     assert 0.7 < truth_scale[0] <= 1.05                              # sun heads averaged
     np.testing.assert_allclose(res["off+adaptive"][1], truth_scale, rtol=0.05)
     assert res["off+adaptive"][0] <= 1.15 * res["right"][0], res
+
+
+def test_gyro_less_through_a_whole_eclipse_with_the_dipole_states_under_2_deg():
+    """The issue's goal: the gyro lost at eclipse entry of the 900 s pass (780 s of eclipse,
+    default grade, physical torques): with the dipole and magnetometer-bias states (learnt in
+    the 120 s of sun) and their Q_dy the attitude stays under 2 deg (measured 1.26 deg, seed
+    5)."""
+    sim = simulate(get_scenario("pass"), seed=5, keep_heads=False)
+    ke = int(np.argmax(sim.eclipse))
+    err, first, f = fly("hybrid+all", sim, lambda k, g: g * np.nan if k >= ke else g,
+                        ("gyro_lost",))
+    assert f.counters["gyro_lost"] == 1 and f.counters["resets"] == 0
+    assert f.tuning.q_dy_rad2_s3 == pytest.approx(1e-10)
+    assert np.nanmax(err[ke:]) < 2.0
