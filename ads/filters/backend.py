@@ -20,10 +20,18 @@ set, else the per-user cache directory (``$XDG_CACHE_HOME`` or ``~/.cache``, the
 ``cubesat-ads/numba``), which is writable even when the package is installed into a read-only
 site-packages. :func:`ads.filters.warm_up` compiles (or loads) everything before a flight loop
 opens its transports.
+
+Numba's cache is not safe for processes that compile the same functions into it at the same
+time (a corrupted entry, then a crash: numba issues #4807 and #10128; seen here as "double
+free or corruption" when two studies started together on an empty cache). The first
+:func:`get` of the compiled backend in a process therefore compiles or loads every entry point
+(:mod:`ads.filters.exercise`) while holding an exclusive lock on ``<cache>/.lock``: one process
+compiles and writes, the others wait and then load what it wrote.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import types
@@ -140,6 +148,24 @@ def _compiled_backend() -> Backend:
     return Backend("compiled", funcs)
 
 
+@contextlib.contextmanager
+def _exclusive(d: Path):
+    """An exclusive inter-process lock on the cache directory ``d`` (a no-op where there is
+    no fcntl or the directory cannot be written)."""
+    try:
+        import fcntl
+        fh = open(d / ".lock", "a+b")
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        yield
+    finally:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        fh.close()
+
+
 def available() -> tuple[str, ...]:
     """The backends that can run here."""
     try:
@@ -162,5 +188,16 @@ def get(kind: str | None = None) -> Backend:
         if kind == "compiled" and "compiled" not in available():
             raise ValueError("the compiled filter backend needs Numba (pip install "
                              "'cubesat-ads[fast]')")
-        b = _cache[kind] = _compiled_backend() if kind == "compiled" else _numpy_backend()
+        if kind == "compiled":
+            from ads.filters.exercise import exercise
+
+            b = _cache[kind] = _compiled_backend()
+            try:
+                with _exclusive(cache_dir()):
+                    exercise(b)     # every entry point compiled or loaded, under the lock
+            except BaseException:
+                del _cache[kind]
+                raise
+        else:
+            b = _cache[kind] = _numpy_backend()
     return b

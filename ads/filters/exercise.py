@@ -14,6 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ads.filters.layout import ROW
 from ads.filters.params import FILTER_KINDS
 from ads.filters.tuning import FilterTuning
 
@@ -54,7 +55,7 @@ def exercise(be) -> None:
                     f.update_sun(t, -sB, sI)                 # inconsistent / gated
                     f.update_mag(t, np.full(3, np.nan), mI)  # invalid
                     f.propagate(t - 1.0, g)                  # stale
-                f.write_row(np.empty(19))
+                f.write_row(np.empty(ROW.size))
             f.propagate(200.0, g)                            # a gap
             f.initialize(200.0, np.array([0.9, 0.3, 0.2, 0.1]))   # far off: iterated update
             q, sI, mI, sB, mB = _sky(200.1)

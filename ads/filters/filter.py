@@ -374,7 +374,11 @@ class AttitudeFilter:
             rejected=int(XI[I_STEPREJ]), fused=int(XI[I_STEPFUSED]))
 
     def write_row(self, out: np.ndarray) -> None:
-        """The estimate row (:data:`ads.filters.layout.ROW`) into ``out`` (ROW.size floats)."""
+        """The estimate row (:data:`ads.filters.layout.ROW`) into ``out`` (ROW.size floats).
+        The size is checked here: the compiled core writes without bounds checks."""
+        if out.ndim != 1 or out.shape[0] < ROW.size:
+            raise ValueError(f"write_row needs a 1-D array of at least {ROW.size} floats, "
+                             f"got shape {out.shape}")
         self._be.write_row(self._X, self._XI, self._M, out, 0)
 
     def __repr__(self) -> str:

@@ -342,3 +342,34 @@ def test_hostile_samples_leave_the_state_finite_and_the_filter_recovers(sim, nam
     err = np.degrees(r.attitude_error_angle(q_true, rows[:, ROW.slice("q_ib")]))
     assert np.all(np.isfinite(rows[:, ROW.slice("q_ib")]))
     assert err[-200:].max() < 1.0, (name, err[::50], c)
+
+
+def test_the_compiled_core_stays_in_bounds_and_two_cold_processes_share_the_cache(tmp_path):
+    """Every entry point of the compiled core run with Numba's bounds checks on (the compiled
+    code has none otherwise: an out-of-bounds write corrupts the heap and crashes later, far
+    from the cause), by two processes started together on an empty cache (the compile lock of
+    ads.filters.backend), then a third that loads what they wrote."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import numpy as np, ads.filters as F\n"
+            "from ads.filters import FilterTuning, make_filter\n"
+            "from ads.config import suite\n"
+            "F.warm_up()\n"
+            "f = make_filter('hybrid', FilterTuning.from_suite(suite('default'), adaptive=True,\n"
+            "                gyro_fdir=True, estimate_dipole=True, estimate_mag_bias=True,\n"
+            "                consider_mag_bias=True))\n"
+            "f.step(0.0, gyro_B=np.zeros(3))\n"
+            "print('ok')\n")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), NUMBA_BOUNDSCHECK="1")
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=1200) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0 and out.strip() == "ok", err[-2000:]
+    third = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, timeout=600)
+    assert third.returncode == 0 and third.stdout.strip() == "ok", third.stderr[-2000:]
+    with pytest.raises(ValueError, match="at least"):
+        make_filter("hybrid", FilterTuning.from_suite(suite("default"))).write_row(np.empty(19))
