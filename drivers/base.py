@@ -24,6 +24,7 @@ import abc
 import math
 import select
 import time
+from collections import deque
 from dataclasses import dataclass, fields
 from typing import Callable, Iterable, Mapping
 
@@ -198,6 +199,27 @@ class RawReading:
     saturated: bool = False
 
 
+@dataclass(slots=True)
+class RawTime:
+    """What a head's time frame says: its clock in full at the sample ``seq`` it follows.
+
+    ``ticks`` is the head's clock (modulo ``full_mod``) in ticks of ``tick_s``, the same clock
+    as the narrow ``t_ticks`` of its samples (modulo ``t_mod``); ``boot`` the head's boot
+    counter (modulo ``boot_mod``): a new value means the head restarted.
+    """
+
+    kind: SensorKind
+    sensor_id: int
+    seq: int
+    seq_mod: int
+    ticks: int
+    full_mod: int
+    t_mod: int
+    tick_s: float
+    boot: int
+    boot_mod: int = 256
+
+
 # --- Health counters -----------------------------------------------------------------------
 
 @dataclass
@@ -215,6 +237,11 @@ class SensorHealth:
     time_jumps: int = 0      # sensor time inconsistent with its sequence or with the bus time
     time_resyncs: int = 0    # the sensor's clock stepped and was re-acquired
     out_of_range: int = 0    # value outside the sensor's range or not finite
+    time_frames: int = 0     # the head's time frames received (its clock in full + boot counter)
+    restarts: int = 0        # the head restarted (new boot counter): its clock re-anchored
+    reordered: int = 0       # samples older than one already returned, placed at their own time
+    undecided: int = 0       # samples dropped because their time could not be decided
+    bad_time_frames: int = 0  # time frames contradicted by the samples around them
     last_t_s: float = math.nan
 
     def as_dict(self) -> dict:
@@ -262,6 +289,21 @@ class SensorChannel:
         self._last: tuple[float, int, int] | None = None   # (t_s, seq wrapped, seq unwrapped)
         self._candidate: tuple[float, int] | None = None   # a rejected (t_s, seq): clock step?
         self._held: tuple[RawReading, float] | None = None  # first reading, awaiting its second
+        # the head's own time chain (docs/drivers.md, "Sample time"): every placement is made
+        # from the newest placed sample or time frame of this head, in integer head ticks
+        self._chain_tol_s = time_tol_frac * self._period_s
+        self._ref: tuple[int, int, int] | None = None   # (head ticks, seq wrapped, seq unwrapped)
+        self._seq_u_last: int | None = None              # newest unwrapped seq returned
+        self._offset_s = 0.0            # mission time - head time, s (0: the head keeps mission time)
+        self.frames = False             # the head's time is taken from its time frames
+        self._boot: int | None = None   # boot counter of the anchored clock
+        self._cand: tuple[int, int, int] | None = None   # (ticks, seq, boot): an unconfirmed frame
+        self._pending: list[RawReading] = []             # samples waiting for a time frame
+        self._max_pending = int(4 * config.rate_hz) + 8  # 4 s of samples
+        self._recent: deque = deque(maxlen=32)           # (seq, narrow ticks) returned lately
+        self.events: list[str] = []     # what an operator should hear (restart, re-anchor)
+        self._tick_s = 1e-5             # the head's tick, s (set by its frames)
+        self.legacy_after = int(3 * config.rate_hz) + 2   # samples with no time frame: legacy
 
     # the kind's hooks ------------------------------------------------------------------------
     def _in_range(self, x: float, y: float, z: float) -> bool:  # pragma: no cover - abstract
@@ -369,10 +411,216 @@ class SensorChannel:
         s = self._judge(raw, t_s, raw.seq)
         return () if s is None else (s,)
 
-    def _judge(self, raw: RawReading, t_s: float, seq_u: int) -> Sample | None:
+    # --- time from the head's own chain and its time frames ---------------------------------
+    def _chain(self, ref: tuple, raw: RawReading) -> tuple[int, int] | None:
+        """``(head ticks, sample steps)`` of ``raw`` placed from ``ref`` (ticks, seq, ...), or
+        None when its narrow time and its sequence counter do not agree on one placement.
+
+        Forward: the narrow time gap ``d`` (modulo the field's wrap) must be a whole number
+        ``j >= 1`` of sample periods (within 0.3 period) and ``j`` must equal the sequence step
+        modulo the counter's wrap. A gap of a whole number of time wraps changes ``j`` by a
+        non-multiple of the counter's wrap (CAN: 838.86 gyro periods per wrap, 256 per counter
+        wrap; the first alias is 625 wraps, 7.3 h) so it is refused, not placed a wrap off.
+        Backward (a reordered older sample): the same, within half a time and counter wrap.
+        Steps 0: the same sample as the reference (the sample a time frame follows).
+        """
+        W, m = raw.t_mod, raw.seq_mod
+        p = self._period_s / raw.tick_s
+        tol = self._chain_tol_s / raw.tick_s
+        r_ticks, r_seq = ref[0], ref[1]
+        d = (raw.t_ticks - r_ticks) % W
+        g = (raw.seq - r_seq) % m
+        if d == 0:
+            return (r_ticks, 0) if g == 0 else None
+        j = round(d / p)
+        if j >= 1 and abs(d - j * p) <= tol and j % m == g:
+            return r_ticks + d, j
+        b = W - d
+        jb = round(b / p)
+        if 1 <= jb < m // 2 and 2 * b <= W and abs(b - jb * p) <= tol and jb == (r_seq - raw.seq) % m:
+            return r_ticks - b, -jb
+        return None
+
+    def _agrees(self, ref: tuple, ticks: int, seq: int, seq_mod: int, tick_s: float) -> int | None:
+        """Sample steps from ``ref`` to a time frame (full-width ``ticks``, ``seq``), or None
+        when the frame is not on the head's sample grid at the step its sequence says."""
+        G = ticks - ref[0]
+        p = self._period_s / tick_s
+        j = round(G / p)
+        if abs(G - j * p) <= self._chain_tol_s / tick_s and j % seq_mod == (seq - ref[1]) % seq_mod:
+            return j
+        return None
+
+    def offer(self, raw: RawReading, tb: "TimeBase") -> tuple[Sample, ...]:
+        """A sample of a head that sends time frames (:attr:`frames`): placed from the head's
+        own chain, or held until a time frame decides it (then released at its own time), or
+        dropped and counted ``undecided``. Never placed from the reader's clock."""
+        h = self.health
+        if (raw.seq, raw.t_ticks) in self._recent:
+            h.stale += 1
+            return ()
+        ref, cand = self._ref, self._cand
+        pr = self._chain(ref, raw) if ref is not None else None
+        if cand is None:
+            if pr is not None:
+                return self._place(raw, pr)
+            return self._hold(raw)
+        pc = self._chain(cand, raw)
+        if pc is not None and pr is None:          # the sample confirms the new time frame
+            out = self._confirm(tb)
+            placed = self._chain(self._ref, raw)
+            return out + (self._place(raw, placed) if placed is not None else self._hold(raw))
+        if pr is not None and pc is None:          # the sample contradicts it: a bad frame
+            self._cand = None
+            h.bad_time_frames += 1
+            return self._place(raw, pr) + self._resolve_pending()
+        return self._hold(raw)
+
+    def time_frame(self, rt: RawTime, tb: "TimeBase") -> tuple[Sample, ...]:
+        """A time frame: the head's clock in full at sample ``rt.seq``, and its boot counter.
+
+        One that continues the head's chain (same boot, on the sample grid at the step its
+        sequence says) becomes the reference, bridging a gap of any length. One that does not
+        (a restart, a clock step, a corrupted frame, the first one) is a candidate, confirmed
+        by the next time frame or sample that agrees with it and not with the old chain.
+        """
+        h = self.health
+        h.time_frames += 1
+        self.frames = True
+        self._tick_s = rt.tick_s
+        ticks = rt.ticks
+        ref = self._ref
+        base = ref[0] if ref is not None else (self._cand[0] if self._cand is not None else None)
+        if base is not None:                        # unwrap the full-width field (127 days)
+            half = rt.full_mod // 2
+            ticks = base + (rt.ticks - base + half) % rt.full_mod - half
+        if ref is not None and rt.boot == self._boot:
+            j = self._agrees(ref, ticks, rt.seq, rt.seq_mod, rt.tick_s)
+            if j is not None and j >= 0:            # going back in time is a restart
+                self._cand = None
+                if j > 0:
+                    self._ref = (ticks, rt.seq, ref[2] + j)
+                return self._resolve_pending()
+        cand = self._cand
+        if cand is not None and rt.boot == cand[2]:
+            j = self._agrees(cand, ticks, rt.seq, rt.seq_mod, rt.tick_s)
+            if j is not None and j >= 0:
+                out = self._confirm(tb)
+                r = self._ref
+                j = self._agrees(r, ticks, rt.seq, rt.seq_mod, rt.tick_s)
+                if j is not None and j > 0:
+                    self._ref = (ticks, rt.seq, r[2] + j)
+                return out + self._resolve_pending()
+        self._cand = cand = (ticks, rt.seq, rt.boot)
+        # a held sample that agrees with the new frame and not with the old chain confirms it
+        # (at start-up and after a restart: the sample the frame follows is already held)
+        for raw in self._pending:
+            if self._chain(cand, raw) is not None and \
+                    (ref is None or self._chain(ref, raw) is None):
+                return self._confirm(tb)
+        return ()
+
+    def _confirm(self, tb: "TimeBase") -> tuple[Sample, ...]:
+        """The candidate time frame becomes the head's reference (first anchor, restart or
+        clock step) and the held samples are judged against it."""
+        h = self.health
+        ticks, seq, boot = self._cand
+        self._cand = None
+        t_head = ticks * self._tick_s
+        name = self.config.name
+        first = self._boot is None and self._ref is None
+        off = 0.0
+        if first:
+            what = None    # the first clock a head shows keeps mission time (it is disciplined)
+        else:
+            # a restart (new boot counter) or a step of the head's clock: its time is
+            # re-anchored to the bus's mission time now (the newest accepted time plus the
+            # reader's clock since; 0 offset if the head's clock is within max_skew_s of that),
+            # kept after the head's newest sample, and said.
+            pred = tb.predicted()
+            if abs(pred - t_head) > tb.max_skew_s:
+                off = pred - t_head
+            last = h.last_t_s
+            if last == last and t_head + off <= last:
+                off = last + self._period_s - t_head
+            if self._boot is not None and boot != self._boot:
+                h.restarts += 1
+                what = f"restarted (boot {self._boot} -> {boot})"
+            else:
+                h.time_resyncs += 1
+                what = "clock stepped"
+            if True:
+                if off:
+                    what += (f": clock re-anchored, head {t_head:.2f} s = mission "
+                             f"{t_head + off:.2f} s")
+                else:
+                    what += f": clock agrees with mission time at {t_head:.2f} s"
+                self._event(f"{name} {what}")
+        self._offset_s = off
+        self._boot = boot
+        seq_u = seq if self._seq_u_last is None else self._seq_u_last + 1
+        self._ref = (ticks, seq, seq_u)
+        return self._resolve_pending()
+
+    def _event(self, text: str) -> None:
+        if len(self.events) < 64:
+            self.events.append(text)
+
+    def _hold(self, raw: RawReading) -> tuple[Sample, ...]:
+        self._pending.append(raw)
+        if len(self._pending) > self._max_pending:
+            self._pending.pop(0)
+            self.health.undecided += 1
+        return ()
+
+    def _resolve_pending(self) -> tuple[Sample, ...]:
+        """Judge the held samples against the (new) reference; what does not chain is counted
+        ``undecided``."""
+        if not self._pending or self._ref is None:
+            return ()
+        pend, self._pending = self._pending, []
+        out: list[Sample] = []
+        for raw in pend:
+            if (raw.seq, raw.t_ticks) in self._recent:
+                self.health.stale += 1
+                continue
+            placed = self._chain(self._ref, raw)
+            if placed is None:
+                self.health.undecided += 1
+                continue
+            out.extend(self._place(raw, placed))
+        return tuple(out)
+
+    def _place(self, raw: RawReading, placed: tuple[int, int]) -> tuple[Sample, ...]:
+        ticks, steps = placed
+        ref = self._ref
+        seq_u = ref[2] + steps
+        newer = steps > 0
+        if newer:
+            self._ref = (ticks, raw.seq, seq_u)
+        self._recent.append((raw.seq, raw.t_ticks))
+        s = self._judge(raw, ticks * raw.tick_s + self._offset_s, seq_u, newer, ticks)
+        return () if s is None else (s,)
+
+    def _judge(self, raw: RawReading, t_s: float, seq_u: int, newer: bool = True,
+               ticks: int | None = None) -> Sample | None:
         """Range, validity and mounting of a reading whose time is accepted."""
         h = self.health
-        self._last = (t_s, raw.seq, seq_u)
+        last_u = self._seq_u_last
+        if last_u is None or seq_u > last_u:
+            if last_u is not None and self.frames:
+                h.dropouts += seq_u - last_u - 1
+            self._seq_u_last = seq_u
+        elif self.frames:
+            h.reordered += 1
+            if h.dropouts > 0:
+                h.dropouts -= 1                    # counted missing when the gap was passed
+        if newer:
+            self._last = (t_s, raw.seq, seq_u)
+            if ticks is None:
+                ticks = round((t_s - self._offset_s) / raw.tick_s)
+            if not self.frames:
+                self._ref = (ticks, raw.seq, seq_u)
         x, y, z = raw.value_S
         valid = raw.valid and not raw.saturated
         # plain floats, not numpy, for the checks: this runs for every sample (~10 us budget)
@@ -381,7 +629,8 @@ class SensorChannel:
             h.out_of_range += 1                    # a genuine frame: its counters still count
             return None
         h.samples += 1
-        h.last_t_s = t_s
+        if not t_s <= h.last_t_s:
+            h.last_t_s = t_s
         if valid:
             value = self._to_body(x, y, z)
         else:
@@ -486,6 +735,10 @@ class TimeBase:
             self._wall_ref = self._clock()
 
 
+#: ``time_frames`` of :class:`SensorBus`: the bus's time source at open
+TIME_FRAME_MODES = {"auto": None, "required": "frames", "none": "legacy"}
+
+
 class SensorBus(abc.ABC):
     """All sensors on one transport (one CAN bus or one serial port), read as one stream.
 
@@ -503,7 +756,13 @@ class SensorBus(abc.ABC):
         A sample whose time is further than this from the bus's predicted time is a time jump.
     quiet_s : float
         After this long (wall s) with no sample accepted, a clock step of the heads may be
-        re-acquired (see :class:`TimeBase`).
+        re-acquired (see :class:`TimeBase`; heads without time frames only).
+    time_frames : str
+        ``"auto"`` (default): samples wait until the first time frame on the bus (then every
+        head's time comes from its own chain and time frames) or until one head has sent 3 s of
+        samples without one (then the bus is read as heads without time frames, the reader's
+        clock unwrapping their time as before); ``"required"``: time frames from the start;
+        ``"none"``: no time frames (the reader's clock). docs/drivers.md, "Sample time".
     """
 
     #: what the backend says it is, e.g. "can:virtual:chan0"
@@ -511,7 +770,10 @@ class SensorBus(abc.ABC):
 
     def __init__(self, layout: SensorLayout | None = None, *, t0_s: float = 0.0,
                  clock: Callable[[], float] = time.monotonic, max_skew_s: float = 1.0,
-                 quiet_s: float = 2.0):
+                 quiet_s: float = 2.0, time_frames: str = "auto"):
+        if time_frames not in TIME_FRAME_MODES:
+            raise DriverConfigError(f"time_frames must be one of {sorted(TIME_FRAME_MODES)}, "
+                                    f"got {time_frames!r}")
         self.layout = layout or SensorLayout.from_suite()
         self.bus_health = BusHealth()
         self.sensor_health: dict[tuple[SensorKind, int], SensorHealth] = {}
@@ -521,6 +783,13 @@ class SensorBus(abc.ABC):
             self._channels[cfg.key] = CHANNELS[cfg.kind](cfg, h)
         self.timebase = TimeBase(t0_s, clock, max_skew_s, quiet_s)
         self._clock = clock
+        self._mode: str | None = TIME_FRAME_MODES[time_frames]
+        if self._mode == "frames":
+            for ch in self._channels.values():
+                ch.frames = True
+        self._startup: list[RawReading] = []
+        self._startup_n: dict = {}
+        self._max_startup = 4096
 
     # the hook ---------------------------------------------------------------------------------
     @abc.abstractmethod
@@ -546,12 +815,60 @@ class SensorBus(abc.ABC):
             if out or (deadline is not None and self._clock() >= deadline):
                 return out
 
-    def _accept(self, raw: RawReading) -> tuple[Sample, ...]:
+    def _accept(self, raw) -> tuple[Sample, ...]:
         ch = self._channels.get((raw.kind, raw.sensor_id))
         if ch is None:
             self.bus_health.unknown_sensor += 1
             return ()
+        mode = self._mode
+        if mode is None:                 # not known yet whether the heads send time frames
+            if isinstance(raw, RawTime):
+                return self._decide("frames", raw)
+            self._startup.append(raw)
+            n = self._startup_n[ch.config.key] = self._startup_n.get(ch.config.key, 0) + 1
+            if n >= ch.legacy_after or len(self._startup) > self._max_startup:
+                return self._decide("legacy")
+            return ()
         tb = self.timebase
+        if isinstance(raw, RawTime):
+            out = ch.time_frame(raw, tb)
+        elif ch.frames:
+            out = ch.offer(raw, tb)
+        else:
+            return self._legacy(ch, raw)
+        if out:
+            tb.advance(max(s.t_s for s in out))
+        return out
+
+    def _decide(self, mode: str, raw=None) -> tuple[Sample, ...]:
+        """The bus's time source is known: judge the readings held until now, in arrival order."""
+        self._mode = mode
+        if mode == "frames":
+            for ch in self._channels.values():
+                ch.frames = True
+        queue, self._startup = self._startup, []
+        out: list[Sample] = []
+        for r in queue:
+            out.extend(self._accept(r))
+        if raw is not None:
+            out.extend(self._accept(raw))
+        return tuple(out)
+
+    def _legacy(self, ch: SensorChannel, raw: RawReading) -> tuple[Sample, ...]:
+        """A head that sends no time frames (older heads, logs made before them): its chain
+        when the sample continues it, otherwise the bus's time base (newest accepted time plus
+        the reader's clock), which is right only while the reader and the heads agree to within
+        half a wrap (docs/drivers.md)."""
+        tb = self.timebase
+        if ch._ref is not None and ch._last is not None:
+            placed = ch._chain(ch._ref, raw)
+            if placed is not None and placed[1] > 0:
+                ch.health.dropouts += placed[1] - 1
+                ch._candidate = None
+                out = ch._place(raw, placed)
+                if out:
+                    tb.advance(out[-1].t_s)
+                return out
         t_s, agrees = tb.place(raw)
         resyncs = ch.health.time_resyncs
         was_anchored = tb.anchored
@@ -568,6 +885,22 @@ class SensorBus(abc.ABC):
                         age = pred - other._held[1]
                         ok = -tb.max_skew_s <= age <= tb.max_skew_s + other._period_s
                         out += other.release_held(ok)
+        return out
+
+    @property
+    def time_source(self) -> str:
+        """``"frames"`` (the heads' time frames), ``"legacy"`` (the reader's clock) or
+        ``"undecided"`` (no time frame yet, and fewer than 3 s of samples of any head)."""
+        return self._mode or "undecided"
+
+    def events(self) -> list[str]:
+        """What happened to the heads' clocks since the last call (restarts, re-anchors), one
+        line each, for the operator (the flight loop sends them as STATUSTEXT)."""
+        out: list[str] = []
+        for ch in self._channels.values():
+            if ch.events:
+                out.extend(ch.events)
+                ch.events.clear()
         return out
 
     def health(self) -> dict[str, dict]:
@@ -645,6 +978,10 @@ class SensorGroup:
                             acc[key] += v
         return out
 
+    def events(self) -> list[str]:
+        """As :meth:`SensorBus.events`, over every member."""
+        return [e for b in self.buses for e in b.events()]
+
     def close(self) -> None:
         for b in self.buses:
             b.close()
@@ -657,7 +994,8 @@ class SensorGroup:
 
 
 __all__ = [
-    "BusHealth", "DriverConfigError", "GyroChannel", "MagChannel", "RawReading", "SensorBus",
+    "BusHealth", "DriverConfigError", "GyroChannel", "MagChannel", "RawReading", "RawTime",
+    "SensorBus",
     "SensorChannel", "SensorConfig", "SensorGroup", "SensorHealth", "SensorLayout",
     "SunChannel", "TimeBase", "head_mounting",
 ]

@@ -33,16 +33,49 @@ from typing import Callable, Iterable
 import numpy as np
 
 from ads.samples import Sample, SensorKind, TruthSample
-from drivers.base import RawReading, SensorLayout
+from drivers.base import RawReading, RawTime, SensorLayout
 from drivers.faults import FaultInjector
 
 
-class SimHeads:
-    """Body-frame samples -> :class:`RawReading` in each head's frame and time ticks."""
+#: a head sends its time frame once per this much of its clock, s ...
+TIME_FRAME_PERIOD_S = 1.0
+#: ... and after every sample of this long after its boot, s (so a reader anchors at once)
+TIME_FRAME_BURST_S = 1.0
 
-    def __init__(self, layout: SensorLayout):
+
+class SimHeads:
+    """Body-frame samples -> :class:`RawReading` in each head's frame and time ticks, and the
+    heads' time frames (:meth:`time_frame`).
+
+    ``boot`` is the heads' boot counter (modulo 256): a real head counts its boots in
+    non-volatile memory; ``ads sim`` takes ``--boot`` or the wall clock's second modulo 256,
+    so a restarted ``ads sim`` is a new boot.
+    """
+
+    def __init__(self, layout: SensorLayout, boot: int = 0,
+                 frame_period_s: float = TIME_FRAME_PERIOD_S,
+                 burst_s: float = TIME_FRAME_BURST_S):
         self.layout = layout
+        self.boot = int(boot) % 256
+        self.frame_period_s = frame_period_s
+        self.burst_s = burst_s
         self._R_SB = {c.key: np.asarray(c.R_BS, dtype=float).T for c in layout.sensors}
+        self._frames: dict = {}        # head -> (head time of its first sample, of its last frame)
+
+    def time_frame(self, s: Sample, tick_s: float, seq_mod: int, full_mod: int,
+                   t_mod: int) -> RawTime | None:
+        """The time frame head ``s`` sends after sample ``s`` (its clock, not a faulted
+        timestamp), or None: after every sample of its first ``burst_s`` since boot, then once
+        per ``frame_period_s``."""
+        key = (s.kind, s.sensor_id)
+        first, last = self._frames.get(key, (s.t_s, -math.inf))
+        if s.t_s - first < self.burst_s or s.t_s - last >= self.frame_period_s - 1e-9:
+            self._frames[key] = (first, s.t_s)
+            return RawTime(s.kind, s.sensor_id, s.seq % seq_mod, seq_mod,
+                           int(round(s.t_s / tick_s)) % full_mod, full_mod, t_mod, tick_s,
+                           self.boot)
+        self._frames.setdefault(key, (first, last))
+        return None
 
     def reading(self, s: Sample, tick_s: float, seq_mod: int, t_mod: int) -> RawReading:
         R = self._R_SB.get((s.kind, s.sensor_id))
@@ -64,7 +97,7 @@ class CanHeadWriter:
                  send_timeout_s: float = 2.0):
         import can
 
-        from drivers.codecs.can_frames import SEQ_MOD, TIME_MOD, CanFrameCodec
+        from drivers.codecs.can_frames import FULL_TIME_MOD, SEQ_MOD, TIME_MOD, CanFrameCodec
 
         self._can = can
         self.bus = bus
@@ -72,13 +105,21 @@ class CanHeadWriter:
         self.faults = faults
         self.send_timeout_s = send_timeout_s
         self.tick_s, self.seq_mod, self.t_mod = self.codec.tick_s, SEQ_MOD, TIME_MOD
+        self.full_mod = FULL_TIME_MOD
         self.frames_sent = 0
         self.send_errors = 0
 
+    def send_time(self, rt: RawTime) -> bool:
+        """Send a head's time frame; True if a transport fault damaged it."""
+        return self._send_frames(self.codec.encode_time(rt))
+
     def send(self, raw: RawReading) -> bool:
         """Send one reading; True if a transport fault damaged one of its frames."""
+        return self._send_frames(self.codec.encode(raw))
+
+    def _send_frames(self, encoded) -> bool:
         damaged = False
-        for fid, data in self.codec.encode(raw):
+        for fid, data in encoded:
             frames = [(fid, data)]
             if self.faults is not None:
                 frames, hit = self.faults.can_frame(fid, data)
@@ -106,14 +147,21 @@ class SerialHeadWriter:
         from drivers.codecs import serial_frames as sf
 
         self._encode = sf.encode_packet
+        self._encode_time = sf.encode_time_packet
+        self.full_mod = sf.FULL_TIME_MOD
         self.port = port
         self.faults = faults
         self.tick_s, self.seq_mod, self.t_mod = sf.TICK_S, sf.SEQ_MOD, sf.TIME_MOD
         self._out = bytearray()
         self.bytes_sent = 0
 
+    def send_time(self, rt: RawTime) -> bool:
+        return self._send_packet(self._encode_time(rt))
+
     def send(self, raw: RawReading) -> bool:
-        pkt = self._encode(raw)
+        return self._send_packet(self._encode(raw))
+
+    def _send_packet(self, pkt: bytes) -> bool:
         damaged = False
         if self.faults is not None:
             pkt, damaged = self.faults.serial_bytes(pkt)
@@ -216,6 +264,7 @@ class RunStats:
     samples: int = 0
     sent: int = 0
     damaged: int = 0
+    time_frames: int = 0
     t_last_s: float = math.nan
     wall_s: float = 0.0
     max_lag_s: float = 0.0
@@ -226,9 +275,11 @@ def run_heads(stream: Iterable[Sample | TruthSample], layout: SensorLayout,
               faults: FaultInjector | None = None, truth: TruthWriter | None = None,
               sent_log: SentLog | None = None, flush_s: float = 0.2,
               clock: Callable[[], float] = time.monotonic, sleep=time.sleep,
-              should_stop: Callable[[], bool] = lambda: False) -> RunStats:
-    """Send ``stream`` through ``writers`` (sensor kind -> writer) at ``speed`` x real time."""
-    heads = SimHeads(layout)
+              should_stop: Callable[[], bool] = lambda: False, boot: int = 0,
+              time_frames: bool = True) -> RunStats:
+    """Send ``stream`` through ``writers`` (sensor kind -> writer) at ``speed`` x real time,
+    each head's time frames after its samples (``time_frames``) with boot counter ``boot``."""
+    heads = SimHeads(layout, boot=boot)
     stats = RunStats()
     wall0 = clock()
     t0 = None
@@ -263,7 +314,14 @@ def run_heads(stream: Iterable[Sample | TruthSample], layout: SensorLayout,
                                 item.seq))
         if writer is not None and sent is not None:
             raw = heads.reading(sent, writer.tick_s, writer.seq_mod, writer.t_mod)
-            if writer.send(raw):
+            hit = writer.send(raw)
+            if time_frames:
+                rt = heads.time_frame(item, writer.tick_s, writer.seq_mod, writer.full_mod,
+                                      writer.t_mod)
+                if rt is not None:
+                    hit |= writer.send_time(rt)
+                    stats.time_frames += 1
+            if hit:
                 hits.append("damaged")
                 stats.damaged += 1
             stats.sent += 1

@@ -68,6 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="wait this long (s) after opening the transports before sending")
     p.add_argument("--linger", type=float, default=1.0,
                    help="keep a pty link up this long (s) after the last sample (default 1)")
+    p.add_argument("--boot", type=int, default=None,
+                   help="the heads' boot counter in their time frames, 0-255 (default: the "
+                        "wall clock's second modulo 256, so a restarted ads sim is a new boot)")
     p.add_argument("--quiet", action="store_true", help="no summary on stderr")
     g = p.add_argument_group("faults (probabilities; see drivers/faults.py)")
     for name, what in (("dropout", "per sample"), ("noise-burst", "per sample: a burst starts"),
@@ -101,6 +104,16 @@ def _routes(args) -> dict[str, str]:
     if len(have) == 2:
         return {"gyro": "can", "mag": "can", "sun": "serial"}
     return {k: have[0] for k in KINDS}
+
+
+def _boot(args) -> int:
+    if args.boot is not None:
+        if not 0 <= args.boot <= 255:
+            raise SystemExit(f"ads sim: --boot must be 0-255, got {args.boot}")
+        return args.boot
+    import time
+
+    return int(time.time()) % 256
 
 
 class _Stopped(Exception):
@@ -189,7 +202,7 @@ def run(args) -> int:
         try:
             stats = run_heads(sample_stream(scn, args.seed, truth=truth is not None), layout,
                               writers, speed=args.speed, faults=faults, truth=truth,
-                              sent_log=sent)
+                              sent_log=sent, boot=_boot(args))
         except _Stopped:
             if not args.quiet:
                 print("ads sim: stopped (SIGTERM)", file=sys.stderr)

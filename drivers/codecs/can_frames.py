@@ -4,8 +4,14 @@ Layout (``drivers/sensors.dbc``, little-endian bit numbering)::
 
     <S>_A  id base+0   X int24 [0:24]  Y int24 [24:48]                       SEQ u8 [48:56]  CRC u8 [56:64]
     <S>_B  id base+1   Z int24 [0:24]  TIME u22 [24:46] VALID [46] SAT [47]  SEQ u8 [48:56]  CRC u8 [56:64]
+    <S>_T  id tbase    TIME u40 [0:40]  BOOT u8 [40:48]                       SEQ u8 [48:56]  CRC u8 [56:64]
 
     base: GYRO 0x100, MAG 0x110, SUNi 0x120 + 2 i (i = 0..7)
+    tbase (time frames): GYRO 0x102, MAG 0x112, SUNi 0x130 + i
+
+The time frame carries the head's clock in full (the same 10 us ticks, 40 bits: 127 days) at
+the sample SEQ it follows, and the head's boot counter; the reader anchors the 22-bit TIME of
+the samples to it (docs/drivers.md, "Sample time").
 
 Why two frames: a 3-axis sample needs 3 x 24 bits for quantisation well below the noise over
 the full range (docs/drivers.md gives the numbers), and a sensor time and a sequence counter
@@ -20,7 +26,7 @@ from __future__ import annotations
 import crcmod
 
 from ads.samples import SensorKind
-from drivers.base import BusHealth, RawReading, SensorHealth
+from drivers.base import BusHealth, RawReading, RawTime, SensorHealth
 from drivers.codecs import dbc_message_name, load_dbc
 
 #: CRC-8/AUTOSAR "8H2F" (poly 0x2F, init 0xFF, xorout 0xFF; check "123456789" -> 0xDF), the
@@ -34,6 +40,9 @@ INT24_MIN, INT24_MAX = -(1 << 23), (1 << 23) - 1
 SEQ_MOD = 256
 TIME_BITS = 22
 TIME_MOD = 1 << TIME_BITS
+FULL_TIME_BITS = 40
+FULL_TIME_MOD = 1 << FULL_TIME_BITS
+BOOT_MOD = 256
 CLASSIC_DLC = 8
 
 
@@ -49,6 +58,7 @@ class CanFrameCodec:
         self.db = db or load_dbc()
         self.by_id: dict[int, tuple[SensorKind, int, str, object]] = {}
         self.ids: dict[tuple[SensorKind, int], tuple[int, int]] = {}
+        self.time_ids: dict[tuple[SensorKind, int], int] = {}
         self.scale: dict[tuple[SensorKind, int], float] = {}
         for kind in SensorKind:
             for sid in range(8 if kind is SensorKind.SUN else 1):
@@ -61,6 +71,13 @@ class CanFrameCodec:
                 self.by_id[a.frame_id] = (kind, sid, "A", a)
                 self.by_id[b.frame_id] = (kind, sid, "B", b)
                 self.ids[(kind, sid)] = (a.frame_id, b.frame_id)
+                try:
+                    t = self.db.get_message_by_name(name + "_T")
+                except KeyError:
+                    pass
+                else:
+                    self.by_id[t.frame_id] = (kind, sid, "T", t)
+                    self.time_ids[(kind, sid)] = t.frame_id
                 self.scale[(kind, sid)] = float(a.get_signal_by_name("X").scale)
         if not self.ids:
             raise ValueError("the sensor DBC declares no sensor frames")
@@ -94,6 +111,16 @@ class CanFrameCodec:
         return [(id_a, _with_crc(id_a, a)), (id_b, _with_crc(id_b, b))]
 
 
+    def encode_time(self, rt: RawTime) -> list[tuple[int, bytes]]:
+        """The time frame ``[(id_T, data)]`` of a head: ``rt.ticks`` modulo 2**40, ``rt.boot``
+        modulo 256, ``rt.seq`` modulo 256."""
+        fid = self.time_ids[(rt.kind, rt.sensor_id)]
+        data = self.by_id[fid][3].encode({"TIME": rt.ticks % FULL_TIME_MOD,
+                                          "BOOT": rt.boot % BOOT_MOD, "SEQ": rt.seq % SEQ_MOD,
+                                          "CRC": 0}, scaling=False)
+        return [(fid, _with_crc(fid, data))]
+
+
 def _with_crc(frame_id: int, data: bytes) -> bytes:
     return bytes(data[:7]) + bytes([e2e_crc(frame_id, data[:7])])
 
@@ -122,7 +149,7 @@ class CanFrameDecoder:
         return h
 
     def feed(self, frame_id: int, data, *, is_extended: bool = False, is_remote: bool = False,
-             is_error: bool = False, is_fd: bool = False) -> RawReading | None:
+             is_error: bool = False, is_fd: bool = False) -> RawReading | RawTime | None:
         bh = self.bus_health
         bh.frames_in += 1
         if is_error or is_remote or is_fd:
@@ -148,8 +175,11 @@ class CanFrameDecoder:
         except Exception:  # cantools raises its own errors for undecodable payloads
             h.decode_errors += 1
             return None
-        pend = self._pending.setdefault(key, {})
         seq = sig["SEQ"]
+        if half == "T":
+            return RawTime(kind, sid, seq, SEQ_MOD, sig["TIME"], FULL_TIME_MOD, TIME_MOD,
+                           self.codec.tick_s, sig["BOOT"], BOOT_MOD)
+        pend = self._pending.setdefault(key, {})
         if half == "A":
             mine, other_half = (seq, sig["X"], sig["Y"]), "B"
         else:

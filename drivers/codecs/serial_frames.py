@@ -10,6 +10,12 @@ On the wire, one packet per sample::
     msg_id: 0x10 gyro, 0x11 magnetometer, 0x20 + i sun head i;  flags: bit0 VALID, bit1 SAT
     x, y, z: sensor-frame value in counts of the same LSB as the CAN frames (drivers.codecs.lsb_si)
 
+    time packet of a head (same length and CRC), msg_id = 0x80 | the head's msg_id:
+    body (21 bytes): len u8 (=21) | msg_id u8 | seq u16 | t_us_lo u32 | flags u8 (=0) |
+                     t_us_hi u32 | boot u32 | reserved i32 (=0)
+    the head's clock in full (64 bits of us) at the sample ``seq`` it follows, and its boot
+    counter (docs/drivers.md, "Sample time").
+
 Why COBS: the 0x00 delimiter can never occur inside a packet, so after any garbage the
 deframer is back in step at the next 0x00 with no sync-word search and no escape state, and
 the overhead is one byte per packet. The explicit length and the CRC reject what COBS alone
@@ -28,7 +34,7 @@ import crcmod.predefined
 from cobs import cobs
 
 from ads.samples import SensorKind
-from drivers.base import BusHealth, RawReading, SensorHealth
+from drivers.base import BusHealth, RawReading, RawTime, SensorHealth
 from drivers.codecs import lsb_si
 
 crc16_ccitt_false = crcmod.predefined.mkCrcFun("crc-ccitt-false")
@@ -45,6 +51,11 @@ FLAG_VALID, FLAG_SAT = 0x01, 0x02
 
 MSG_GYRO, MSG_MAG, MSG_SUN0 = 0x10, 0x11, 0x20
 N_SUN_IDS = 16
+MSG_TIME = 0x80                      # | the head's msg_id: its time packet
+TIME_BODY = struct.Struct("<BBHIBIIi")
+assert TIME_BODY.size == BODY_LEN
+FULL_TIME_MOD = 1 << 64
+BOOT_MOD = 256
 
 
 def msg_id_of(kind: SensorKind, sensor_id: int) -> int:
@@ -85,6 +96,15 @@ def encode_packet(raw: RawReading) -> bytes:
     flags = (FLAG_VALID if raw.valid else 0) | (FLAG_SAT if sat else 0)
     body = BODY.pack(BODY_LEN, msg_id_of(raw.kind, raw.sensor_id), raw.seq % SEQ_MOD,
                      raw.t_ticks % TIME_MOD, flags, *counts)
+    return cobs.encode(body + crc16_ccitt_false(body).to_bytes(2, "big")) + b"\x00"
+
+
+def encode_time_packet(rt: RawTime) -> bytes:
+    """A head's time packet, delimited: its clock ``rt.ticks`` (us, modulo 2**64) at sample
+    ``rt.seq`` and its boot counter (modulo 256)."""
+    ticks = rt.ticks % FULL_TIME_MOD
+    body = TIME_BODY.pack(BODY_LEN, MSG_TIME | msg_id_of(rt.kind, rt.sensor_id), rt.seq % SEQ_MOD,
+                          ticks & 0xFFFFFFFF, 0, ticks >> 32, rt.boot % BOOT_MOD, 0)
     return cobs.encode(body + crc16_ccitt_false(body).to_bytes(2, "big")) + b"\x00"
 
 
@@ -169,9 +189,14 @@ class Deframer:
         if crc16_ccitt_false(body) != int.from_bytes(pkt[BODY_LEN:], "big"):
             return None, "crc"
         _, msg_id, seq, t_us, flags, x, y, z = BODY.unpack(body)
-        who = sensor_of(msg_id)
+        who = sensor_of(msg_id & ~MSG_TIME)
         if who is None:
             return None, "id"
+        if msg_id & MSG_TIME:
+            _, _, _, lo, _, hi, boot, _ = TIME_BODY.unpack(body)
+            kind, sid = who
+            return RawTime(kind, sid, seq, SEQ_MOD, (hi << 32) | lo, FULL_TIME_MOD, TIME_MOD,
+                           TICK_S, boot % BOOT_MOD, BOOT_MOD), ""
         kind, sid = who
         lsb = _LSB[kind]
         return RawReading(kind, sid, seq, SEQ_MOD, t_us, TIME_MOD, TICK_S,

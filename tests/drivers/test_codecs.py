@@ -289,8 +289,10 @@ def test_reader_never_raises_and_accounts_every_reading(pairs, drop):
         else:
             assert np.all(np.isnan(s.value))
     h = rx.sensor_health.values()
-    judged = sum(x.samples + x.out_of_range + x.time_jumps + x.stale for x in h)
+    judged = sum(x.samples + x.out_of_range + x.time_jumps + x.stale + x.undecided for x in h)
     held = sum(ch._held is not None for ch in rx._channels.values())   # awaiting a second
+    held += len(rx._startup)                 # waiting to learn whether time frames come
+    held += sum(len(ch._pending) for ch in rx._channels.values())   # awaiting a time frame
     assert judged + held + rx.bus_health.unknown_sensor == readings
     assert len(got) == sum(x.samples for x in h)
     assert readings >= len(pairs) - len(drop)

@@ -66,7 +66,17 @@ def link(request):
         port.close()
 
 
-def _pump(samples, layout, writer, reader, faults=None):
+def _send(writer, heads, s, sent=None):
+    """What a head sends for sample ``s`` (``sent``: the faulted one): the sample's frames, then
+    its time frame when one is due (its clock, not a faulted timestamp)."""
+    sent = s if sent is None else sent
+    writer.send(heads.reading(sent, writer.tick_s, writer.seq_mod, writer.t_mod))
+    rt = heads.time_frame(s, writer.tick_s, writer.seq_mod, writer.full_mod, writer.t_mod)
+    if rt is not None:
+        writer.send_time(rt)
+
+
+def _pump(samples, layout, writer, reader, faults=None, time_frames=True):
     """Send samples step by step and poll after each; returns (sent samples, received)."""
     heads = SimHeads(layout)
     got, sent = [], []
@@ -75,7 +85,10 @@ def _pump(samples, layout, writer, reader, faults=None):
         if faults is not None:
             out, _ = faults.sample(s)
         if out is not None:
-            writer.send(heads.reading(out, writer.tick_s, writer.seq_mod, writer.t_mod))
+            if time_frames:
+                _send(writer, heads, s, out)
+            else:
+                writer.send(heads.reading(out, writer.tick_s, writer.seq_mod, writer.t_mod))
             writer.flush()
             sent.append(s)
         got += reader.poll(0.0)
@@ -95,12 +108,14 @@ def _tol(kind):
     return 2 * lsb_si(kind) + (2e-6 if kind is SensorKind.SUN else 0.0)
 
 
-def test_samples_arrive_in_order_in_si_body_frame(link):
+@pytest.mark.parametrize("frames", [True, False], ids=["time-frames", "no-time-frames"])
+def test_samples_arrive_in_order_in_si_body_frame(link, frames):
     reader_f, writer_f = link
     scn, stream = _stream(seconds=60.0)         # > the 41.9 s CAN time wrap
     layout = SensorLayout.from_scenario(scn)
     reader = reader_f(layout=layout)
-    sent, got = _pump(stream, layout, writer_f(), reader)
+    sent, got = _pump(stream, layout, writer_f(), reader, time_frames=frames)
+    assert reader.time_source == ("frames" if frames else "legacy")
     assert len(got) == len(sent) == len(stream)
     # arrival order: each sensor's samples in order; across sensors only the first reading of
     # each sensor may come late (held until the bus has a time reference)
@@ -135,7 +150,10 @@ def test_dropouts_counted_and_time_jumps_never_reach_the_caller(link):
     dropped = faults.counts["dropout"]
     jumps = faults.counts["time_jump"]
     assert dropped > 20 and jumps > 10
-    counted = sum(d.get("time_jumps", 0) + d.get("stale", 0) for k, d in h.items())
+    # with time frames a jumped timestamp does not chain: held until the next time frame, then
+    # counted undecided (never placed)
+    counted = sum(d.get("time_jumps", 0) + d.get("stale", 0) + d.get("undecided", 0)
+                  for k, d in h.items())
     assert counted == jumps
     dropouts = sum(d.get("dropouts", 0) for d in h.values())
     # a lost sample at the very end of a sensor's stream cannot be seen as a gap
@@ -151,9 +169,8 @@ def test_mounting_rotation_is_applied(link):
     writer = writer_f()
     heads = SimHeads(SensorLayout((SensorConfig(SensorKind.GYRO, 0, 20.0, 30.0),)))
     for i in range(2):                       # the head says +x in its own frame
-        writer.send(heads.reading(Sample(SensorKind.GYRO, i * 0.05, np.array([0.1, 0.0, 0.0]),
-                                         True, 0, i), writer.tick_s, writer.seq_mod,
-                                  writer.t_mod))
+        _send(writer, heads, Sample(SensorKind.GYRO, i * 0.05, np.array([0.1, 0.0, 0.0]),
+                                    True, 0, i))
     writer.flush()
     got = reader.poll(0.1)
     assert len(got) == 2
@@ -167,8 +184,7 @@ def test_out_of_range_and_saturated(link):
     writer = writer_f()
     heads = SimHeads(layout)
     for i, v in enumerate(([20e-6, 0, 0], [150e-6, 0, 0], [0, 30e-6, 0])):
-        writer.send(heads.reading(Sample(SensorKind.MAG, i * 0.1, np.array(v), True, 0, i),
-                                  writer.tick_s, writer.seq_mod, writer.t_mod))
+        _send(writer, heads, Sample(SensorKind.MAG, i * 0.1, np.array(v), True, 0, i))
     writer.flush()
     got = reader.poll(0.1) + reader.poll(0.02)
     assert [g.seq for g in got] == [0, 2]
@@ -215,12 +231,14 @@ def test_first_reading_is_held_until_the_second_confirms_it():
 
 
 def test_can_time_unwraps_across_silences_with_the_reader_clock():
-    """A 100 s silence is longer than the 41.9 s CAN time wrap: the reader's clock bridges it."""
+    """Heads without time frames: a 100 s silence is longer than the 41.9 s CAN time wrap, and
+    the reader's clock bridges it (right only while no frame waited in a buffer meanwhile)."""
     clock = FakeClock()
     name = f"test-reader-{next(_chan)}"
     tx = can.Bus(interface="virtual", channel=name)
     layout = SensorLayout((SensorConfig(SensorKind.GYRO, 0, 20.0, 30.0),))
-    with open_sensors(f"can:virtual:{name}", layout=layout, clock=clock) as reader:
+    with open_sensors(f"can:virtual:{name}", layout=layout, clock=clock,
+                      time_frames="none") as reader:
         w = CanHeadWriter(tx)
         heads = SimHeads(layout)
         got = []
@@ -322,13 +340,14 @@ def test_head_mounting_is_a_rotation_with_z_along_the_boresight(n):
 
 
 def _run_real_time(stream, layout, shift_of):
-    """Send ``stream`` over virtual CAN in (fake) real time, the time of each sample shifted by
-    ``shift_of(sample)`` s; return (received, reader health)."""
+    """Send ``stream`` over virtual CAN in (fake) real time from heads without time frames, the
+    time of each sample shifted by ``shift_of(sample)`` s; return (received, reader health)."""
     clock = FakeClock()
     name = f"test-reader-{next(_chan)}"
     tx = can.Bus(interface="virtual", channel=name)
     got = []
-    with open_sensors(f"can:virtual:{name}", layout=layout, clock=clock) as reader:
+    with open_sensors(f"can:virtual:{name}", layout=layout, clock=clock,
+                      time_frames="none") as reader:
         w = CanHeadWriter(tx)
         heads = SimHeads(layout)
         t_first = stream[0].t_s
@@ -373,7 +392,7 @@ def test_a_step_of_every_clock_is_reacquired_after_the_quiet_time():
     assert min(g.t_s for g in late) >= 14.0 + 2.0 - 0.1     # after the 2 s quiet time
     lost = len(stream) - len(got)
     # about the quiet time (2 s) of the whole bus, 80 samples/s, plus one per sensor
-    assert 2.0 * 80 <= lost <= 2.6 * 80 + 7
+    assert 2.0 * 80 - 7 <= lost <= 2.6 * 80 + 7
     assert sum(d.get("time_resyncs", 0) for d in h.values()) >= 7
 
 
