@@ -62,11 +62,16 @@ class SimHeads:
         self._R_SB = {c.key: np.asarray(c.R_BS, dtype=float).T for c in layout.sensors}
         self._frames: dict = {}        # head -> (head time of its first sample, of its last frame)
 
+    def booting(self, s: Sample) -> bool:
+        """True before head ``s``'s first sample since boot: its first time frame goes before
+        that sample, so that a reader knows of the new boot before any sample of it."""
+        return (s.kind, s.sensor_id) not in self._frames
+
     def time_frame(self, s: Sample, tick_s: float, seq_mod: int, full_mod: int,
                    t_mod: int) -> RawTime | None:
-        """The time frame head ``s`` sends after sample ``s`` (its clock, not a faulted
-        timestamp), or None: after every sample of its first ``burst_s`` since boot, then once
-        per ``frame_period_s``."""
+        """The time frame head ``s`` sends with sample ``s`` (its clock, not a faulted
+        timestamp), or None: before its first sample since boot, after every sample of its first
+        ``burst_s``, then after one sample per ``frame_period_s``."""
         key = (s.kind, s.sensor_id)
         first, last = self._frames.get(key, (s.t_s, -math.inf))
         if s.t_s - first < self.burst_s or s.t_s - last >= self.frame_period_s - 1e-9:
@@ -314,13 +319,19 @@ def run_heads(stream: Iterable[Sample | TruthSample], layout: SensorLayout,
                                 item.seq))
         if writer is not None and sent is not None:
             raw = heads.reading(sent, writer.tick_s, writer.seq_mod, writer.t_mod)
-            hit = writer.send(raw)
+            first = time_frames and heads.booting(item)
+            rt = None
             if time_frames:
                 rt = heads.time_frame(item, writer.tick_s, writer.seq_mod, writer.full_mod,
                                       writer.t_mod)
-                if rt is not None:
+            hit = False
+            if rt is not None and first:
+                hit |= writer.send_time(rt)
+            hit |= writer.send(raw)
+            if rt is not None:
+                if not first:
                     hit |= writer.send_time(rt)
-                    stats.time_frames += 1
+                stats.time_frames += 1
             if hit:
                 hits.append("damaged")
                 stats.damaged += 1

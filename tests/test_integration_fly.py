@@ -85,9 +85,10 @@ class Ground:
         self.conn.close()
 
 
-def _start_sim(tmp: Path, duration_s: float, speed: float, start_delay_s: float = 3.0):
+def _start_sim(tmp: Path, duration_s: float, speed: float, start_delay_s: float = 3.0,
+               scenario: str = "pass"):
     sim = subprocess.Popen(
-        [sys.executable, "-m", "ads", "sim", "--scenario", "pass", "--seed", "1",
+        [sys.executable, "-m", "ads", "sim", "--scenario", scenario, "--seed", "1",
          "--speed", f"{speed:g}", "--duration", f"{duration_s:g}", "--can", "slcan:pty",
          "--serial", "pty", "--truth", str(tmp / "truth.csv"), "--start-delay", f"{start_delay_s:g}",
          "--linger", "2"],
@@ -112,13 +113,13 @@ def mission_overrides(scn) -> list[str]:
     return [a for item in out for a in ("--set", item)]
 
 
-def _start_fly(tmp: Path, specs: dict, port: int, extra=()):
+def _start_fly(tmp: Path, specs: dict, port: int, extra=(), scenario: str = "pass"):
     from ads.sim.scenarios import get_scenario
 
     args = [sys.executable, "-m", "ads", "fly", "--set", f"can.spec={specs['can']}",
             "--set", f"serial.port={specs['serial'][len('serial:'):]}",
             "--set", f"link.url=udpout:127.0.0.1:{port}",
-            *mission_overrides(get_scenario("pass")), "--idle-exit", "4",
+            *mission_overrides(get_scenario(scenario)), "--idle-exit", "4",
             "--log-dir", str(tmp / "rawlog"), "-v", *extra]
     return subprocess.Popen(args, stderr=open(tmp / "fly.err", "w"), cwd=tmp)
 

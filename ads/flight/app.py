@@ -184,6 +184,7 @@ class _Reader:
         self.buses = buses
         self.poll = inner.poll
         self.health = inner.health
+        self.events = inner.events
 
     def close(self) -> None:
         for b in self.buses:

@@ -196,6 +196,8 @@ class FlightLoop:
         self._last_rx_wall = math.nan
         self._stalled = False
         self._next_stalled_status_wall = -math.inf
+        self.loop_gaps = 0              # times the loop did not run for wall_watchdog_s
+        self.longest_loop_gap_s = 0.0
         self._rep_wall = math.nan
         self._rep_cpu = math.nan
         self._rep_t = math.nan
@@ -216,10 +218,14 @@ class FlightLoop:
         start_wall = self.wall()
         self._rep_wall, self._rep_cpu = start_wall, self.cpu()
         self._service(start_wall)
+        last_cycle = start_wall
         try:
             while not self.stop_requested:
                 samples = self.reader.poll(timeout)
                 now = self.wall()
+                if now - last_cycle > wall_watchdog:
+                    self._on_loop_gap(now - last_cycle)
+                last_cycle = now
                 if samples:
                     self._last_rx_wall = now
                     if self._stalled:
@@ -444,6 +450,16 @@ class FlightLoop:
             fl |= mavlink.ADS_STATUS_FLAGS_SUN_SILENT
         self.fstatus.flags = fl
 
+    def _on_loop_gap(self, gap_s: float) -> None:
+        """The loop itself did not run for ``gap_s`` of wall time (the process was stopped or
+        starved): the sensors' backlog comes next, at its own sample times."""
+        self.loop_gaps += 1
+        self.longest_loop_gap_s = max(self.longest_loop_gap_s, gap_s)
+        if self._last_rx_wall == self._last_rx_wall:
+            self._last_rx_wall += gap_s   # nothing could be read meanwhile: not sensor silence
+        self._text(f"flight loop did not run for {gap_s:.1f} s (process stopped or starved); "
+                   f"catching up on buffered samples", SEV_CRITICAL)
+
     def _on_stall(self, now: float, idle_s: float) -> None:
         """No sample at all for the wall watchdog: sensor time has stopped."""
         if not self._stalled:
@@ -567,7 +583,8 @@ class FlightLoop:
             d = h.get(tr.name)
             if d:
                 tr.status.driver_errors = (d.get("decode_errors", 0) + d.get("crc_errors", 0)
-                                           + d.get("out_of_range", 0) + d.get("time_jumps", 0))
+                                           + d.get("out_of_range", 0) + d.get("time_jumps", 0)
+                                           + d.get("undecided", 0))
                 tr.status.seq_gaps = d.get("dropouts", 0)
 
     def _send_status(self, t: float) -> None:
@@ -587,10 +604,15 @@ class FlightLoop:
         self.link.send(codec.loop_status_message(mav, self.lstatus))
 
     def _service(self, now: float) -> None:
-        """Wall-clock duties: heartbeat, ground commands, raw-log flush."""
+        """Wall-clock duties: heartbeat, ground commands, raw-log flush, the drivers' events
+        (a head restarted, its clock re-anchored) as STATUSTEXT."""
         summaries = self._texts.due(now)
         if summaries:
             self._send_texts(summaries, SEV_NOTICE)
+        events = getattr(self.reader, "events", None)
+        if events is not None:
+            for text in events():
+                self._text(text, SEV_WARNING)
         if self.link is not None:
             if now >= self._next_hb_wall:
                 critical = self._gyro.silent or self._mag.silent or self._stalled

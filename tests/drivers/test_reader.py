@@ -70,9 +70,12 @@ def _send(writer, heads, s, sent=None):
     """What a head sends for sample ``s`` (``sent``: the faulted one): the sample's frames, then
     its time frame when one is due (its clock, not a faulted timestamp)."""
     sent = s if sent is None else sent
-    writer.send(heads.reading(sent, writer.tick_s, writer.seq_mod, writer.t_mod))
+    first = heads.booting(s)
     rt = heads.time_frame(s, writer.tick_s, writer.seq_mod, writer.full_mod, writer.t_mod)
-    if rt is not None:
+    if first:
+        writer.send_time(rt)
+    writer.send(heads.reading(sent, writer.tick_s, writer.seq_mod, writer.t_mod))
+    if rt is not None and not first:
         writer.send_time(rt)
 
 
