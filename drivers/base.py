@@ -7,8 +7,9 @@ How the pieces fit (python-can's pattern, ``can/bus.py``)::
       │    CanSensorBus    (drivers.can)     python-can frames -> CanFrameDecoder -> RawReading
       │    SerialSensorBus (drivers.serial)  pyserial bytes    -> Deframer        -> RawReading
       └─ for each RawReading: SensorChannel.accept()
-           time unwrapping against the bus time base, time/sequence consistency (dropouts,
-           stale, time jumps), the kind's range check (GyroChannel, MagChannel, SunChannel),
+           sample time from the head's own chain and its time frames (docs/drivers.md,
+           "Sample time"), time/sequence consistency (dropouts, stale, reorders, restarts,
+           undecided), the kind's range check (GyroChannel, MagChannel, SunChannel),
            the mounting rotation into the body frame, the validity flag, the counters
            -> ads.samples.Sample (SI, body frame) in arrival order
 
@@ -682,7 +683,10 @@ CHANNELS: dict[SensorKind, type[SensorChannel]] = {
 # --- The reader ----------------------------------------------------------------------------
 
 class TimeBase:
-    """Puts wrapped sensor times on one mission-time axis shared by every sensor of a bus.
+    """The bus's mission time now (newest accepted time + the reader's clock since), and, for
+    heads that send no time frames only, their wrapped times put on one mission-time axis.
+    Heads with time frames are placed by their own chain (:meth:`SensorChannel.offer`); this
+    prediction then only re-anchors a restarted head's clock.
 
     A wrapped tick count is unwrapped to the value nearest (modulo the wrap) to the bus's
     predicted time: the newest accepted sample time plus the reader's monotonic time elapsed

@@ -152,6 +152,9 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
             rows.append((e.t_s, np.degrees(np.linalg.norm(small_angle_error(q_true[i], e.q_ib))),
                          bool(eclipse[i])))
     t = np.array([r[0] for r in rows])
+    t_all = np.array([e.t_s for e in _estimates(stalled_run)])
+    print(f"\n{len(t_all)} estimates, {len(rows)} with truth; largest gaps (t, dt): "
+          f"{sorted(zip(np.diff(t_all), t_all[:-1]))[-3:]}")
     err = np.array([r[1] for r in rows])
     assert not any(r[2] for r in rows), "the sun is seen throughout this test"
 
@@ -166,10 +169,11 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
     for k, st in enumerate(stalls):
         t_back = st["t_s"] + st["hold_s"]            # sensor time when the loop went on
         after = (t >= t_back + 60.0) & (t < (stalls[k + 1]["t_s"] if k + 1 < len(stalls) else 1e9))
+        between = (t > st["t_s"]) & (t < t_back + 60.0)
         print(f"stall {k + 1}: {st['hold_s']:.0f} s at t = {st['t_s']:.1f} s: error at the stall "
               f"{err_at(st['t_s']):.3f} deg, 60 s after {err_at(t_back + 60.0):.3f} deg, max from "
-              f"then on {err[after].max():.3f} deg; max during catch-up "
-              f"{err[(t > st['t_s']) & (t < t_back + 60.0)].max():.3f} deg")
+              f"then on {err[after].max():.3f} deg; {between.sum()} estimates in between, max "
+              f"{err[between].max() if between.any() else float('nan'):.3f} deg")
         assert after.sum() > 50
         assert err[after].max() < 1.0
         # the silence is the stall itself, no more than a few seconds longer
