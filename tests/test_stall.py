@@ -33,8 +33,9 @@ from tests.test_integration_fly import Ground, _start_fly, _start_sim, _truth
 pytestmark = pytest.mark.slow
 
 SCENARIO = "orbit"
-DURATION_S = 250.0
-STALLS = ((20.0, 30.0), (90.0, 60.0))     # (sensor time at which to stop, wall s stopped)
+DURATION_S = 260.0
+# (sensor time at which to stop, wall s stopped); the second 60 s after the first is over
+STALLS = ((20.0, 30.0), (115.0, 60.0))
 CAN_WRAP_S = (1 << 22) * 1e-5
 
 
@@ -169,12 +170,12 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
     for k, st in enumerate(stalls):
         t_back = st["t_s"] + st["hold_s"]            # sensor time when the loop went on
         after = (t >= t_back + 60.0) & (t < (stalls[k + 1]["t_s"] if k + 1 < len(stalls) else 1e9))
+        assert after.sum() > 50, f"stall {k + 1}: {after.sum()} estimates from 60 s after it"
         between = (t > st["t_s"]) & (t < t_back + 60.0)
         print(f"stall {k + 1}: {st['hold_s']:.0f} s at t = {st['t_s']:.1f} s: error at the stall "
               f"{err_at(st['t_s']):.3f} deg, 60 s after {err_at(t_back + 60.0):.3f} deg, max from "
               f"then on {err[after].max():.3f} deg; {between.sum()} estimates in between, max "
               f"{err[between].max() if between.any() else float('nan'):.3f} deg")
-        assert after.sum() > 50
         assert err[after].max() < 1.0
         # the silence is the stall itself, no more than a few seconds longer
         assert gaps.max() < max(s["hold_s"] for s in stalls) + 5.0

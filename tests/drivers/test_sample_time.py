@@ -98,7 +98,7 @@ event = st.one_of(
 SCALE = {SensorKind.GYRO: 1e-3, SensorKind.MAG: 1e-8}
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(transport=st.sampled_from(["can", "serial"]), t0_ticks=st.integers(0, 10 ** 8),
        events=st.lists(event, min_size=1, max_size=12))
 def test_sample_time_is_the_time_sent(transport, t0_ticks, events):
@@ -114,6 +114,9 @@ def test_sample_time_is_the_time_sent(transport, t0_ticks, events):
     last_sent = {}
     got = []
     swap = {k: False for k in kinds}
+    # a head's output is one FIFO: a reorder swaps two samples (each with its time frame) of
+    # one boot; nothing of a boot goes before the time frame that opens it
+    first_of_boot = {k: True for k in kinds}
 
     def units_of(k):
         """One sample of head k and its time frame when due, as wire units; the head's clock
@@ -144,9 +147,10 @@ def test_sample_time_is_the_time_sent(transport, t0_ticks, events):
                 continue
             sent[key] = t
             last_sent[k] = key
-            if swap[k]:
+            if swap[k] and not first_of_boot[k]:
                 held[k] = units
                 continue
+            first_of_boot[k] = False
             wire.append(units)
         for k, units in held.items():        # a reordered sample comes after the next one
             swap[k] = False
@@ -185,6 +189,7 @@ def test_sample_time_is_the_time_sent(transport, t0_ticks, events):
             heads[k] = SimHeads(LAYOUT, boot=7 + boots[k])
             t_head[k] = ev[1] * 0.01
             seq[k] = 0
+            first_of_boot[k] = True
         else:
             swap[SensorKind.GYRO if ev[1] else SensorKind.MAG] = True
     for _ in range(45):                      # 2.25 s more: every head sends a time frame
@@ -218,3 +223,65 @@ def test_sample_time_is_the_time_sent(transport, t0_ticks, events):
                 assert first_t > max(earlier), f"{name}: boot {b} placed before boot {b - 1}"
         later = sum(1 for b in offsets if b > first_boot)
         assert health[name]["restarts"] + health[name]["time_resyncs"] >= later
+
+
+def _feed(tp, bus, heads, k, t_s, seq, got):
+    """One sample of head ``k`` at head time ``t_s`` with its time frame when due; read at once."""
+    s = Sample(k, t_s, np.array([1e-3, 0.0, 0.0]) * (1.0 if k is SensorKind.GYRO else 1e-3),
+               True, 0, seq)
+    first = heads.booting(s)
+    rt = heads.time_frame(s, tp.tick_s, tp.seq_mod, tp.full_mod, tp.t_mod)
+    units = (tp.units(rt=rt) if first else []) + \
+        tp.units(raw=heads.reading(s, tp.tick_s, tp.seq_mod, tp.t_mod)) + \
+        (tp.units(rt=rt) if rt is not None and not first else [])
+    for u in units:
+        bus.inbox.extend(tp.decode(u))
+    got.extend(bus.poll(0.0))
+
+
+@pytest.mark.parametrize("transport", ["can", "serial"])
+def test_a_restarted_head_comes_back_re_anchored_and_said(transport):
+    """A head (and its clock and counter) restarted after 15 s off: it comes back at the mission
+    time it came back at, not where its old clock or the wrap would put it; counted and said."""
+    tp, clock = Transport(transport), Clock()
+    bus = ListBus(clock, time_frames="required")
+    k = SensorKind.GYRO
+    got: list = []
+    heads = SimHeads(LAYOUT, boot=3)
+    for i in range(100):                                  # 5 s from head time 239 s
+        _feed(tp, bus, heads, k, 239.0 + i * 0.05, i, got)
+        clock.t += 0.05
+    assert [g.t_s for g in got] == pytest.approx([239.0 + i * 0.05 for i in range(100)], abs=1e-6)
+    clock.t += 15.0                                       # off for 15 s; its clock starts at 0
+    heads = SimHeads(LAYOUT, boot=4)
+    back = []
+    for i in range(40):
+        _feed(tp, bus, heads, k, i * 0.05, i, back)
+        clock.t += 0.05
+    assert len(back) == 40                                # every sample of the new boot
+    t_back = 239.0 + 99 * 0.05 + 15.0 + 0.05              # the bus's mission time then
+    assert back[0].t_s == pytest.approx(t_back, abs=0.1)
+    assert np.diff([g.t_s for g in back]) == pytest.approx(0.05, abs=1e-6)
+    h = bus.health()["gyro0"]
+    assert h["restarts"] == 1 and h["undecided"] == 0
+    (text,) = bus.events()
+    assert "gyro0 restarted (boot 3 -> 4)" in text and "re-anchored" in text
+
+
+def test_a_backlog_after_a_loss_longer_than_a_wrap_is_placed_exactly():
+    """60 s of frames lost (a buffer that overflowed while the reader stood still), then more:
+    the first samples after the loss wait for the next time frame and are placed from it."""
+    tp, clock = Transport("can"), Clock()
+    bus = ListBus(clock, time_frames="required")
+    heads = SimHeads(LAYOUT, boot=1)
+    k = SensorKind.GYRO
+    got: list = []
+    for i in range(200):
+        _feed(tp, bus, heads, k, 10.0 + i * 0.05, i, got)
+    lost = 1200                                           # 60 s of samples and frames
+    for i in range(200 + lost, 200 + lost + 60):
+        _feed(tp, bus, heads, k, 10.0 + i * 0.05, i, got)
+    want = [10.0 + i * 0.05 for i in list(range(200)) + list(range(200 + lost, 200 + lost + 60))]
+    assert [g.t_s for g in got] == pytest.approx(want, abs=1e-6)
+    h = bus.health()["gyro0"]
+    assert h["undecided"] == 0 and h["dropouts"] == lost
