@@ -113,7 +113,8 @@ def mission_overrides(scn) -> list[str]:
     return [a for item in out for a in ("--set", item)]
 
 
-def _start_fly(tmp: Path, specs: dict, port: int, extra=(), scenario: str = "pass"):
+def _start_fly(tmp: Path, specs: dict, port: int, extra=(), scenario: str = "pass",
+               new_session: bool = False):
     from ads.sim.scenarios import get_scenario
 
     args = [sys.executable, "-m", "ads", "fly", "--set", f"can.spec={specs['can']}",
@@ -121,7 +122,8 @@ def _start_fly(tmp: Path, specs: dict, port: int, extra=(), scenario: str = "pas
             "--set", f"link.url=udpout:127.0.0.1:{port}",
             *mission_overrides(get_scenario(scenario)), "--idle-exit", "4",
             "--log-dir", str(tmp / "rawlog"), "-v", *extra]
-    return subprocess.Popen(args, stderr=open(tmp / "fly.err", "w"), cwd=tmp)
+    return subprocess.Popen(args, stderr=open(tmp / "fly.err", "w"), cwd=tmp,
+                            start_new_session=new_session)
 
 
 def _truth(tmp: Path):

@@ -68,7 +68,9 @@ def stalled_run(tmp_path_factory):
     port = _free_udp_port()
     ground = TimedGround(port)
     sim, specs = _start_sim(tmp, DURATION_S, 1.0, scenario=SCENARIO)
-    fly = _start_fly(tmp, specs, port, scenario=SCENARIO)
+    # its own session: a stopped process in a process group that another exit leaves orphaned
+    # gets SIGHUP from the kernel (POSIX job control), which is not what is tested here
+    fly = _start_fly(tmp, specs, port, scenario=SCENARIO, new_session=True)
     stalls = []
     try:
         for t_stop, hold_s in STALLS:

@@ -133,10 +133,11 @@ def test_can_with_one_percent_of_frames_malformed(tmp_path):
     per = [d for k, d in health.items() if not k.startswith("bus")]
     print("sensors:", {c: sum(d[c] for d in per) for c in (
         "frames", "samples", "crc_errors", "decode_errors", "unpaired", "dropouts", "time_jumps",
-        "stale", "out_of_range")})
+        "undecided", "stale", "out_of_range", "time_frames", "bad_time_frames")})
     assert sum(d["crc_errors"] + d["decode_errors"] for d in per) > 0
     assert health["bus"]["unknown_id"] > 0
-    assert sum(d["time_jumps"] for d in per) > 0
+    # a jumped timestamp does not chain: held for the next time frame, then counted undecided
+    assert sum(d["time_jumps"] + d["undecided"] for d in per) > 0
 
 
 def _vcan_available(channel="vcan0") -> str | None:
