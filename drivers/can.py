@@ -10,8 +10,12 @@ from drivers.base import SensorBus
 from drivers.codecs.can_frames import CanFrameDecoder
 from drivers.registry import TransportSpec, open_can_bus, parse_spec
 
-#: frames taken per poll before returning what is decoded (keeps one poll bounded)
-MAX_FRAMES_PER_POLL = 1024
+#: frames taken per poll before returning what is decoded (keeps one poll bounded). 200 frames
+#: (100 samples: 3.3 s of the shipped gyro and magnetometer) is about the sensor time of one
+#: 4096-byte serial read (drivers.serial.READ_CHUNK: 160 sun packets, 3.2 s of five heads), so
+#: that after a stall the backlogs of the two transports are read side by side and the flight
+#: loop's reorder window does not see one run ahead of the other by tens of seconds.
+MAX_FRAMES_PER_POLL = 200
 
 
 class CanSensorBus(SensorBus):

@@ -33,9 +33,9 @@ from tests.test_integration_fly import Ground, _start_fly, _start_sim, _truth
 pytestmark = pytest.mark.slow
 
 SCENARIO = "orbit"
-DURATION_S = 260.0
+DURATION_S = 270.0
 # (sensor time at which to stop, wall s stopped); the second 60 s after the first is over
-STALLS = ((20.0, 30.0), (115.0, 60.0))
+STALLS = ((20.0, 30.0), (125.0, 60.0))
 CAN_WRAP_S = (1 << 22) * 1e-5
 
 
@@ -169,30 +169,35 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
     gaps = np.diff(hb)
     print(f"\nlongest HEARTBEAT silence {gaps.max():.1f} s")
     stalls = stalled_run["stalls"]
+    failures = []
     for k, st in enumerate(stalls):
         t_back = st["t_s"] + st["hold_s"]            # sensor time when the loop went on
         after = (t >= t_back + 60.0) & (t < (stalls[k + 1]["t_s"] if k + 1 < len(stalls) else 1e9))
-        assert after.sum() > 50, f"stall {k + 1}: {after.sum()} estimates from 60 s after it"
         between = (t > st["t_s"]) & (t < t_back + 60.0)
         print(f"stall {k + 1}: {st['hold_s']:.0f} s at t = {st['t_s']:.1f} s: error at the stall "
               f"{err_at(st['t_s']):.3f} deg, 60 s after {err_at(t_back + 60.0):.3f} deg, max from "
-              f"then on {err[after].max():.3f} deg; {between.sum()} estimates in between, max "
-              f"{err[between].max() if between.any() else float('nan'):.3f} deg")
-        assert err[after].max() < 1.0
-        # the silence is the stall itself, no more than a few seconds longer
-        assert gaps.max() < max(s["hold_s"] for s in stalls) + 5.0
+              f"then on {err[after].max() if after.any() else float('nan'):.3f} deg "
+              f"({after.sum()} estimates); max in between {err[between].max():.3f} deg")
+        if after.sum() < 100:
+            failures.append(f"stall {k + 1}: only {after.sum()} estimates from 60 s after it")
+        elif err[after].max() >= 1.0:
+            failures.append(f"stall {k + 1}: error {err[after].max():.2f} deg 60 s after")
+    # the silence is the stall itself, no more than a few seconds longer
+    if gaps.max() >= max(s["hold_s"] for s in stalls) + 5.0:
+        failures.append(f"HEARTBEAT silent for {gaps.max():.1f} s")
     # outside the two stalls the HEARTBEAT never went silent for long
     in_stall = np.zeros(len(gaps), bool)
     for st in stalls:
         in_stall |= (hb[1:] >= st["wall0"]) & (hb[:-1] <= st["wall1"])
     print(f"longest HEARTBEAT silence outside the stalls {gaps[~in_stall].max():.2f} s")
-    assert gaps[~in_stall].max() < 3.0
+    if gaps[~in_stall].max() >= 3.0:
+        failures.append(f"HEARTBEAT silent for {gaps[~in_stall].max():.1f} s outside the stalls")
     texts = [m.text for m in g.of("STATUSTEXT")]
     told = [x for x in texts if x.startswith("flight loop did not run for")]
     print("STATUSTEXT:", told)
-    assert len(told) == 2
     held = sorted(float(x.split("for ")[1].split(" s")[0]) for x in told)
-    assert held[0] == pytest.approx(30.0, abs=3.0) and held[1] == pytest.approx(60.0, abs=3.0)
+    if len(held) != 2 or abs(held[0] - 30.0) > 3.0 or abs(held[1] - 60.0) > 3.0:
+        failures.append(f"STATUSTEXT of the stalls: {told}")
     loop = codec.decode(g.of("ADS_LOOP_STATUS")[-1])
     sensors = {}
     for m in g.of("ADS_SENSOR_STATUS"):
@@ -203,4 +208,6 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
     print("per sensor (late, seq gaps, driver errors): " + ", ".join(
         f"{k} {v.late}/{v.seq_gaps}/{v.driver_errors}" for k, v in sorted(sensors.items())))
     # the heads waited on the full links: nothing was lost, so no gyro time had to be bridged
-    assert sensors["gyro0"].driver_errors == 0 and sensors["mag0"].driver_errors == 0
+    if sensors["gyro0"].driver_errors or sensors["mag0"].driver_errors or loop.missed_samples:
+        failures.append("gyro or magnetometer samples lost or refused")
+    assert not failures, failures
