@@ -495,9 +495,16 @@ class SensorChannel:
         if base is not None:                        # unwrap the full-width field (127 days)
             half = rt.full_mod // 2
             ticks = base + (rt.ticks - base + half) % rt.full_mod - half
-        if ref is not None and rt.boot == self._boot:
+        if ref is not None:
             j = self._agrees(ref, ticks, rt.seq, rt.seq_mod, rt.tick_s)
             if j is not None and j >= 0:            # going back in time is a restart
+                if rt.boot != self._boot and self._boot is not None:
+                    # a new boot whose clock and counter go on where the chain is: counted
+                    # and said, nothing to re-anchor (its samples already chain)
+                    h.restarts += 1
+                    self._event(f"{self.config.name} restart b{self._boot}->{rt.boot}: "
+                                f"clock goes on")
+                self._boot = rt.boot
                 self._cand = None
                 if j > 0:
                     self._ref = (ticks, rt.seq, ref[2] + j)
@@ -546,17 +553,15 @@ class SensorChannel:
                 off = last + self._period_s - t_head
             if self._boot is not None and boot != self._boot:
                 h.restarts += 1
-                what = f"restarted (boot {self._boot} -> {boot})"
+                what = f"restart b{self._boot}->{boot}"
             else:
                 h.time_resyncs += 1
-                what = "clock stepped"
-            if True:
-                if off:
-                    what += (f": clock re-anchored, head {t_head:.2f} s = mission "
-                             f"{t_head + off:.2f} s")
-                else:
-                    what += f": clock agrees with mission time at {t_head:.2f} s"
-                self._event(f"{name} {what}")
+                what = "clock step"
+            # one line an event, short enough for a STATUSTEXT (50 characters)
+            if off:
+                self._event(f"{name} {what} re-anchored {off:+.2f} s")
+            else:
+                self._event(f"{name} {what}: clock agrees")
         self._offset_s = off
         self._boot = boot
         seq_u = seq if self._seq_u_last is None else self._seq_u_last + 1

@@ -193,9 +193,9 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
     if gaps[~in_stall].max() >= 3.0:
         failures.append(f"HEARTBEAT silent for {gaps[~in_stall].max():.1f} s outside the stalls")
     texts = [m.text for m in g.of("STATUSTEXT")]
-    told = [x for x in texts if x.startswith("flight loop did not run for")]
+    told = [x for x in texts if x.startswith("loop stalled ")]
     print("STATUSTEXT:", told)
-    held = sorted(float(x.split("for ")[1].split(" s")[0]) for x in told)
+    held = sorted(float(x.split("stalled ")[1].split(" s")[0]) for x in told)
     if len(held) != 2 or abs(held[0] - 30.0) > 3.0 or abs(held[1] - 60.0) > 3.0:
         failures.append(f"STATUSTEXT of the stalls: {told}")
     loop = codec.decode(g.of("ADS_LOOP_STATUS")[-1])

@@ -457,8 +457,8 @@ class FlightLoop:
         self.longest_loop_gap_s = max(self.longest_loop_gap_s, gap_s)
         if self._last_rx_wall == self._last_rx_wall:
             self._last_rx_wall += gap_s   # nothing could be read meanwhile: not sensor silence
-        self._text(f"flight loop did not run for {gap_s:.1f} s (process stopped or starved); "
-                   f"catching up on buffered samples", SEV_CRITICAL)
+        # STATUSTEXT carries 50 characters
+        self._text(f"loop stalled {gap_s:.1f} s: catching up", SEV_CRITICAL)
 
     def _on_stall(self, now: float, idle_s: float) -> None:
         """No sample at all for the wall watchdog: sensor time has stopped."""

@@ -265,7 +265,7 @@ def test_a_restarted_head_comes_back_re_anchored_and_said(transport):
     h = bus.health()["gyro0"]
     assert h["restarts"] == 1 and h["undecided"] == 0
     (text,) = bus.events()
-    assert "gyro0 restarted (boot 3 -> 4)" in text and "re-anchored" in text
+    assert text.startswith("gyro0 restart b3->4 re-anchored +") and len(text) <= 50
 
 
 def test_a_backlog_after_a_loss_longer_than_a_wrap_is_placed_exactly():
