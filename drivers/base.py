@@ -413,7 +413,12 @@ class SensorChannel:
         return () if s is None else (s,)
 
     # --- time from the head's own chain and its time frames ---------------------------------
-    def _chain(self, ref: tuple, raw: RawReading) -> tuple[int, int] | None:
+    #: how far back (samples) a sample may be placed behind its head's newest: a reorder of a
+    #: head's own output (CAN transmit buffers of different priority) is a few samples at most
+    MAX_REORDER = 4
+
+    def _chain(self, ref: tuple, raw: RawReading, max_back: int = MAX_REORDER
+               ) -> tuple[int, int] | None:
         """``(head ticks, sample steps)`` of ``raw`` placed from ``ref`` (ticks, seq, ...), or
         None when its narrow time and its sequence counter do not agree on one placement.
 
@@ -422,7 +427,8 @@ class SensorChannel:
         modulo the counter's wrap. A gap of a whole number of time wraps changes ``j`` by a
         non-multiple of the counter's wrap (CAN: 838.86 gyro periods per wrap, 256 per counter
         wrap; the first alias is 625 wraps, 7.3 h) so it is refused, not placed a wrap off.
-        Backward (a reordered older sample): the same, within half a time and counter wrap.
+        Backward (a reordered older sample): the same, up to ``max_back`` samples (held
+        samples judged against the time frame that came after them: half the counter's wrap).
         Steps 0: the same sample as the reference (the sample a time frame follows).
         """
         W, m = raw.t_mod, raw.seq_mod
@@ -438,7 +444,8 @@ class SensorChannel:
             return r_ticks + d, j
         b = W - d
         jb = round(b / p)
-        if 1 <= jb < m // 2 and 2 * b <= W and abs(b - jb * p) <= tol and jb == (r_seq - raw.seq) % m:
+        if 1 <= jb <= min(max_back, m // 2 - 1) and 2 * b <= W and abs(b - jb * p) <= tol \
+                and jb == (r_seq - raw.seq) % m:
             return r_ticks - b, -jb
         return None
 
@@ -523,7 +530,7 @@ class SensorChannel:
         # a held sample that agrees with the new frame and not with the old chain confirms it
         # (at start-up and after a restart: the sample the frame follows is already held)
         for raw in self._pending:
-            if self._chain(cand, raw) is not None and \
+            if self._chain(cand, raw, raw.seq_mod // 2) is not None and \
                     (ref is None or self._chain(ref, raw) is None):
                 return self._confirm(tb)
         return ()
@@ -548,6 +555,12 @@ class SensorChannel:
             pred = tb.predicted()
             if abs(pred - t_head) > tb.max_skew_s:
                 off = pred - t_head
+            # heads that restarted together (one unit, one boot counter) share one offset, so
+            # that their samples stay in step with each other
+            known = tb.boot_offsets.get(boot)
+            if known is not None and tb.clock() - known[1] <= tb.shared_boot_s \
+                    and abs(t_head + known[0] - pred) <= tb.shared_boot_s:
+                off = known[0]
             last = h.last_t_s
             if last == last and t_head + off <= last:
                 off = last + self._period_s - t_head
@@ -562,6 +575,8 @@ class SensorChannel:
                 self._event(f"{name} {what} re-anchored {off:+.2f} s")
             else:
                 self._event(f"{name} {what}: clock agrees")
+        if not first:
+            tb.boot_offsets[boot] = (off, tb.clock())
         self._offset_s = off
         self._boot = boot
         seq_u = seq if self._seq_u_last is None else self._seq_u_last + 1
@@ -590,7 +605,7 @@ class SensorChannel:
             if (raw.seq, raw.t_ticks) in self._recent:
                 self.health.stale += 1
                 continue
-            placed = self._chain(self._ref, raw)
+            placed = self._chain(self._ref, raw, raw.seq_mod // 2)
             if placed is None:
                 self.health.undecided += 1
                 continue
@@ -706,9 +721,17 @@ class TimeBase:
     heads' clocks); a single sensor whose clock is off while the others agree never is.
     """
 
+    #: a restart within this long (wall s) of another head's with the same boot counter, whose
+    #: offset puts it within this long of the predicted time, takes that offset
+    shared_boot_s = 10.0
+
     def __init__(self, t0_s: float = 0.0, clock: Callable[[], float] = time.monotonic,
                  max_skew_s: float = 1.0, quiet_s: float = 2.0):
         self._clock = clock
+        self.clock = clock
+        #: boot counter -> (offset s, reader clock) of the last re-anchor with it; shared by
+        #: the buses of a SensorGroup
+        self.boot_offsets: dict[int, tuple[float, float]] = {}
         self.t_ref_s = float(t0_s)
         self._wall_ref = None
         self.max_skew_s = max_skew_s
@@ -947,6 +970,9 @@ class SensorGroup:
         self._clock = clock
         self.layout = self.buses[0].layout
         self.channel_info = " + ".join(b.channel_info for b in self.buses)
+        shared: dict = {}
+        for b in self.buses:               # one unit's heads on two transports restart together
+            b.timebase.boot_offsets = shared
 
     def poll(self, timeout_s: float | None = 0.0) -> list[Sample]:
         """As :meth:`SensorBus.poll`, over every member."""
