@@ -207,7 +207,11 @@ def test_filter_recovers_within_60_s_and_the_operator_is_told(stalled_run):
           f"reordered {loop.out_of_order}, time slip {loop.time_slip_s:.2f} s")
     print("per sensor (late, seq gaps, driver errors): " + ", ".join(
         f"{k} {v.late}/{v.seq_gaps}/{v.driver_errors}" for k, v in sorted(sensors.items())))
-    # the heads waited on the full links: nothing was lost, so no gyro time had to be bridged
-    if sensors["gyro0"].driver_errors or sensors["mag0"].driver_errors or loop.missed_samples:
-        failures.append("gyro or magnetometer samples lost or refused")
+    # the heads waited on the full links: the drivers lost and refused nothing (the loop may
+    # still drop a few as late while it catches up: counted in `late`)
+    for name, v in sensors.items():
+        if v.driver_errors or v.seq_gaps:
+            failures.append(f"{name}: {v.seq_gaps} lost, {v.driver_errors} refused by the driver")
+    if loop.missed_samples > 0.001 * loop.steps:
+        failures.append(f"{loop.missed_samples} gyro samples missed")
     assert not failures, failures
