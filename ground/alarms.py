@@ -30,7 +30,9 @@ Signals (units in the names):
 * ``filter.sun_valid`` (0/1), ``filter.resets``, ``filter.cmd_rejected``
 * ``sensor.<kind><id>.age_s``, ``sensor.<kind><id>.silent`` (0/1)
 * ``loop.time_slip_s``, ``loop.cpu_load``, ``loop.latency_max_s``, ``loop.missed_samples``
-* ``link.loss_pct``, ``link.rate_hz``, ``link.crc_errors``, ``link.forged``, ``link.unsigned``
+* ``link.loss_pct``, ``link.rate_hz``, ``link.crc_errors``, ``link.forged``, ``link.unsigned``,
+  ``link.refused`` (messages refused by the range checks, cumulative)
+* ``record.failed`` (0/1): the ``.tlog`` could not be written and recording has stopped
 """
 
 from __future__ import annotations
@@ -166,7 +168,7 @@ def link_signals(snap) -> dict[str, float]:
     """Alarm signals from a :class:`ground.linkstats.LinkSnapshot`."""
     return {"link.loss_pct": snap.loss_pct, "link.rate_hz": snap.rate_hz,
             "link.crc_errors": float(snap.crc_errors), "link.forged": float(snap.forged),
-            "link.unsigned": float(snap.unsigned)}
+            "link.unsigned": float(snap.unsigned), "link.refused": float(snap.refused)}
 
 
 @dataclass

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ground.alarms import AlarmTable, link_signals, signals_from
-from ground.decode import DecodeError, decode, onboard_time_s
+from ground.decode import LIMITS, DecodeError, Limits, RangeError, check, decode, onboard_time_s
 from ground.linkstats import LinkStats
 from ground.receiver import LinkEvent, Packet, PacketKind
 from ground.recorder import tlog_time_s
@@ -56,8 +56,11 @@ class Pipeline:
     stats: LinkStats = field(default_factory=LinkStats)
     link_report_s: float = 1.0
     bad_report_s: float = 10.0
+    limits: Limits = LIMITS
     decoded: int = 0                 # messages of the dialect received (OK packets)
     undecodable: int = 0
+    refused: dict = field(default_factory=dict)   # "MESSAGE.field" -> messages refused
+    record_failed_s: float | None = None          # receive time the .tlog stopped being written
     alarm_events: list = field(default_factory=list)
     _next_report_s: float | None = None
     _bad_since_report: dict = field(default_factory=dict)
@@ -67,6 +70,8 @@ class Pipeline:
     def handle_packet(self, p: Packet) -> None:
         if self.recorder is not None and p.recordable:
             self.recorder.write(p.raw, p.recv_time_s)
+            if self.recorder.failed is not None and self.record_failed_s is None:
+                self._record_failed(p.recv_time_s)
         # Every other sink sees the receive time as the .tlog keeps it (4 us steps, pymavlink's
         # arithmetic), so replaying the .tlog gives them the very same times as live (a time
         # read from the .tlog is left as it is).
@@ -94,10 +99,15 @@ class Pipeline:
                 if self.view is not None:
                     self.view.log_event("link", f"cannot decode: {exc}", "WARN", t)
             return
+        t_on = onboard_time_s(msg)
+        try:
+            check(name, d, t_on, self.limits)
+        except RangeError as exc:
+            self._refuse(exc, t)
+            return
         self.decoded += 1
         if d is None:
             return
-        t_on = onboard_time_s(msg)
         if self.view is not None:
             self.view.handle_decoded(name, d, t_on, t)
         if self.exporter is not None:
@@ -106,6 +116,41 @@ class Pipeline:
             sig = signals_from(name, d)
             if sig:
                 self._alarm_events(self.alarms.evaluate(sig, t_on if t_on is not None else t, t, t_on))
+
+    def _refuse(self, exc: RangeError, t: float) -> None:
+        """A message with a field out of range: counted per field, the first of each field said
+        at once (log and view), then in the 10 s bad-packet summary; never shown."""
+        self.stats.refused += 1
+        n = self.refused[exc.field] = self.refused.get(exc.field, 0) + 1
+        if n == 1:
+            text = f"refused: {exc}"[:300]
+            log.warning(text)
+            if self.view is not None:
+                self.view.log_event("link", text, "WARN", t)
+        else:
+            self._bad_since_report["refused"] = self._bad_since_report.get("refused", 0) + 1
+
+    def _record_failed(self, t: float) -> None:
+        """The recorder could not write: say so everywhere, once (the station exits non-zero)."""
+        self.record_failed_s = t
+        rec = self.recorder
+        err = rec.failed
+        text = (f"tlog {rec.path} write failed ({getattr(err, 'strerror', None) or err}): "
+                f"recording STOPPED, {rec.not_recorded} packets lost so far")
+        log.critical(text)
+        if self.view is not None:
+            self.view.log_event("alarms", text, "CRITICAL", t)
+        if self.alarms is not None:
+            self._alarm_events(self.alarms.evaluate({"record.failed": 1.0}, t, t, None))
+
+    def tick(self, t: float | None = None) -> None:
+        """From the receive loop, also when idle: the recorder writes what has waited long
+        enough, and a write that fails there is reported at once (``t``: now, UNIX s)."""
+        if self.recorder is None:
+            return
+        self.recorder.tick()
+        if self.recorder.failed is not None and self.record_failed_s is None:
+            self._record_failed(self.stats.last_recv_s if t is None else t)
 
     def _bad_packet(self, p: Packet) -> None:
         """Say so, without flooding: the first of each kind at once, then a count every 10 s.
@@ -148,7 +193,10 @@ class Pipeline:
         if self.exporter is not None:
             self.exporter.log_link(snap)
         if self.alarms is not None:
-            self._alarm_events(self.alarms.evaluate(link_signals(snap), t, t, None))
+            sig = link_signals(snap)
+            if self.recorder is not None:
+                sig["record.failed"] = float(self.recorder.failed is not None)
+            self._alarm_events(self.alarms.evaluate(sig, t, t, None))
 
     def handle_link_event(self, ev: LinkEvent) -> None:
         # A silence before the first packet (the station started before the spacecraft came
@@ -183,6 +231,10 @@ class Pipeline:
             self.view.close()
         if self.recorder is not None:
             self.recorder.close()
+            if self.recorder.failed is not None and self.record_failed_s is None:
+                self.record_failed_s = self.stats.last_recv_s
+                log.critical("tlog %s write failed at close (%s): the recording is incomplete",
+                             self.recorder.path, self.recorder.failed)
 
 
 # -- Rerun sinks -----------------------------------------------------------------------------
@@ -364,7 +416,7 @@ class GroundStation:
                 for ev in events:
                     self.pipeline.handle_link_event(ev)
                 if rec is not None:
-                    rec.tick()
+                    self.pipeline.tick()
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)

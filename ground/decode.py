@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ads.config import SUITE_DEFAULT
 from ads.telemetry import codec
 
 ATT = slice(0, 3)
@@ -64,7 +65,8 @@ def nis_bounds(dof: int) -> tuple[float, float]:
 
 
 def onboard_time_s(msg) -> float | None:
-    """Onboard (mission) time of a message in s, from ``time_usec`` or ``time_boot_ms``; None if neither."""
+    """Onboard (mission) time of a message in s, from ``time_usec`` or ``time_boot_ms``; None if
+    neither. Not range-checked: :func:`check` does that."""
     d = msg.__dict__
     if "time_usec" in d:
         return d["time_usec"] * 1.0e-6
@@ -160,3 +162,122 @@ def decode(msg):
         return codec.decode(msg)
     except (KeyError, ValueError, IndexError) as exc:
         raise DecodeError(f"{name}: {exc!r}") from None
+
+
+# -- range checks ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Limits:
+    """The ranges a field from the link must be in before the ground shows it, exports it or
+    alarms on it (STYLE: everything from outside is checked where it enters). A field outside
+    them refuses its whole message (counted by :class:`ground.app.Pipeline`, never shown); the
+    frame is still recorded in the ``.tlog``, which keeps what arrived.
+
+    Fields the dialect marks NaN as "not available" may be NaN; infinities never pass.
+    """
+
+    onboard_time_max_s: float = 10 * 365.25 * 86400.0     # mission time, s (ten years)
+    rate_max_rad_s: float = SUITE_DEFAULT.gyro.range_rad_s  # the gyro's range (34.9 rad/s)
+    field_max_T: float = SUITE_DEFAULT.mag.range_T          # the magnetometer's range (800 uT)
+    unit_tol: float = 0.05        # |norm - 1| of a quaternion or a unit vector (float32 on the wire)
+    sigma_att_max_rad: float = 2.0 * math.pi
+    cov_abs_max: float = 1.0e6    # any covariance entry (rad^2, (rad/s)^2)
+    nis_max: float = 1.0e12
+    q_dy_max: float = 1.0e6       # rad^2/s^3
+    age_max_s: float = 10 * 365.25 * 86400.0
+    time_slip_max_s: float = 10 * 365.25 * 86400.0
+    speed_max: float = 1.0e6      # simulation speed factor
+    cpu_load_max: float = 1.0e3   # fraction of one core
+    latency_max_s: float = 1.0e4
+
+
+LIMITS = Limits()
+
+
+class RangeError(ValueError):
+    """A field outside :class:`Limits`: ``field`` names it (``ADS_ESTIMATE.omega_B``), ``value``
+    is what came."""
+
+    def __init__(self, field: str, value) -> None:
+        self.field = field
+        self.value = value
+        super().__init__(f"{field} = {value!r} out of range")
+
+
+def _scalar(name: str, x, lo: float, hi: float, nan_ok: bool = True) -> None:
+    x = float(x)
+    if math.isnan(x):
+        if not nan_ok:
+            raise RangeError(name, x)
+        return
+    if not lo <= x <= hi:          # also catches +-inf
+        raise RangeError(name, x)
+
+
+def _each(name: str, v, lo: float, hi: float, nan_ok: bool = True) -> None:
+    a = np.asarray(v, dtype=float)
+    bad = np.isinf(a) | (a < lo) | (a > hi)
+    if not nan_ok:
+        bad |= np.isnan(a)
+    if bad.any():
+        raise RangeError(name, a.tolist())
+
+
+def _norm(name: str, v, lo: float, hi: float) -> None:
+    """All NaN (not available), or finite with a norm in [lo, hi]."""
+    a = np.asarray(v, dtype=float)
+    if np.isnan(a).all():
+        return
+    n = float(np.linalg.norm(a)) if np.isfinite(a).all() else math.nan
+    if not lo <= n <= hi:
+        raise RangeError(name, a.tolist())
+
+
+def _unit(name: str, v, lim: Limits) -> None:
+    _norm(name, v, 1.0 - lim.unit_tol, 1.0 + lim.unit_tol)
+
+
+def check(name: str, d, onboard_s: float | None, lim: Limits = LIMITS) -> None:
+    """Raise :class:`RangeError` if the onboard time or a field of the decoded message ``d``
+    (what :func:`decode` returned for message ``name``) is outside ``lim``."""
+    if onboard_s is not None:
+        _scalar(f"{name}.time", onboard_s, 0.0, lim.onboard_time_max_s, nan_ok=False)
+    if d is None:
+        return
+    w = lim.rate_max_rad_s
+    if isinstance(d, codec.EstimateMsg):
+        _unit(f"{name}.q", d.q_ib, lim)
+        _each(f"{name}.omega_b", d.omega_B, -w, w)
+        _each(f"{name}.bias_b", d.bias_B, -w, w)
+        _each(f"{name}.domega_b", d.domega_B, -w, w)
+        _each(f"{name}.sigma_att", d.sigma_att, 0.0, lim.sigma_att_max_rad)
+        _scalar(f"{name}.nis", d.nis, 0.0, lim.nis_max)
+    elif isinstance(d, codec.CovarianceMsg):
+        _each(f"{name}.p_upper", d.P, -lim.cov_abs_max, lim.cov_abs_max)
+        _each(f"{name}.p_upper (diagonal)", np.diag(d.P), 0.0, lim.cov_abs_max)
+    elif isinstance(d, codec.VectorsMsg):
+        _unit(f"{name}.sun_b", d.sun_B, lim)
+        _unit(f"{name}.sun_i", d.sun_I, lim)
+        _norm(f"{name}.mag_b", d.mag_B, 0.0, lim.field_max_T)
+        _norm(f"{name}.mag_i", d.mag_I, 0.0, lim.field_max_T)
+        _scalar(f"{name}.sun_age", d.sun_age_s, 0.0, lim.age_max_s)
+        _scalar(f"{name}.mag_age", d.mag_age_s, 0.0, lim.age_max_s)
+    elif isinstance(d, codec.FilterStatus):
+        _scalar(f"{name}.nis", d.nis, 0.0, lim.nis_max)
+        _scalar(f"{name}.q_dy", d.q_dy, 0.0, lim.q_dy_max)
+    elif isinstance(d, codec.SensorStatus):
+        _scalar(f"{name}.age", d.age_s, 0.0, lim.age_max_s)
+    elif isinstance(d, codec.LoopStatus):
+        _scalar(f"{name}.time_slip", d.time_slip_s, -lim.time_slip_max_s, lim.time_slip_max_s)
+        _scalar(f"{name}.speed", d.speed, 0.0, lim.speed_max)
+        _scalar(f"{name}.cpu_load", d.cpu_load, 0.0, lim.cpu_load_max)
+        _scalar(f"{name}.latency_max", d.latency_max_s, 0.0, lim.latency_max_s)
+    elif isinstance(d, Attitude):
+        _unit(f"{name}.q", d.q_ib, lim)
+        _each(f"{name}.rates", d.omega_B, -w, w)
+        if d.P_att is not None:
+            _each(f"{name}.covariance", d.P_att, -lim.cov_abs_max, lim.cov_abs_max, nan_ok=False)
+    elif isinstance(d, Imu):
+        _each(f"{name}.mag", d.mag_B, -lim.field_max_T, lim.field_max_T)
+        _each(f"{name}.gyro", d.gyro_B, -w, w)
+    elif isinstance(d, StatusText):
+        _scalar(f"{name}.severity", d.severity, 0, 7, nan_ok=False)

@@ -107,6 +107,8 @@ _COLUMN_RULES: tuple[tuple[str, str, str, str], ...] = (
     ("link.bytes_per_s", "By/s", "", "bytes per second, 10 s window"),
     ("link.loss_pct*", "%", "", "packet loss from sequence numbers (window / since start)"),
     ("link.junk_bytes", "By", "", "bytes that were not MAVLink frames"),
+    ("link.refused", "1", "", "messages refused by the ground's range checks, since start"),
+    ("link.seq_jumps", "1", "", "sequence jumps of 128 or more (restart, long burst), since start"),
     ("link.*", "1", "", "count since start (link statistics)"),
     ("imu.mag_B_[xyz]", "T", "body", "measured magnetic field (HIGHRES_IMU)"),
     ("imu.gyro_B_[xyz]", "rad/s", "body", "measured body rate (HIGHRES_IMU)"),

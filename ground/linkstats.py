@@ -3,13 +3,19 @@
 Pure bookkeeping driven by packet receive times (no clock), so replaying a ``.tlog`` gives the
 same numbers as the live pass did.
 
-Loss: every MAVLink sender numbers its packets 0..255 per (system, component). A jump from the
-expected number to a later one counts the skipped numbers as lost (as mavutil's
-``packet_loss``); a number that is *behind* the expected one by less than half the ring (128) is
-a duplicate or a reordered packet (counted ``out_of_order``, not as loss: UDP may reorder). A gap
-longer than 255 packets cannot be seen in an 8-bit counter; an outage of more than a ring is
-reported by the receiver as a lost link instead. Only decoded frames (and well-framed unknown
-ones) advance the sequence: a corrupted or forged frame's header cannot be trusted.
+Loss: every MAVLink sender numbers its packets 0..255 per (system, component). The loss is
+counted exactly as pymavlink counts it (``mavutil.mavfile.post_message``, which ``mavloss.py``
+reports): for each decoded packet of a sender after its first, ``(seq - (last_seq + 1)) % 256``
+packets are lost. So a burst of 128 or more lost packets counts in full, the wrap from 255 to 0
+is no loss, and a restarted sender (its numbers begin again at 0) counts the jump to its new
+numbers; a duplicate or a reordered packet counts as 255 or so lost, as it does in pymavlink (UDP
+on one host does not reorder; a jump of 128 or more is also counted in ``seq_jumps`` so that the
+operator can tell a long burst, a restart or a reorder from ordinary loss). A gap longer than 255
+packets cannot be seen in an 8-bit counter; an outage that long is reported by the receiver as a
+lost link instead. As in pymavlink, only decoded frames count: not a corrupted, forged or
+unsigned frame (its header cannot be trusted), not a frame of a message the dialect does not
+know, and not the frames of a 3DR radio (system ``'3'``, component ``'D'``), which number their
+own packets.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from ground.receiver import Packet, PacketKind
+
+RADIO = (ord("3"), ord("D"))   # a 3DR/SiK radio's own packets (mavutil's radio_tuple)
 
 
 @dataclass(frozen=True)
@@ -31,11 +39,12 @@ class LinkSnapshot:
     loss_pct_total: float     # same since start, %
     received: int             # decoded (OK) packets since start
     lost: int                 # packets missing from sequence numbers since start
-    out_of_order: int
+    seq_jumps: int            # sequence jumps of 128 or more (counted in lost as well)
     crc_errors: int
     forged: int               # signed, signature did not verify
     unsigned: int             # unsigned while a key is set
     unknown: int              # message id not in the dialect
+    refused: int              # decoded, but a field out of range (ground.decode.Limits)
     junk_bytes: int           # bytes outside any frame
     sources: int              # distinct (system, component) senders seen
 
@@ -53,11 +62,12 @@ class LinkStats:
     window_s: float = 10.0
     received: int = 0
     lost: int = 0
-    out_of_order: int = 0
+    seq_jumps: int = 0
     counts: dict = field(default_factory=lambda: {k: 0 for k in PacketKind})
     junk_bytes: int = 0
+    refused: int = 0              # messages refused by the range checks (counted by the caller)
     last_recv_s: float = 0.0      # receive time of the latest packet (UNIX s)
-    _next_seq: dict = field(default_factory=dict)
+    _last_seq: dict = field(default_factory=dict)   # (sysid, compid) -> last sequence number
     # (t, received, lost, bytes) per packet inside the window
     _recent: deque = field(default_factory=deque)
     _win_rx: int = 0
@@ -72,20 +82,16 @@ class LinkStats:
         rx = 0
         if p.kind is PacketKind.JUNK:
             self.junk_bytes += len(p.raw)
-        if p.kind in (PacketKind.OK, PacketKind.UNKNOWN) and p.seq >= 0:
+        if p.kind is PacketKind.OK and p.seq >= 0:
+            rx = 1
             src = (p.sysid, p.compid)
-            expected = self._next_seq.get(src)
-            if expected is not None:
-                diff = (p.seq - expected) % 256
-                if diff >= 128:           # behind: duplicate or reordered
-                    self.out_of_order += 1
-                else:
-                    lost = diff
-                    self._next_seq[src] = (p.seq + 1) % 256
-            else:
-                self._next_seq[src] = (p.seq + 1) % 256
-            if p.kind is PacketKind.OK:
-                rx = 1
+            if src != RADIO:
+                last = self._last_seq.get(src)
+                if last is not None:
+                    lost = (p.seq - (last + 1)) % 256
+                    if lost >= 128:
+                        self.seq_jumps += 1
+                self._last_seq[src] = p.seq
         self.received += rx
         self.lost += lost
         self._recent.append((p.recv_time_s, rx, lost, len(p.raw)))
@@ -120,11 +126,12 @@ class LinkStats:
             loss_pct_total=100.0 * self.lost / total if total else 0.0,
             received=self.received,
             lost=self.lost,
-            out_of_order=self.out_of_order,
+            seq_jumps=self.seq_jumps,
             crc_errors=c[PacketKind.CRC],
             forged=c[PacketKind.FORGED],
             unsigned=c[PacketKind.UNSIGNED],
             unknown=c[PacketKind.UNKNOWN],
+            refused=self.refused,
             junk_bytes=self.junk_bytes,
-            sources=len(self._next_seq),
+            sources=len(self._last_seq),
         )

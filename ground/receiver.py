@@ -145,23 +145,76 @@ def header_fields(raw: bytes) -> tuple[int, int, int, bool]:
     return -1, -1, -1, False
 
 
-def classify(msg, raw: bytes, recv_time_s: float) -> Packet:
-    """Wrap one pymavlink parser result as a :class:`Packet` with its kind."""
+def classify(msg, raw: bytes, recv_time_s: float, mav=None) -> Packet:
+    """Wrap one pymavlink parser result as a :class:`Packet` with its kind.
+
+    ``mav``: the parser that produced ``msg``. When it holds a signing key, a frame whose message
+    id the dialect does not know (pymavlink returns those before it looks at the signature) must
+    carry a signature that verifies too (:func:`_check_signature`): unsigned it is UNSIGNED,
+    badly signed FORGED, so that a signed link records signed packets only.
+    """
     seq, sysid, compid, signed = header_fields(raw)
     mtype = msg.get_type()
     if mtype == "BAD_DATA":
         reason = getattr(msg, "reason", "")
         if reason == "Invalid signature":
             kind = PacketKind.FORGED if signed else PacketKind.UNSIGNED
-        elif reason == "Bad prefix" or seq < 0:
+        elif reason in ("Bad prefix", TRUNCATED) or seq < 0:
             kind = PacketKind.JUNK
         else:
             kind = PacketKind.CRC
     elif mtype.startswith("UNKNOWN_"):
         kind = PacketKind.UNKNOWN
+        if mav is not None and mav.signing.secret_key is not None:
+            if not signed:
+                kind = PacketKind.UNSIGNED
+            elif not mav.check_signature(bytearray(raw), sysid, compid):
+                kind = PacketKind.FORGED
     else:
         kind = PacketKind.OK
     return Packet(msg, bytes(raw), recv_time_s, kind, seq, sysid, compid, signed)
+
+
+TRUNCATED = "Truncated datagram"
+
+
+class _Truncated:
+    """Bytes left in the parser at the end of a datagram: the start of a frame that the datagram
+    does not complete (classified JUNK). Shaped like pymavlink's ``MAVLink_bad_data``."""
+
+    __slots__ = ("data", "reason")
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.reason = TRUNCATED
+
+    def get_type(self) -> str:
+        return "BAD_DATA"
+
+
+def _reset_parser(mav) -> bytes:
+    """Empty pymavlink's parse buffer; returns the bytes that were waiting in it."""
+    left = bytes(mav.buf[mav.buf_index:])
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = 6 + 2          # HEADER_LEN_V1 + 2: what the parser starts with
+    mav.have_prefix_error = False
+    return left
+
+
+def parse_datagram(mav, data: bytes) -> list:
+    """The frames of one datagram, parsed on their own: pymavlink's parser keeps the bytes of an
+    incomplete frame for the next call, so a datagram that ends inside a frame (a truncated
+    packet, a header with a false length) would swallow the start of the next datagram, genuine
+    frames included. MAVLink over UDP sends whole frames per datagram (mavutil does), so the
+    parser is emptied before and after each one; what is left over comes back as one
+    :class:`_Truncated` result (classified JUNK, counted, never recorded)."""
+    _reset_parser(mav)
+    out = list(mav.parse_buffer(data) or [])
+    left = _reset_parser(mav)
+    if left:
+        out.append(_Truncated(left))
+    return out
 
 
 def _raw_bytes(msg) -> bytes:
@@ -211,6 +264,7 @@ class Receiver:
         self.clock = clock
         self.conn = None
         self._stream = False
+        self._datagrams = False
         self.lost = False
         self.reconnects = 0
         self._last_rx_s: float | None = None   # set at the first poll: silence counts from then
@@ -235,6 +289,7 @@ class Receiver:
             _enlarge_receive_buffer(conn.port)
         self.conn = conn
         self._stream = isinstance(conn, mavutil.mavtcp)
+        self._datagrams = isinstance(conn, mavutil.mavudp)
         if not first:
             log.info("link %s reopened", self.link)
 
@@ -301,11 +356,15 @@ class Receiver:
             self._retry_at_s = now + self._backoff_s
             return packets, events
         t = self.clock()
+        mav = self.conn.mav
         for data in chunks:
             if data:
-                for m in self.conn.mav.parse_buffer(data) or []:
-                    packets.append(classify(m, _raw_bytes(m), t))
-        if packets:
+                frames = parse_datagram(mav, data) if self._datagrams else (mav.parse_buffer(data) or [])
+                for m in frames:
+                    packets.append(classify(m, _raw_bytes(m), t, mav))
+        # Only frames that count as the spacecraft's (recordable: decoded, and verified when a
+        # key is set) keep the link alive: junk or unsigned packets must not hide a lost link.
+        if any(p.recordable for p in packets):
             now = packets[-1].recv_time_s
             if self.lost:
                 gap = now - self._last_rx_s

@@ -13,10 +13,18 @@ the packets of the last ``flush_interval_s`` (0.5 s by default; the requirement 
 file never ends inside a record, because a record is never split across two writes. Data the
 kernel has accepted survives the process; ``fsync_interval_s`` additionally forces it to the disk
 now and then against a power cut (off by default: it costs milliseconds on an SD card).
+
+Storage errors (a full disk, a medium gone, ``/dev/full``): the first failed write stops the
+recording for good. The records that write held and every later one are counted in
+``not_recorded`` and dropped, never kept in memory, and ``failed`` holds the error; the file keeps
+what the kernel accepted before. The caller (``ground.app.Pipeline``) says so loudly and the
+station exits non-zero. A retry is not attempted: a disk that fills once is full for the rest of
+the pass, and a recording with a hole in it would pass for a whole one.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import struct
@@ -76,12 +84,24 @@ class TlogWriter:
         self.bytes = 0            # bytes written to the kernel
         self.flushes = 0
         self.write_errors = 0
+        self.not_recorded = 0     # records dropped because the file could not be written
+        self.failed: OSError | None = None   # the error that stopped the recording
+        self._pending = 0         # records in the buffer
+
+    @property
+    def recorded(self) -> int:
+        """Records handed to the kernel (on disk, or in the page cache)."""
+        return self.packets - self.not_recorded - self._pending
 
     def write(self, raw: bytes, recv_time_s: float) -> None:
         """Queue one packet (its raw bytes, received at UNIX time ``recv_time_s``)."""
+        self.packets += 1
+        if self.failed is not None:
+            self.not_recorded += 1
+            return
         self._buf += _TS.pack(tlog_timestamp_us(recv_time_s))
         self._buf += raw
-        self.packets += 1
+        self._pending += 1
         if self._oldest_s is None:
             self._oldest_s = time.monotonic()
         elif time.monotonic() - self._oldest_s >= self.flush_interval_s:
@@ -96,22 +116,35 @@ class TlogWriter:
         """Hand every queued record to the kernel now (one write of whole records)."""
         if self._buf:
             data = bytes(self._buf)
+            view = memoryview(data)
             try:
-                view = memoryview(data)
                 while view:            # a regular file takes it all; loop only for safety
                     n = self._f.write(view)
                     view = view[n:]
                 self.bytes += len(data)
                 self.flushes += 1
-                self._buf.clear()
-            except OSError as exc:     # disk full, medium gone: keep the records, say so
+            except OSError as exc:     # disk full, medium gone: stop recording (module docstring)
                 self.write_errors += 1
-                log.error("tlog %s write failed (%s); %d bytes kept in memory", self.path, exc,
-                          len(self._buf))
+                self.bytes += len(data) - len(view)
+                self.not_recorded += self._pending
+                self.failed = exc
+                log.error("tlog %s: write failed (%s); recording stopped, %d records lost",
+                          self.path, exc.strerror or exc, self._pending)
+            self._buf.clear()
+            self._pending = 0
         self._oldest_s = None
-        if self.fsync_interval_s is not None and \
+        if self.failed is None and self.fsync_interval_s is not None and \
                 time.monotonic() - self._last_fsync_s >= self.fsync_interval_s:
-            os.fsync(self._f.fileno())
+            try:
+                os.fsync(self._f.fileno())
+            except OSError as exc:
+                if exc.errno == errno.EINVAL:
+                    self.fsync_interval_s = None
+                    return
+                self.write_errors += 1
+                self.failed = exc
+                log.error("tlog %s: fsync failed (%s); recording stopped", self.path,
+                          exc.strerror or exc)
             self._last_fsync_s = time.monotonic()
 
     def close(self) -> None:
@@ -119,11 +152,21 @@ class TlogWriter:
         if self._f.closed:
             return
         self.flush()
+        if self.failed is None:
+            try:
+                os.fsync(self._f.fileno())
+            except OSError as exc:
+                if exc.errno != errno.EINVAL:      # EINVAL: a file that cannot be synced (a pipe)
+                    self.write_errors += 1
+                    self.failed = exc
+                    log.error("tlog %s: fsync at close failed (%s)", self.path,
+                              exc.strerror or exc)
         try:
-            os.fsync(self._f.fileno())
-        except OSError:
-            pass
-        self._f.close()
+            self._f.close()
+        except OSError as exc:
+            self.write_errors += 1
+            if self.failed is None:
+                self.failed = exc
 
     def __enter__(self) -> "TlogWriter":
         return self

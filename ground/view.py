@@ -53,7 +53,8 @@ loop/time_slip_s, loop/cpu_load, loop/latency_ms   Scalars   flight-loop health
 link/rate_hz                   Scalars    decoded packets per second (recv_time; onboard_time
                                           at the latest onboard time received)
 link/loss_pct                  Scalars    packet loss from sequence numbers, last window, %
-link/errors                    Scalars    crc, forged, unsigned, unknown (cumulative counts)
+link/errors                    Scalars    crc, forged, unsigned, unknown, refused (cumulative
+                                          counts; refused: a field out of range)
 alarms/active                  Scalars    number of alarms raised and not cleared
 events/mode                    TextLog    mode changes (sun/eclipse)
 events/alarms                  TextLog    alarm raise / clear
@@ -94,7 +95,8 @@ import numpy as np
 
 from ads.config import SNUSAT1, SpacecraftSpec
 from ads.rotations import euler_zyx_from_quat, rotate_inverse, to_xyzw
-from ground.decode import BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, decode, nis_bounds, onboard_time_s, sensor_name, sigma
+from ground.decode import (BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, RangeError, check, decode,
+                           nis_bounds, onboard_time_s, sensor_name, sigma)
 
 ONBOARD = "onboard_time"
 RECV = "recv_time"
@@ -121,7 +123,7 @@ SERIES = {
     "loop/latency_ms": ["latency max"],
     "link/rate_hz": ["rate"],
     "link/loss_pct": ["loss"],
-    "link/errors": ["crc", "forged", "unsigned", "unknown"],
+    "link/errors": ["crc", "forged", "unsigned", "unknown", "refused"],
     "alarms/active": ["active"],
     "vectors/sun_B": ["sun x", "sun y", "sun z"],
     "vectors/mag_B_uT": ["B x", "B y", "B z"],
@@ -266,6 +268,7 @@ class TelemetryView:
         self.handled = 0           # messages turned into view data
         self.ignored = 0           # messages with nothing to show (still recorded in the tlog)
         self.undecodable = 0       # parsed, but content this dialect cannot read
+        self.refused = 0           # a field out of range (ground.decode.check), by handle()
         self._handlers = {
             "ADS_ESTIMATE": self._on_estimate,
             "ADS_COVARIANCE": self._on_covariance,
@@ -423,7 +426,15 @@ class TelemetryView:
             if self.undecodable == 1:
                 self.log_event("link", f"cannot decode: {exc}", "WARN", recv_time_s)
             return False
-        return self.handle_decoded(msg.get_type(), d, onboard_time_s(msg), recv_time_s)
+        t_on = onboard_time_s(msg)
+        try:
+            check(msg.get_type(), d, t_on)
+        except RangeError as exc:
+            self.refused += 1
+            if self.refused == 1:
+                self.log_event("link", f"refused: {exc}"[:300], "WARN", recv_time_s)
+            return False
+        return self.handle_decoded(msg.get_type(), d, t_on, recv_time_s)
 
     def handle_decoded(self, name: str, d, onboard_s: float | None, recv_time_s: float) -> bool:
         """As :meth:`handle`, for a message already decoded by :func:`ground.decode.decode`."""
@@ -583,7 +594,8 @@ class TelemetryView:
         t_on = self.last_onboard_s
         self._scalars("link/rate_hz", t_on, t, [snap.rate_hz])
         self._scalars("link/loss_pct", t_on, t, [snap.loss_pct])
-        self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned, snap.unknown])
+        self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned,
+                                               snap.unknown, snap.refused])
 
     def log_alarm(self, ev, active: int) -> None:
         """An alarm raise/clear event (:class:`ground.alarms.AlarmEvent`) and the active count."""

@@ -70,10 +70,10 @@ def run(args) -> int:
         alarms = AlarmTable.from_file(args.alarms) if args.alarms else None
         key = load_key(args.key) if args.key else None
         receiver = Receiver(args.link, key=key, baud=args.baud, link_timeout_s=args.link_timeout)
+        recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
     except (LinkError, ValueError, OSError) as exc:     # bad configuration: say what, exit 2
         print(f"ads ground: {exc}", file=sys.stderr)
         return 2
-    recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
     sinks = open_recording(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
     view = None
     if sinks is not None:
@@ -97,12 +97,25 @@ def run(args) -> int:
             sinks.close()
         s = pipeline.stats.snapshot(pipeline.stats.last_recv_s)
         logger.info("received %d packets (%d lost by sequence, %.2f %%), crc errors %d, forged %d, "
-                    "unsigned %d, unknown %d; %d recorded; alarms raised %s",
+                    "unsigned %d, unknown %d, refused (out of range) %d; alarms raised %s",
                     s.received, s.lost, s.loss_pct_total, s.crc_errors, s.forged, s.unsigned,
-                    s.unknown, recorder.packets if recorder else 0, alarms.raised if alarms else {})
+                    s.unknown, s.refused, alarms.raised if alarms else {})
+        if recorder is not None:
+            if recorder.failed is not None:
+                logger.critical("tlog %s NOT complete: write failed (%s); %d of %d packets "
+                                "written, %d not recorded", recorder.path,
+                                recorder.failed.strerror or recorder.failed, recorder.recorded,
+                                recorder.packets, recorder.not_recorded)
+            else:
+                logger.info("%d packets recorded to %s", recorder.recorded, recorder.path)
         if exporter is not None:
             n = exporter.write(args.export)
             logger.info("exported %d rows to %s", n, args.export)
+    if recorder is not None and recorder.failed is not None:
+        print(f"ads ground: tlog {recorder.path}: write failed "
+              f"({recorder.failed.strerror or recorder.failed}); the pass was not recorded "
+              f"({recorder.not_recorded} packets lost)", file=sys.stderr)
+        return 1
     return 0
 
 

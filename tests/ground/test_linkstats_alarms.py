@@ -26,10 +26,12 @@ def test_loss_from_sequence_gaps_with_wrap_and_reorder():
     for i, s in enumerate(seqs):
         st.update(pkt(s, 1000.0 + 0.1 * i))
     snap = st.snapshot(1000.0 + 0.1 * len(seqs))
-    assert snap.lost == 2                  # 3 and 4 skipped when 5 arrived
-    assert snap.out_of_order == 1          # 4 arrived behind
+    # pymavlink's count (mavutil.post_message): 3 and 4 skipped when 5 arrived (2); the late 4
+    # after 6 is a jump of 253, then 7 after 4 skips 5 and 6 again (2).
+    assert snap.lost == 2 + 253 + 2
+    assert snap.seq_jumps == 1             # the jump back to 4
     assert snap.received == len(seqs)
-    assert snap.loss_pct_total == pytest.approx(100 * 2 / (len(seqs) + 2))
+    assert snap.loss_pct_total == pytest.approx(100 * snap.lost / (len(seqs) + snap.lost))
 
 
 def test_sources_tracked_separately_and_bad_frames_do_not_advance():
