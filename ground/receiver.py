@@ -25,6 +25,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import logging
+import math
 import select
 import struct
 import time
@@ -387,26 +388,147 @@ class Receiver:
         return events
 
 
-def packets_from_tlog(path: str | Path, *, key: bytes | None = None) -> Iterator[Packet]:
+class TlogFormatError(ValueError):
+    """The file is not a ``.tlog`` at all (a Rerun recording, say): one line naming it."""
+
+
+# Receive times a .tlog record may carry (UNIX s): 2000-01-01 .. 2100-01-01.
+TLOG_TIME_MIN_S = 946684800.0
+TLOG_TIME_MAX_S = 4102444800.0
+TLOG_STEP_S = 2.0        # a record within this of the one before is taken as it is ...
+TLOG_CONFIRM = 3         # ... a jump further (a link outage, or a damaged timestamp) only when
+#                          the next records agree with it
+TLOG_MAX_HELD = 64       # records held while a jump is undecided
+_MAGIC_NOT_TLOG = {b"RRF": "a Rerun recording (.rrd)", b"PAR1": "a Parquet file",
+                   b"\x89PN": "a PNG image", b"PK\x03": "a zip archive"}
+
+
+def _follows(t: float, prev: float) -> bool:
+    return prev - TLOG_STEP_S <= t <= prev + TLOG_STEP_S
+
+
+class TlogReader:
     """The packets of a ``.tlog`` as :class:`Packet` objects, receive time from its timestamps.
 
-    Reads through pymavlink's own ``mavutil.mavlink_connection(path)`` (the tlog reader), so what
-    comes out is what mavlogdump sees; replay feeds these to the same sinks as live reception.
-    """
-    from pymavlink import mavutil
+    Reads through pymavlink's own tlog reader (``mavutil.mavlogfile``, what mavlogdump and
+    ``mavutil.mavlink_connection(path)`` use), so what comes out is what mavlogdump sees; replay
+    feeds these to the same sinks as live reception. Nothing in the file stops the reading:
 
-    # mavlogfile is mavutil's plain tlog reader (mavlink_connection(path) picks the same class,
-    # or its memory-mapped variant that indexes with the global dialect).
-    conn = mavutil.mavlogfile(str(path), robust_parsing=True)
-    _attach(conn, key, live=False)
-    try:
-        while True:
-            m = conn.recv_msg()
-            if m is None:
-                break
-            yield classify(m, _raw_bytes(m), float(m._timestamp))
-    finally:
-        conn.close()
+    * every record's receive time is checked where it enters. It must lie in 2000..2100, and a
+      record more than ``TLOG_STEP_S`` away from the one before is held until the next
+      ``TLOG_CONFIRM`` records show whether the log really jumps there (a link outage, a log
+      appended to on another day: the times are kept) or went back (a damaged timestamp, a bit
+      flip gives years: the record gets the time of the one before it). Refused times are
+      counted in ``bad_times``;
+    * an exception inside pymavlink's parser on damaged bytes is counted in ``reader_errors``
+      and the reading goes on one byte further;
+    * a file that is plainly something else (a Rerun ``.rrd``, by its magic bytes) raises
+      :class:`TlogFormatError` before anything is read.
+
+    ``records`` counts the packets yielded.
+    """
+
+    def __init__(self, path: str | Path, *, key: bytes | None = None) -> None:
+        self.path = Path(path)
+        self.key = key
+        self.records = 0
+        self.bad_times = 0
+        self.reader_errors = 0
+        with open(self.path, "rb") as f:
+            head = f.read(4)
+        for magic, what in _MAGIC_NOT_TLOG.items():
+            if head.startswith(magic):
+                raise TlogFormatError(f"{self.path} is {what}, not a MAVLink .tlog")
+
+    def _timed(self, p: Packet, t: float) -> list[Packet]:
+        """Packets ready to go out, in file order, with checked receive times."""
+        held = self._held
+        if not (math.isfinite(t) and TLOG_TIME_MIN_S <= t <= TLOG_TIME_MAX_S):
+            self.bad_times += 1
+            held.append((p, None))
+            if self._last is not None and len(held) == 1:
+                return self._release(self._last)
+            return self._release(None) if len(held) > TLOG_MAX_HELD else []
+        if self._last is None or _follows(t, self._last):
+            out = self._release(None, refuse_jumps=True, now=t)
+            p.recv_time_s = t
+            self._last = t
+            return out + [p]
+        # a jump: held until the next records decide
+        own = [x for _, x in held if x is not None]
+        if own and not _follows(t, own[-1]):
+            out = self._release(None, refuse_jumps=True)     # the held jump was alone: damaged
+            held = self._held
+        else:
+            out = []
+        held.append((p, t))
+        own = [x for _, x in held if x is not None]
+        if len(own) >= TLOG_CONFIRM:                         # confirmed: a real jump
+            out += self._release(None, keep_own=True)
+        elif len(held) > TLOG_MAX_HELD:
+            out += self._release(None, refuse_jumps=True)
+        return out
+
+    def _release(self, t_fill: float | None, *, refuse_jumps: bool = False,
+                 keep_own: bool = False, now: float | None = None) -> list[Packet]:
+        """Empty the held records: their own time (``keep_own``), else the last good time."""
+        out = []
+        for p, x in self._held:
+            if keep_own and x is not None:
+                self._last = x
+                p.recv_time_s = x
+            else:
+                if x is not None and refuse_jumps:
+                    self.bad_times += 1
+                fill = t_fill if t_fill is not None else self._last
+                p.recv_time_s = fill if fill is not None else (now or TLOG_TIME_MIN_S)
+            out.append(p)
+        self._held = []
+        return out
+
+    def __iter__(self) -> Iterator[Packet]:
+        from pymavlink import mavutil
+
+        self._last: float | None = None
+        self._held: list = []
+        # mavlogfile is mavutil's plain tlog reader (mavlink_connection(path) picks the same
+        # class, or its memory-mapped variant that indexes with the global dialect).
+        conn = mavutil.mavlogfile(str(self.path), robust_parsing=True)
+        _attach(conn, self.key, live=False)
+        try:
+            while True:
+                pos = conn.f.tell()
+                try:
+                    m = conn.recv_msg()
+                except Exception as exc:  # noqa: BLE001 - pymavlink on damaged bytes
+                    self.reader_errors += 1
+                    if self.reader_errors <= 3:
+                        log.warning("%s: reader error near byte %d: %r", self.path, pos, exc)
+                    _reset_parser(conn.mav)
+                    conn.f.seek(pos + 1)
+                    continue
+                if m is None:
+                    break
+                p = classify(m, _raw_bytes(m), 0.0, conn.mav)
+                ready = self._timed(p, float(m._timestamp))
+                if self._last is not None:
+                    # mavlogfile resynchronises after a damaged frame by scanning for a
+                    # timestamp within 3 days of the last message's; give it the checked one
+                    # (a message with a damaged time would send that scan to the end of file)
+                    conn._last_timestamp = self._last
+                for q in ready:
+                    self.records += 1
+                    yield q
+            for q in self._release(None, refuse_jumps=True):
+                self.records += 1
+                yield q
+        finally:
+            conn.close()
+
+
+def packets_from_tlog(path: str | Path, *, key: bytes | None = None) -> Iterator[Packet]:
+    """The packets of a ``.tlog`` (see :class:`TlogReader`; use that to read its counters)."""
+    return iter(TlogReader(path, key=key))
 
 
 UDP_RCVBUF_BYTES = 8 * 1024 * 1024

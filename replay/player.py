@@ -18,8 +18,15 @@ packet or after the last one cannot be seen in the file and is not shown.
 
 Pacing: ``speed`` = 1 plays the pass in its own time (packet ``k`` is handed over at wall time
 ``start + (t_rx[k] - t_rx[0]) / speed``), N plays it N times faster, ``math.inf`` ("max") as fast
-as the view takes it. Pacing only decides *when* a packet goes in; the data logged are the same
-at any speed because the view and the statistics use packet times only.
+as the view takes it. A silence longer than ``max_wait_s`` (10 s of wall time) is cut to that
+and the pacing goes on from there. Pacing only decides *when* a packet goes in; the data logged
+are the same at any speed because the view and the statistics use packet times only.
+
+Damaged files: the tlog is read by :class:`ground.receiver.TlogReader`, which checks every
+record's receive time, goes on past pymavlink errors and refuses a file that is plainly not a
+tlog (an ``.rrd``) with :class:`ground.receiver.TlogFormatError`; every packet then meets the
+ground's own checks (CRC, signature with a key, field ranges), each refusal counted.
+:class:`TlogReplay` carries the counts; ``ok`` is false when nothing in the file decoded.
 
 CAN (``ads replay can LOG --channel SPEC``)
 -------------------------------------------
@@ -64,8 +71,9 @@ class Pacer:
     """
 
     def __init__(self, speed: float, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep):
+                 sleep: Callable[[float], None] = time.sleep, max_wait_s: float = 10.0):
         self.speed = float(speed)
+        self.max_wait_s = float(max_wait_s)
         self._clock, self._sleep = clock, sleep
         self._t0: float | None = None
         self._w0 = 0.0
@@ -78,8 +86,12 @@ class Pacer:
             self._t0, self._w0 = t_s, self._clock()
             return
         due = self._w0 + (t_s - self._t0) / self.speed
-        lag = self._clock() - due
-        if lag < 0:
+        now = self._clock()
+        lag = now - due
+        if lag < -self.max_wait_s:       # a long silence: wait max_wait_s, then pace from there
+            self._sleep(self.max_wait_s)
+            self._t0, self._w0 = t_s, now + self.max_wait_s
+        elif lag < 0:
             self._sleep(-lag)
         else:
             self.late_s = max(self.late_s, lag)
@@ -101,6 +113,13 @@ class TlogReplay:
     link_gaps: int = 0           # silences longer than the link timeout (shown as lost/restored)
     alarm_events: list = field(default_factory=list)
     rrd: str | None = None
+    bad: dict = field(default_factory=dict)   # refused records by kind: crc, junk, forged,
+    #                                           unsigned, bad_time, reader_error, refused (range)
+
+    @property
+    def ok(self) -> bool:
+        """Something in the file decoded (an empty or foreign file is not a pass)."""
+        return self.received > 0
 
 
 def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool = False,
@@ -122,11 +141,12 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
     link_timeout_s : a gap between packets longer than this is shown as link lost / restored.
     """
     from ground.app import Pipeline, open_recording
-    from ground.receiver import LinkEvent, packets_from_tlog
+    from ground.receiver import LinkEvent, PacketKind, TlogReader
 
     path = Path(tlog)
     if not path.is_file():
         raise FileNotFoundError(f"no such tlog: {path}")
+    reader = TlogReader(path, key=key)          # TlogFormatError for a file that is not a tlog
     sinks = open_recording(rrd=rrd, spawn=spawn, serve=serve, recording_id=recording_id)
     view = None
     if sinks is not None:
@@ -145,7 +165,7 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
     try:
         name = f"tlog {path.name}"
         t_prev = None
-        for p in packets_from_tlog(path, key=key):
+        for p in reader:
             pacer.wait(p.recv_time_s)
             t = p.recv_time_s
             if t_prev is not None and t - t_prev > link_timeout_s:
@@ -167,6 +187,11 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
             sinks.close()
     snap = pipe.stats.snapshot(pipe.stats.last_recv_s)
     out.received, out.lost = snap.received, snap.lost
+    counts = pipe.stats.counts
+    out.bad = {k.value: counts[k] for k in (PacketKind.CRC, PacketKind.JUNK, PacketKind.FORGED,
+                                           PacketKind.UNSIGNED)}
+    out.bad.update(bad_time=reader.bad_times, reader_error=reader.reader_errors,
+                   refused=snap.refused)
     out.decoded = pipe.decoded
     out.view_handled = view.handled if view is not None else 0
     if view is not None and view.last_onboard_s is not None:

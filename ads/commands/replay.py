@@ -148,13 +148,22 @@ def _run_tlog(args) -> int:
                     alarms=alarms, export=args.export, key=key, link_timeout_s=args.link_timeout)
     summary = {"tlog": args.tlog, "packets": r.packets, "received": r.received, "lost": r.lost,
                "shown": r.view_handled, "alarm_events": len(r.alarm_events), "link_gaps": r.link_gaps,
-               "onboard_span_s": r.onboard_last_s if r.onboard_last_s == r.onboard_last_s else None, "wall_s": round(r.wall_s, 3), "rrd": r.rrd}
+               "onboard_span_s": r.onboard_last_s if r.onboard_last_s == r.onboard_last_s else None, "wall_s": round(r.wall_s, 3), "rrd": r.rrd,
+               "bad": r.bad, "ok": r.ok}
+    bad = ", ".join(f"{n} {k}" for k, n in r.bad.items() if n)
     if args.json:
         print(json.dumps(summary))
     else:
         print(f"{args.tlog}: {r.packets} packets ({r.received} decoded, {r.lost} lost by "
               f"sequence), {r.view_handled} shown, {len(r.alarm_events)} alarm events, "
-              f"in {r.wall_s:.1f} s" + (f"; wrote {r.rrd}" if r.rrd else ""))
+              f"in {r.wall_s:.1f} s" + (f"; refused: {bad}" if bad else "")
+              + (f"; wrote {r.rrd}" if r.rrd else ""))
+    if not r.ok:
+        import sys
+
+        print(f"ads replay: {args.tlog}: no MAVLink packet decoded ({r.packets} records"
+              + (f": {bad}" if bad else "") + "); not a telemetry log", file=sys.stderr)
+        return 1
     return 0
 
 
