@@ -39,6 +39,9 @@ log = logging.getLogger("ground")
 
 APP_ID = "cubesat-ads"
 DEFAULT_SERVE = "127.0.0.1:9876"
+# What the --serve proxy keeps for viewers that connect late (the oldest goes first): about
+# 0.2 KB a packet, so some 5 hours at the nominal 61 packets/s. The .rrd keeps the whole pass.
+SERVE_MEMORY_LIMIT = "256MiB"
 
 
 @dataclass
@@ -284,16 +287,36 @@ def parse_addr(addr: str | None) -> tuple[str, int]:
         raise ValueError(f"serve address {addr!r} is not HOST:PORT") from None
 
 
+class PortWatch:
+    """``watch()`` -> is anything listening on ``host:port`` (TCP)? Asked at most every
+    ``period_s`` of wall time (a connect on loopback takes well under a millisecond); the view
+    uses it to stop feeding a live stream that no viewer takes (:class:`ground.view.TelemetryView`)."""
+
+    def __init__(self, host: str, port: int, period_s: float = 1.0) -> None:
+        self.host, self.port, self.period_s = host, int(port), float(period_s)
+        self._next = 0.0
+        self._up = False
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now >= self._next:
+            self._up = _port_open(self.host, self.port, timeout_s=0.05)
+            self._next = now + self.period_s
+        return self._up
+
+
 @dataclass
 class RerunSinks:
     """The recording streams and what they stream to; ``close`` tears down what was started
     here. ``recording`` writes the ``.rrd`` file (None without one), ``live`` streams to the
-    viewers (None without one); ``TelemetryView(sinks.recording, live=sinks.live)``."""
+    viewers (None without one); ``live_watch`` says whether a viewer is there to take it;
+    ``TelemetryView(sinks.recording, live=sinks.live, live_check=sinks.live_watch)``."""
 
     recording: object
     live: object = None
     server: subprocess.Popen | None = None
     url: str | None = None
+    live_watch: PortWatch | None = None
 
     def close(self, timeout_s: float = 2.0) -> None:
         for stream in (self.recording, self.live):
@@ -338,6 +361,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     sinks = []
     server = None
     url = None
+    watch = None
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         rec = stream()
@@ -345,7 +369,8 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     if serve is not None:
         host, port = parse_addr(serve)
         exe = rerun_executable()
-        server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port)],
+        server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port),
+                                   "--server-memory-limit", SERVE_MEMORY_LIMIT],
                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
         connect_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -356,6 +381,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
             time.sleep(0.1)
         url = f"rerun+http://{connect_host}:{port}/proxy"
         sinks.append(rr.GrpcSink(url))
+        watch = PortWatch(connect_host, port)
         log.info("serving the Rerun stream at %s (bound to %s); view with: rerun %s", url, host, url)
     if spawn:
         port = 9876
@@ -371,6 +397,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
                 log.warning("could not spawn a Rerun viewer (%s); still recording", exc)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
         sinks.append(rr.GrpcSink(url))
+        watch = PortWatch("127.0.0.1", port)
         deadline = time.monotonic() + 5.0
         while not _port_open("127.0.0.1", port) and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -381,7 +408,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     if sinks:
         live = stream()
         live.set_sinks(*sinks)
-    return RerunSinks(rec, live, server, url)
+    return RerunSinks(rec, live, server, url, watch)
 
 
 # -- the station ---------------------------------------------------------------------------

@@ -89,6 +89,7 @@ the process started, for the same reason.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -97,6 +98,8 @@ from ads.config import SNUSAT1, SpacecraftSpec
 from ads.rotations import euler_zyx_from_quat, rotate_inverse, to_xyzw
 from ground.decode import (BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, RangeError, check, decode,
                            nis_bounds, onboard_time_s, sensor_name, sigma)
+
+log = logging.getLogger("ground.view")
 
 ONBOARD = "onboard_time"
 RECV = "recv_time"
@@ -237,11 +240,19 @@ class TelemetryView:
         The archive's chunk limits per entity (module docstring).
     send_blueprint : bool
         Send :func:`default_blueprint` as the recording's default layout.
+    live_check : callable, optional
+        ``live_check()`` -> True while a viewer is there to take the live stream
+        (:class:`ground.app.PortWatch`). While it is False the live rows are dropped (counted in
+        ``live_dropped``), never handed to the SDK: Rerun's gRPC client keeps whatever it is
+        given for a viewer it cannot reach (1.2 KB per packet measured, without limit, and it
+        blocks the caller once its queue is full), so a closed or absent viewer would make the
+        station's memory grow and in the end stall the receive loop.
     """
 
     def __init__(self, recording=None, *, live=None, spacecraft: SpacecraftSpec = SNUSAT1,
                  flush_period_s: float = 0.25, max_rows: int = 8192, chunk_rows: int = 4096,
-                 chunk_span_s: float = 300.0, send_blueprint: bool = True) -> None:
+                 chunk_span_s: float = 300.0, send_blueprint: bool = True,
+                 live_check=None) -> None:
         import rerun as rr
 
         if recording is None and live is None:
@@ -255,6 +266,9 @@ class TelemetryView:
         self.chunk_rows = int(chunk_rows)
         self.chunk_span_s = float(chunk_span_s)
         self._series: dict[tuple[str, bool], _Series] = {}
+        self.live_check = live_check
+        self.live_dropped = 0                      # live rows not sent: no viewer there
+        self._live_up = True
         self.last_onboard_s: float | None = None   # latest onboard time seen (s)
         self._live_rows = 0                        # rows not yet sent to the live stream
         self._live_flushed_rx: float | None = None # receive time of the last live flush
@@ -332,7 +346,7 @@ class TelemetryView:
         self._live_rows += 1
         if self.rec is not None and (len(s.rows) >= self.chunk_rows
                                      or t_rx - s.t_rx[0] >= self.chunk_span_s):
-            self._send(s, archive=True)
+            self._send(s, archive=True, live_up=self._live_up)
         if self.live is not None:
             if self._live_flushed_rx is None:
                 self._live_flushed_rx = t_rx
@@ -364,12 +378,15 @@ class TelemetryView:
                 [1] * len(rows))
         return idx, cols
 
-    def _send(self, s: _Series, archive: bool) -> None:
-        """Send the live stream what it has not had of ``s``; with ``archive``, send all of
-        ``s`` to the archive as one chunk and empty it."""
+    def _send(self, s: _Series, archive: bool, live_up: bool = True) -> None:
+        """Send the live stream what it has not had of ``s`` (drop it while no viewer is up);
+        with ``archive``, send all of ``s`` to the archive as one chunk and empty it."""
         if self.live is not None and len(s.rows) > s.live_sent:
-            idx, cols = self._columns(s, s.live_sent)
-            self.live.send_columns(s.path, indexes=idx, columns=cols)
+            if live_up:
+                idx, cols = self._columns(s, s.live_sent)
+                self.live.send_columns(s.path, indexes=idx, columns=cols)
+            else:
+                self.live_dropped += len(s.rows) - s.live_sent
             self._live_rows -= len(s.rows) - s.live_sent
             s.live_sent = len(s.rows)
         if archive and s.rows:
@@ -381,12 +398,25 @@ class TelemetryView:
             s.rows.clear()
             s.live_sent = 0
 
+    def _viewer_up(self) -> bool:
+        up = True if self.live_check is None else bool(self.live_check())
+        if up != self._live_up:
+            self._live_up = up
+            if up:
+                log.warning("Rerun viewer back: live view resumed (%d rows were not sent to it; "
+                            "the .rrd and the .tlog have them)", self.live_dropped)
+            else:
+                log.warning("no Rerun viewer listening: live rows are dropped until one is "
+                            "back (the .rrd and the .tlog keep everything)")
+        return up
+
     def flush_live(self) -> None:
         """Send the live stream every row it has not had (no effect on the archive's chunks)."""
         if self.live is None:
             return
+        up = self._viewer_up()
         for s in self._series.values():
-            self._send(s, archive=self.rec is None)
+            self._send(s, archive=self.rec is None, live_up=up)
         self._live_rows = 0
 
     def idle(self) -> None:
@@ -396,8 +426,9 @@ class TelemetryView:
 
     def flush(self) -> None:
         """Send every buffered row to every stream now (ends the archive's current chunks)."""
+        up = self.live is None or self._viewer_up()
         for s in self._series.values():
-            self._send(s, archive=True)
+            self._send(s, archive=True, live_up=up)
         self._live_rows = 0
 
     def close(self) -> None:

@@ -152,7 +152,7 @@ def replay_tlog(tlog: str | Path, *, rrd: str | Path | None = None, spawn: bool 
     if sinks is not None:
         from ground.view import TelemetryView
 
-        view = TelemetryView(sinks.recording, live=sinks.live)
+        view = TelemetryView(sinks.recording, live=sinks.live, live_check=sinks.live_watch)
     exporter = None
     if export:
         from ground.export import PassExporter

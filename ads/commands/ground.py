@@ -79,7 +79,7 @@ def run(args) -> int:
     if sinks is not None:
         from ground.view import TelemetryView
 
-        view = TelemetryView(sinks.recording, live=sinks.live)
+        view = TelemetryView(sinks.recording, live=sinks.live, live_check=sinks.live_watch)
     exporter = None
     if args.export:
         from ground.export import PassExporter
