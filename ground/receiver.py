@@ -41,6 +41,7 @@ log = logging.getLogger("ground.receiver")
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
+MIN_RECORDED = 12                 # HEADER_LEN_V2 + 2: see Packet.recordable
 _SIGN_TS = struct.Struct("<IH")   # 48-bit signing timestamp, little-endian
 
 
@@ -133,8 +134,13 @@ class Packet:
         keeps them too). Corrupted frames and junk are not frames of the spacecraft. Packets that
         fail signature verification are kept out, so that a replay without the key never shows
         forged data as telemetry; they are counted and reported instead.
+
+        Frames shorter than 12 bytes (a MAVLink 1 frame with under 4 payload bytes, in practice
+        junk that happens to frame) are not recorded either: pymavlink's tlog reader asks for 12
+        bytes to start the next frame, so it would read the following record's timestamp into
+        the frame and lose that record (found by the fuzz harness, tests/ground/fuzz.py).
         """
-        return self.kind in (PacketKind.OK, PacketKind.UNKNOWN)
+        return self.kind in (PacketKind.OK, PacketKind.UNKNOWN) and len(self.raw) >= MIN_RECORDED
 
 
 def header_fields(raw: bytes) -> tuple[int, int, int, bool]:
@@ -268,6 +274,7 @@ class Receiver:
         self._datagrams = False
         self.lost = False
         self.reconnects = 0
+        self.chunks = 0            # datagrams (UDP) or reads (stream links) with bytes in them
         self._last_rx_s: float | None = None   # set at the first poll: silence counts from then
         self._retry_at_s = 0.0
         self._backoff_s = 0.5
@@ -360,6 +367,7 @@ class Receiver:
         mav = self.conn.mav
         for data in chunks:
             if data:
+                self.chunks += 1
                 frames = parse_datagram(mav, data) if self._datagrams else (mav.parse_buffer(data) or [])
                 for m in frames:
                     packets.append(classify(m, _raw_bytes(m), t, mav))
