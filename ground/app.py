@@ -63,6 +63,7 @@ class Pipeline:
     decoded: int = 0                 # messages of the dialect received (OK packets)
     undecodable: int = 0
     refused: dict = field(default_factory=dict)   # "MESSAGE.field" -> messages refused
+    sink_errors: int = 0                          # exceptions from a sink (a bug; logged)
     record_failed_s: float | None = None          # receive time the .tlog stopped being written
     alarm_events: list = field(default_factory=list)
     _next_report_s: float | None = None
@@ -79,6 +80,19 @@ class Pipeline:
         # arithmetic), so replaying the .tlog gives them the very same times as live (a time
         # read from the .tlog is left as it is).
         p.recv_time_s = tlog_time_s(p.recv_time_s)
+        try:
+            self._to_sinks(p)
+        except Exception:  # noqa: BLE001 - see below
+            # A sink that fails on one packet is a bug in the station, and it must not end the
+            # recording of the pass (the .tlog has the packet already): said loudly with its
+            # traceback, counted (``sink_errors``; the fuzz harness counts it as a crash), and
+            # the next packet goes on.
+            self.sink_errors += 1
+            if self.sink_errors <= 3:
+                log.exception("sink error on a %s packet (%d bytes, %s); going on", p.kind.value,
+                              len(p.raw), p.raw[:16].hex())
+
+    def _to_sinks(self, p: Packet) -> None:
         self.stats.update(p)
         t = p.recv_time_s
         if p.kind is PacketKind.OK:
@@ -228,10 +242,14 @@ class Pipeline:
     def close(self) -> None:
         """End of the pass: the final link statistics at the last receive time (live and replay
         alike), then close the sinks."""
-        if any(self.stats.counts.values()):
-            self.report_link(self.stats.last_recv_s)
-        if self.view is not None:
-            self.view.close()
+        try:
+            if any(self.stats.counts.values()):
+                self.report_link(self.stats.last_recv_s)
+            if self.view is not None:
+                self.view.close()
+        except Exception:  # noqa: BLE001 - as in handle_packet: the recorder still closes
+            self.sink_errors += 1
+            log.exception("sink error at close; the .tlog is closed all the same")
         if self.recorder is not None:
             self.recorder.close()
             if self.recorder.failed is not None and self.record_failed_s is None:

@@ -252,6 +252,8 @@ def check(name: str, d, onboard_s: float | None, lim: Limits = LIMITS) -> None:
         _each(f"{name}.sigma_att", d.sigma_att, 0.0, lim.sigma_att_max_rad)
         _scalar(f"{name}.nis", d.nis, 0.0, lim.nis_max)
     elif isinstance(d, codec.CovarianceMsg):
+        if d.n_states not in (6, 9):          # ATT, BIAS[, DOMEGA]: what the filters carry
+            raise RangeError(f"{name}.n_states", d.n_states)
         _each(f"{name}.p_upper", d.P, -lim.cov_abs_max, lim.cov_abs_max)
         _each(f"{name}.p_upper (diagonal)", np.diag(d.P), 0.0, lim.cov_abs_max)
     elif isinstance(d, codec.VectorsMsg):

@@ -164,7 +164,7 @@ class _Series:
     """Rows of one entity waiting to be sent; ``live_sent`` of them have gone to the live stream
     already, all of them go to the archive in one chunk."""
 
-    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows", "live_sent")
+    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows", "live_sent", "width")
 
     def __init__(self, path: str, kind: str, onboard: bool) -> None:
         self.path = path
@@ -174,6 +174,7 @@ class _Series:
         self.t_rx: list[float] = []
         self.rows: list = []
         self.live_sent = 0
+        self.width: int | None = None
 
 
 def default_blueprint():
@@ -283,6 +284,7 @@ class TelemetryView:
         self.ignored = 0           # messages with nothing to show (still recorded in the tlog)
         self.undecodable = 0       # parsed, but content this dialect cannot read
         self.refused = 0           # a field out of range (ground.decode.check), by handle()
+        self.bad_rows = 0          # rows of another width than their entity's (not logged)
         self._handlers = {
             "ADS_ESTIMATE": self._on_estimate,
             "ADS_COVARIANCE": self._on_covariance,
@@ -339,6 +341,15 @@ class TelemetryView:
         s = self._series.get(key)
         if s is None:
             s = self._series[key] = _Series(path, kind, t_on is not None)
+        if kind != "text":
+            # one width per entity: a row of another (a message of another layout) would make
+            # the whole chunk impossible to build; refused and counted instead
+            w = len(row)
+            if s.width is None:
+                s.width = w
+            elif w != s.width:
+                self.bad_rows += 1
+                return
         if t_on is not None:
             s.t_on.append(t_on)
         s.t_rx.append(t_rx)

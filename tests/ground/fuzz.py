@@ -195,6 +195,7 @@ def run_direct(pipe: Pipeline, inputs, *, key: bytes | None = None, t0: float = 
             if not res.first_crash:
                 res.first_crash = f"{cat} {d.hex()}\n{traceback.format_exc()}"
     res.wall_s = time.monotonic() - w0
+    res.crashes += pipe.sink_errors
     return res
 
 
@@ -260,6 +261,7 @@ def run_udp(pipe: Pipeline, receiver, inputs, real: list[bytes], *, ahead: int =
     if err:
         raise err[0]
     res.wall_s = time.monotonic() - w0
+    res.crashes += pipe.sink_errors
     return res
 
 
@@ -309,6 +311,7 @@ def main() -> int:
         res = run_direct(pipe, inputs, key=key)
     pipe.close()
     pipe.view.rec.flush()
+    res.crashes += pipe.sink_errors           # (those at close)
     if args.udp:
         recorded = set(p.raw for p in packets_from_tlog(out / "pass.tlog"))
         res.real_recorded = sum(1 for r in real if r in recorded)

@@ -36,6 +36,7 @@ def _direct(tmp_path, n, key=None, seed=0):
     pipe.view.rec.flush()
     print(res.line(), res.by_category)
     assert res.crashes == 0, res.first_crash
+    assert pipe.sink_errors == 0 and pipe.view.bad_rows == 0
     assert res.inputs == n and set(res.by_category) == set(fuzz.CATEGORIES)
     # the view and the alarms were fed (the corpus holds in-range frames of the dialect too)
     # and the out-of-range ones were refused, never shown
@@ -58,6 +59,7 @@ def _udp(tmp_path, n, key=None, seed=0):
     res.real_recorded = sum(1 for r in real if r in rec_set)
     print(res.line())
     assert res.crashes == 0, res.first_crash
+    assert pipe.sink_errors == 0 and pipe.view.bad_rows == 0
     assert res.real_recorded == len(real)
     assert _in_order(real, recorded)
     if key is not None:                       # a signed link records signed packets only

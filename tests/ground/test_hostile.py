@@ -23,7 +23,7 @@ from rerun.chunk import RrdReader
 from ads.telemetry import codec
 from ads.telemetry.signing import signing_timestamp
 from ground.app import Pipeline
-from ground.receiver import PacketKind, Receiver, TlogReader, packets_from_tlog
+from ground.receiver import PacketKind, Receiver, packets_from_tlog
 from ground.recorder import TlogWriter
 from ground.synth import synth_stream
 from ground.view import TelemetryView
@@ -99,17 +99,17 @@ def test_time_usec_2_64_minus_1_is_refused_counted_and_the_real_stream_recorded_
     bad = [sensor_status_frame(U64_MAX, sysid=9, seq=0), sensor_status_frame(U64_MAX, sysid=9, seq=1)]
     datagrams[40:40] = bad
     pipe = receive(port, datagrams, tmp_path, n_ok=len(real) + 2, rrd=True)
-    # every frame that arrived is in the tlog (it keeps what came, the bad two included) ...
+    # every frame that arrived is in the tlog (it keeps what came, the bad two included)
     assert tlog_raws(tmp_path / "pass.tlog") == datagrams
-    # ... the two are refused at the entry, counted, and never reach the view
-    assert pipe.refused == {"ADS_SENSOR_STATUS.time": 2}
-    assert pipe.stats.snapshot(pipe.stats.last_recv_s).refused == 2
     # the view holds every real sensor row: a row with an absurd time in a chunk makes Rerun
     # refuse the whole chunk ("Time columns had nulls"), the real rows with it
     n_gyro = sum(1 for p in real if p.name == "ADS_SENSOR_STATUS") // 7
     rows = rrd_rows(tmp_path / "pass.rrd")
     assert rows["/sensors/gyro0/age_s"] == n_gyro
     assert rows["/attitude/q"] == sum(1 for p in real if p.name == "ADS_ESTIMATE")
+    # the two are refused where they enter, counted, and never reach the view
+    assert pipe.refused == {"ADS_SENSOR_STATUS.time": 2}
+    assert pipe.stats.snapshot(pipe.stats.last_recv_s).refused == 2
 
 
 def _tlog_of(tmp_path, name, duration_s=30.0, seed=3):
@@ -141,6 +141,8 @@ def test_replay_of_a_tlog_with_bit_flips_keeps_times_in_the_pass(tmp_path):
         data[i // 8] ^= 1 << (i % 8)
     flips = tmp_path / "flips.tlog"
     flips.write_bytes(bytes(data))
+    from ground.receiver import TlogReader
+
     reader = TlogReader(flips)
     times = [p.recv_time_s for p in reader]
     assert reader.bad_times >= 2
