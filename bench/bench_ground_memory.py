@@ -2,7 +2,8 @@
 
     python bench/bench_ground_memory.py                    # 2-hour pass, .tlog + .rrd + alarms
     python bench/bench_ground_memory.py --serve            # also the live stream (--serve proxy)
-    python bench/bench_ground_memory.py --hours 0.5 --dead-viewer   # a live sink nobody takes
+    python bench/bench_ground_memory.py --dead-viewer      # a live sink nobody takes
+    python bench/bench_ground_memory.py --dead-viewer --no-watch --hours 0.1   # as before
 
 A synthetic pass (``ground.synth``, the flight loop's nominal 61 messages/s) goes over real UDP
 on 127.0.0.1 into the station's own parts (``Receiver`` -> ``Pipeline``: ``TlogWriter``, link
@@ -64,6 +65,9 @@ def main() -> int:
     ap.add_argument("--serve", action="store_true", help="also stream live to a --serve proxy")
     ap.add_argument("--dead-viewer", action="store_true",
                     help="also a live stream to a port where no viewer listens")
+    ap.add_argument("--no-watch", action="store_true",
+                    help="feed the live stream whether a viewer listens or not (the view before "
+                         "PortWatch): with --dead-viewer, shows the SDK keeping every row")
     ap.add_argument("--out", help="directory for pass.tlog / pass.rrd (default: a temp dir)")
     args = ap.parse_args()
 
@@ -83,7 +87,7 @@ def main() -> int:
         live = rr.RecordingStream("cubesat-ads", recording_id="bench", send_properties=False)
         live.set_sinks(rr.GrpcSink(f"rerun+http://127.0.0.1:{dead}/proxy"))
         watch = PortWatch("127.0.0.1", dead)
-    view = TelemetryView(sinks.recording, live=live, live_check=watch)
+    view = TelemetryView(sinks.recording, live=live, live_check=None if args.no_watch else watch)
     pipe = Pipeline(recorder=TlogWriter(out / "pass.tlog"), view=view,
                     alarms=AlarmTable.from_file(ROOT / "ground" / "alarms.toml"))
     rx = Receiver(f"udpin:127.0.0.1:{port}", clock=lambda: now_s[0], link_timeout_s=3.0)

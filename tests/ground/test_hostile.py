@@ -304,3 +304,42 @@ def test_ads_ground_with_tlog_on_a_full_disk_says_so_and_exits_1(tmp_path):
     assert "NOT complete" in err and "0 of " in err
     assert "packets recorded to" not in err
     assert err.strip().splitlines()[-1].startswith("ads ground: tlog /dev/full: write failed")
+
+
+# -- item 8: memory with the live view -------------------------------------------------------
+def test_live_rows_are_not_handed_to_the_sdk_while_no_viewer_listens():
+    """Rerun's gRPC client keeps every row for a viewer it cannot reach (1.2 KB per packet
+    measured with rerun-sdk 0.41, then it blocks the caller): the view drops them instead while
+    the viewer's port is closed, and sends again once something listens there."""
+    from ground.app import PortWatch
+
+    port = free_udp_port()                     # a TCP port nobody listens on (yet)
+    live = rr.RecordingStream("cubesat-ads-test", send_properties=False)
+    live.set_sinks(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+    sent = []
+    real_send = live.send_columns
+    live.send_columns = lambda *a, **k: (sent.append(a[0]), real_send(*a, **k))
+    watch = PortWatch("127.0.0.1", port, period_s=0.0)
+    view = TelemetryView(None, live=live, live_check=watch)
+    pipe = Pipeline(view=view)
+    mav = codec.new_mav(None)
+    from ground.receiver import _raw_bytes, classify, parse_datagram
+
+    def feed(packets, t0):
+        for i, p in enumerate(packets):
+            for m in parse_datagram(mav, p.data):
+                pipe.handle_packet(classify(m, _raw_bytes(m), t0 + p.t_s))
+        view.flush_live()
+
+    feed(list(synth_stream(20.0, seed=1)), 1.8e9)
+    assert sent == [] and view.live_dropped > 1000
+    dropped = view.live_dropped
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)   # something listens now
+    srv.bind(("127.0.0.1", port))
+    srv.listen(512)
+    try:
+        feed(list(synth_stream(5.0, seed=2)), 1.8e9 + 30.0)
+    finally:
+        srv.close()
+    assert view.live_dropped == dropped and len(sent) > 10
+    live.disconnect()
