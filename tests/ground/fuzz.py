@@ -36,6 +36,8 @@ from ads.telemetry import codec
 from ground.app import Pipeline
 from ground.receiver import _raw_bytes, classify, parse_datagram
 
+from .conftest import free_udp_port
+
 M = codec.mavlink
 F32_MAX = 3.4028234663852886e38
 FLOATS = [math.nan, math.inf, -math.inf, F32_MAX, -F32_MAX, 1e-45, -1e-45, 0.0, -0.0, 1.0, -1.0,
@@ -304,7 +306,7 @@ def main() -> int:
     pipe = station(out)
     inputs = corpus(args.n, real, seed=args.seed, causal=args.udp)
     if args.udp:
-        rx = Receiver(f"udpin:127.0.0.1:{_free_port()}", key=key)
+        rx = Receiver(f"udpin:127.0.0.1:{free_udp_port()}", key=key)
         res = run_udp(pipe, rx, inputs, real)
         rx.close()
     else:
@@ -322,14 +324,6 @@ def main() -> int:
     if res.first_crash:
         print(res.first_crash)
     return 1 if res.crashes else 0
-
-
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 if __name__ == "__main__":
