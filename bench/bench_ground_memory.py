@@ -68,6 +68,9 @@ def main() -> int:
     ap.add_argument("--no-watch", action="store_true",
                     help="feed the live stream whether a viewer listens or not (the view before "
                          "PortWatch): with --dead-viewer, shows the SDK keeping every row")
+    ap.add_argument("--speed", type=float, default=None,
+                    help="at most this many seconds of pass per second of wall time (default: "
+                         "as fast as the station takes it)")
     ap.add_argument("--out", help="directory for pass.tlog / pass.rrd (default: a temp dir)")
     args = ap.parse_args()
 
@@ -102,9 +105,14 @@ def main() -> int:
 
     def send() -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        w_start = time.monotonic()
         for p in synth_stream(duration_s, seed=1):
             while sent[0] - handled() > 2000 and not done.is_set():
                 time.sleep(0.001)
+            if args.speed:
+                lead = p.t_s / args.speed - (time.monotonic() - w_start)
+                if lead > 0:
+                    time.sleep(lead)
             now_s[0] = T0_UNIX_S + p.t_s
             sock.sendto(p.data, ("127.0.0.1", port))
             sent[0] += 1
