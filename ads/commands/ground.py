@@ -70,11 +70,21 @@ def run(args) -> int:
         alarms = AlarmTable.from_file(args.alarms) if args.alarms else None
         key = load_key(args.key) if args.key else None
         receiver = Receiver(args.link, key=key, baud=args.baud, link_timeout_s=args.link_timeout)
-        recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
     except (LinkError, ValueError, OSError) as exc:     # bad configuration: say what, exit 2
         print(f"ads ground: {exc}", file=sys.stderr)
         return 2
-    sinks = open_recording(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
+    recorder = sinks = None
+    try:    # an output that cannot be written is said in one line before anything is received
+        recorder = TlogWriter(args.tlog, flush_interval_s=args.flush_interval) if args.tlog else None
+        sinks = open_recording(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
+    except (OSError, RuntimeError) as exc:   # Rerun raises RuntimeError naming the path
+        where = f"--tlog {args.tlog}" if recorder is None and args.tlog else \
+            f"--rrd {args.rrd}" if args.rrd else "the Rerun sink"
+        print(f"ads ground: {where}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
+        receiver.close()
+        return 2
     view = None
     if sinks is not None:
         from ground.view import TelemetryView

@@ -102,6 +102,9 @@ def filter_tuning(cfg: FlightConfig):
         sun_timeout_s=s.sun.valid_window_s if s.sun is not None else 0.5,
         gyro_range_rad_s=s.gyro.range_rad_s,
         mag_range_T=math.sqrt(3.0) * s.mag.range_T,
+        gyro_fdir=cfg.filter.gyro_fdir,
+        estimate_mag_bias=cfg.filter.estimate_mag_bias,
+        estimate_dipole=cfg.filter.estimate_dipole,
     )
 
 
@@ -214,7 +217,8 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
         if link:
             key = load_key(cfg.link.signing_key_file) if cfg.link.signing_key_file else None
             tl = TelemetryLink(cfg.link.url, sysid=cfg.link.sysid, baud=cfg.link.baud, key=key,
-                               link_id=cfg.link.signing_link_id)
+                               link_id=cfg.link.signing_link_id,
+                               allow_unsigned_commands=cfg.link.allow_unsigned_commands)
         reader = open_reader(cfg, rawlog)
     except Exception:
         if tl is not None:

@@ -18,6 +18,10 @@ Scenarios
     For the flight demo: ``duration_s`` (default 900 s) starting ``lead_s`` (120 s) before the
     first eclipse entry after ``epoch``; otherwise as ``orbit``. The epoch is shifted to the start
     by :meth:`Scenario.resolve` and the shift recorded in the log header.
+``stress``
+    The ``pass`` with every sensor fault of :data:`ads.sim.stress.STRESS` written into its
+    measurements at a stated time (sun dropout, a wrong sun vector flagged valid, magnetometer
+    dropout, NaN and spike, gyro NaN, a stuck axis, a spike, a bias jump, a whole-gyro loss).
 
 Orbit and epoch
 ---------------
@@ -84,6 +88,8 @@ class Scenario:
     start: str = "epoch"          # "epoch" or "before-eclipse"
     lead_s: float = 120.0
     epoch_shift_s: float = 0.0    # set by resolve() for start="before-eclipse"
+    faults: str = "none"          # sensor faults written into the measurements (ads.sim.stress)
+    dipole_A_m2: float = 1e-2     # residual dipole strength of the physical torques (Table 2's D)
 
     def with_(self, **overrides) -> "Scenario":
         """A copy with the given fields replaced; unknown names raise, ``None`` keeps the value."""
@@ -115,6 +121,12 @@ class Scenario:
                                  f"the gyro's")
         if self.max_step_s <= 0:
             raise ValueError("max_step_s must be > 0")
+        if not (0.0 <= self.dipole_A_m2 < 10.0):
+            raise ValueError(f"dipole_A_m2 = {self.dipole_A_m2!r} out of range [0, 10) A m^2")
+        from ads.sim.stress import SCHEDULES
+
+        if self.faults not in SCHEDULES:
+            raise ValueError(f"unknown fault schedule {self.faults!r}; known: {sorted(SCHEDULES)}")
 
     def resolve(self) -> "Scenario":
         """Validate and fix derived values (UTC epoch, the eclipse-relative start of ``pass``)."""
@@ -172,6 +184,10 @@ class Scenario:
             "max_step_s": f"{self.max_step_s:g}",
             "control_Nm": " ".join(f"{c:g}" for c in self.control_Nm),
         })
+        if self.disturbance == "physical":
+            m["dipole_A_m2"] = f"{self.dipole_A_m2:g}"
+        if self.faults != "none":
+            m["faults"] = self.faults
         if self.epoch_shift_s:
             m["epoch_shift_s"] = f"{self.epoch_shift_s:.3f}"
         return m
@@ -190,6 +206,8 @@ SCENARIOS: dict[str, Scenario] = {
         eclipse_model="none", sun_faces="all"),
     "orbit": Scenario(name="orbit", duration_s=round(_PERIOD_TABLE1, 1)),
     "pass": Scenario(name="pass", duration_s=900.0, start="before-eclipse"),
+    # the pass with every sensor fault of ads.sim.stress.STRESS at its stated time
+    "stress": Scenario(name="stress", duration_s=900.0, start="before-eclipse", faults="stress"),
 }
 
 
