@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ground.alarms import AlarmTable, link_signals, signals_from
-from ground.decode import DecodeError, decode, onboard_time_s
+from ground.decode import LIMITS, DecodeError, Limits, RangeError, check, decode, onboard_time_s
 from ground.linkstats import LinkStats
 from ground.receiver import LinkEvent, Packet, PacketKind
 from ground.recorder import tlog_time_s
@@ -39,6 +39,9 @@ log = logging.getLogger("ground")
 
 APP_ID = "cubesat-ads"
 DEFAULT_SERVE = "127.0.0.1:9876"
+# What the --serve proxy keeps for viewers that connect late (the oldest goes first): about
+# 0.2 KB a packet, so some 5 hours at the nominal 61 packets/s. The .rrd keeps the whole pass.
+SERVE_MEMORY_LIMIT = "256MiB"
 
 
 @dataclass
@@ -56,8 +59,12 @@ class Pipeline:
     stats: LinkStats = field(default_factory=LinkStats)
     link_report_s: float = 1.0
     bad_report_s: float = 10.0
+    limits: Limits = LIMITS
     decoded: int = 0                 # messages of the dialect received (OK packets)
     undecodable: int = 0
+    refused: dict = field(default_factory=dict)   # "MESSAGE.field" -> messages refused
+    sink_errors: int = 0                          # exceptions from a sink (a bug; logged)
+    record_failed_s: float | None = None          # receive time the .tlog stopped being written
     alarm_events: list = field(default_factory=list)
     _next_report_s: float | None = None
     _bad_since_report: dict = field(default_factory=dict)
@@ -67,10 +74,25 @@ class Pipeline:
     def handle_packet(self, p: Packet) -> None:
         if self.recorder is not None and p.recordable:
             self.recorder.write(p.raw, p.recv_time_s)
+            if self.recorder.failed is not None and self.record_failed_s is None:
+                self._record_failed(p.recv_time_s)
         # Every other sink sees the receive time as the .tlog keeps it (4 us steps, pymavlink's
         # arithmetic), so replaying the .tlog gives them the very same times as live (a time
         # read from the .tlog is left as it is).
         p.recv_time_s = tlog_time_s(p.recv_time_s)
+        try:
+            self._to_sinks(p)
+        except Exception:  # noqa: BLE001 - see below
+            # A sink that fails on one packet is a bug in the station, and it must not end the
+            # recording of the pass (the .tlog has the packet already): said loudly with its
+            # traceback, counted (``sink_errors``; the fuzz harness counts it as a crash), and
+            # the next packet goes on.
+            self.sink_errors += 1
+            if self.sink_errors <= 3:
+                log.exception("sink error on a %s packet (%d bytes, %s); going on", p.kind.value,
+                              len(p.raw), p.raw[:16].hex())
+
+    def _to_sinks(self, p: Packet) -> None:
         self.stats.update(p)
         t = p.recv_time_s
         if p.kind is PacketKind.OK:
@@ -94,10 +116,15 @@ class Pipeline:
                 if self.view is not None:
                     self.view.log_event("link", f"cannot decode: {exc}", "WARN", t)
             return
+        t_on = onboard_time_s(msg)
+        try:
+            check(name, d, t_on, self.limits)
+        except RangeError as exc:
+            self._refuse(exc, t)
+            return
         self.decoded += 1
         if d is None:
             return
-        t_on = onboard_time_s(msg)
         if self.view is not None:
             self.view.handle_decoded(name, d, t_on, t)
         if self.exporter is not None:
@@ -106,6 +133,41 @@ class Pipeline:
             sig = signals_from(name, d)
             if sig:
                 self._alarm_events(self.alarms.evaluate(sig, t_on if t_on is not None else t, t, t_on))
+
+    def _refuse(self, exc: RangeError, t: float) -> None:
+        """A message with a field out of range: counted per field, the first of each field said
+        at once (log and view), then in the 10 s bad-packet summary; never shown."""
+        self.stats.refused += 1
+        n = self.refused[exc.field] = self.refused.get(exc.field, 0) + 1
+        if n == 1:
+            text = f"refused: {exc}"[:300]
+            log.warning(text)
+            if self.view is not None:
+                self.view.log_event("link", text, "WARN", t)
+        else:
+            self._bad_since_report["refused"] = self._bad_since_report.get("refused", 0) + 1
+
+    def _record_failed(self, t: float) -> None:
+        """The recorder could not write: say so everywhere, once (the station exits non-zero)."""
+        self.record_failed_s = t
+        rec = self.recorder
+        err = rec.failed
+        text = (f"tlog {rec.path} write failed ({getattr(err, 'strerror', None) or err}): "
+                f"recording STOPPED, {rec.not_recorded} packets lost so far")
+        log.critical(text)
+        if self.view is not None:
+            self.view.log_event("alarms", text, "CRITICAL", t)
+        if self.alarms is not None:
+            self._alarm_events(self.alarms.evaluate({"record.failed": 1.0}, t, t, None))
+
+    def tick(self, t: float | None = None) -> None:
+        """From the receive loop, also when idle: the recorder writes what has waited long
+        enough, and a write that fails there is reported at once (``t``: now, UNIX s)."""
+        if self.recorder is None:
+            return
+        self.recorder.tick()
+        if self.recorder.failed is not None and self.record_failed_s is None:
+            self._record_failed(self.stats.last_recv_s if t is None else t)
 
     def _bad_packet(self, p: Packet) -> None:
         """Say so, without flooding: the first of each kind at once, then a count every 10 s.
@@ -148,7 +210,10 @@ class Pipeline:
         if self.exporter is not None:
             self.exporter.log_link(snap)
         if self.alarms is not None:
-            self._alarm_events(self.alarms.evaluate(link_signals(snap), t, t, None))
+            sig = link_signals(snap)
+            if self.recorder is not None:
+                sig["record.failed"] = float(self.recorder.failed is not None)
+            self._alarm_events(self.alarms.evaluate(sig, t, t, None))
 
     def handle_link_event(self, ev: LinkEvent) -> None:
         # A silence before the first packet (the station started before the spacecraft came
@@ -177,12 +242,20 @@ class Pipeline:
     def close(self) -> None:
         """End of the pass: the final link statistics at the last receive time (live and replay
         alike), then close the sinks."""
-        if any(self.stats.counts.values()):
-            self.report_link(self.stats.last_recv_s)
-        if self.view is not None:
-            self.view.close()
+        try:
+            if any(self.stats.counts.values()):
+                self.report_link(self.stats.last_recv_s)
+            if self.view is not None:
+                self.view.close()
+        except Exception:  # noqa: BLE001 - as in handle_packet: the recorder still closes
+            self.sink_errors += 1
+            log.exception("sink error at close; the .tlog is closed all the same")
         if self.recorder is not None:
             self.recorder.close()
+            if self.recorder.failed is not None and self.record_failed_s is None:
+                self.record_failed_s = self.stats.last_recv_s
+                log.critical("tlog %s write failed at close (%s): the recording is incomplete",
+                             self.recorder.path, self.recorder.failed)
 
 
 # -- Rerun sinks -----------------------------------------------------------------------------
@@ -232,16 +305,36 @@ def parse_addr(addr: str | None) -> tuple[str, int]:
         raise ValueError(f"serve address {addr!r} is not HOST:PORT") from None
 
 
+class PortWatch:
+    """``watch()`` -> is anything listening on ``host:port`` (TCP)? Asked at most every
+    ``period_s`` of wall time (a connect on loopback takes well under a millisecond); the view
+    uses it to stop feeding a live stream that no viewer takes (:class:`ground.view.TelemetryView`)."""
+
+    def __init__(self, host: str, port: int, period_s: float = 1.0) -> None:
+        self.host, self.port, self.period_s = host, int(port), float(period_s)
+        self._next = 0.0
+        self._up = False
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now >= self._next:
+            self._up = _port_open(self.host, self.port, timeout_s=0.05)
+            self._next = now + self.period_s
+        return self._up
+
+
 @dataclass
 class RerunSinks:
     """The recording streams and what they stream to; ``close`` tears down what was started
     here. ``recording`` writes the ``.rrd`` file (None without one), ``live`` streams to the
-    viewers (None without one); ``TelemetryView(sinks.recording, live=sinks.live)``."""
+    viewers (None without one); ``live_watch`` says whether a viewer is there to take it;
+    ``TelemetryView(sinks.recording, live=sinks.live, live_check=sinks.live_watch)``."""
 
     recording: object
     live: object = None
     server: subprocess.Popen | None = None
     url: str | None = None
+    live_watch: PortWatch | None = None
 
     def close(self, timeout_s: float = 2.0) -> None:
         for stream in (self.recording, self.live):
@@ -286,6 +379,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     sinks = []
     server = None
     url = None
+    watch = None
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         rec = stream()
@@ -293,7 +387,8 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     if serve is not None:
         host, port = parse_addr(serve)
         exe = rerun_executable()
-        server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port)],
+        server = subprocess.Popen([exe, "--serve-grpc", "--bind", host, "--port", str(port),
+                                   "--server-memory-limit", SERVE_MEMORY_LIMIT],
                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
         connect_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -304,6 +399,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
             time.sleep(0.1)
         url = f"rerun+http://{connect_host}:{port}/proxy"
         sinks.append(rr.GrpcSink(url))
+        watch = PortWatch(connect_host, port)
         log.info("serving the Rerun stream at %s (bound to %s); view with: rerun %s", url, host, url)
     if spawn:
         port = 9876
@@ -319,6 +415,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
                 log.warning("could not spawn a Rerun viewer (%s); still recording", exc)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
         sinks.append(rr.GrpcSink(url))
+        watch = PortWatch("127.0.0.1", port)
         deadline = time.monotonic() + 5.0
         while not _port_open("127.0.0.1", port) and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -329,7 +426,7 @@ def open_recording(*, rrd: str | Path | None = None, spawn: bool = False,
     if sinks:
         live = stream()
         live.set_sinks(*sinks)
-    return RerunSinks(rec, live, server, url)
+    return RerunSinks(rec, live, server, url, watch)
 
 
 # -- the station ---------------------------------------------------------------------------
@@ -364,7 +461,7 @@ class GroundStation:
                 for ev in events:
                     self.pipeline.handle_link_event(ev)
                 if rec is not None:
-                    rec.tick()
+                    self.pipeline.tick()
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)

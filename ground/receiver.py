@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import select
 import time
 import types
@@ -38,6 +39,7 @@ log = logging.getLogger("ground.receiver")
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
+MIN_RECORDED = 12                 # HEADER_LEN_V2 + 2: see Packet.recordable
 
 
 def _attach(conn, key: bytes | None, *, live: bool = True) -> None:
@@ -104,8 +106,13 @@ class Packet:
         keeps them too). Corrupted frames and junk are not frames of the spacecraft. Packets that
         fail signature verification are kept out, so that a replay without the key never shows
         forged data as telemetry; they are counted and reported instead.
+
+        Frames shorter than 12 bytes (a MAVLink 1 frame with under 4 payload bytes, in practice
+        junk that happens to frame) are not recorded either: pymavlink's tlog reader asks for 12
+        bytes to start the next frame, so it would read the following record's timestamp into
+        the frame and lose that record (found by the fuzz harness, tests/ground/fuzz.py).
         """
-        return self.kind in (PacketKind.OK, PacketKind.UNKNOWN)
+        return self.kind in (PacketKind.OK, PacketKind.UNKNOWN) and len(self.raw) >= MIN_RECORDED
 
 
 def header_fields(raw: bytes) -> tuple[int, int, int, bool]:
@@ -117,23 +124,76 @@ def header_fields(raw: bytes) -> tuple[int, int, int, bool]:
     return -1, -1, -1, False
 
 
-def classify(msg, raw: bytes, recv_time_s: float) -> Packet:
-    """Wrap one pymavlink parser result as a :class:`Packet` with its kind."""
+def classify(msg, raw: bytes, recv_time_s: float, mav=None) -> Packet:
+    """Wrap one pymavlink parser result as a :class:`Packet` with its kind.
+
+    ``mav``: the parser that produced ``msg``. When it holds a signing key, a frame whose message
+    id the dialect does not know (pymavlink returns those before it looks at the signature) must
+    carry a signature that verifies too (``ads.telemetry.signing.check_signature``): unsigned it is UNSIGNED,
+    badly signed FORGED, so that a signed link records signed packets only.
+    """
     seq, sysid, compid, signed = header_fields(raw)
     mtype = msg.get_type()
     if mtype == "BAD_DATA":
         reason = getattr(msg, "reason", "")
         if reason == "Invalid signature":
             kind = PacketKind.FORGED if signed else PacketKind.UNSIGNED
-        elif reason == "Bad prefix" or seq < 0:
+        elif reason in ("Bad prefix", TRUNCATED) or seq < 0:
             kind = PacketKind.JUNK
         else:
             kind = PacketKind.CRC
     elif mtype.startswith("UNKNOWN_"):
         kind = PacketKind.UNKNOWN
+        if mav is not None and mav.signing.secret_key is not None:
+            if not signed:
+                kind = PacketKind.UNSIGNED
+            elif not mav.check_signature(bytearray(raw), sysid, compid):
+                kind = PacketKind.FORGED
     else:
         kind = PacketKind.OK
     return Packet(msg, bytes(raw), recv_time_s, kind, seq, sysid, compid, signed)
+
+
+TRUNCATED = "Truncated datagram"
+
+
+class _Truncated:
+    """Bytes left in the parser at the end of a datagram: the start of a frame that the datagram
+    does not complete (classified JUNK). Shaped like pymavlink's ``MAVLink_bad_data``."""
+
+    __slots__ = ("data", "reason")
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.reason = TRUNCATED
+
+    def get_type(self) -> str:
+        return "BAD_DATA"
+
+
+def _reset_parser(mav) -> bytes:
+    """Empty pymavlink's parse buffer; returns the bytes that were waiting in it."""
+    left = bytes(mav.buf[mav.buf_index:])
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = 6 + 2          # HEADER_LEN_V1 + 2: what the parser starts with
+    mav.have_prefix_error = False
+    return left
+
+
+def parse_datagram(mav, data: bytes) -> list:
+    """The frames of one datagram, parsed on their own: pymavlink's parser keeps the bytes of an
+    incomplete frame for the next call, so a datagram that ends inside a frame (a truncated
+    packet, a header with a false length) would swallow the start of the next datagram, genuine
+    frames included. MAVLink over UDP sends whole frames per datagram (mavutil does), so the
+    parser is emptied before and after each one; what is left over comes back as one
+    :class:`_Truncated` result (classified JUNK, counted, never recorded)."""
+    _reset_parser(mav)
+    out = list(mav.parse_buffer(data) or [])
+    left = _reset_parser(mav)
+    if left:
+        out.append(_Truncated(left))
+    return out
 
 
 def _raw_bytes(msg) -> bytes:
@@ -183,8 +243,10 @@ class Receiver:
         self.clock = clock
         self.conn = None
         self._stream = False
+        self._datagrams = False
         self.lost = False
         self.reconnects = 0
+        self.chunks = 0            # datagrams (UDP) or reads (stream links) with bytes in them
         self._last_rx_s: float | None = None   # set at the first poll: silence counts from then
         self._retry_at_s = 0.0
         self._backoff_s = 0.5
@@ -207,6 +269,7 @@ class Receiver:
             _enlarge_receive_buffer(conn.port)
         self.conn = conn
         self._stream = isinstance(conn, mavutil.mavtcp)
+        self._datagrams = isinstance(conn, mavutil.mavudp)
         if not first:
             log.info("link %s reopened", self.link)
 
@@ -273,11 +336,16 @@ class Receiver:
             self._retry_at_s = now + self._backoff_s
             return packets, events
         t = self.clock()
+        mav = self.conn.mav
         for data in chunks:
             if data:
-                for m in self.conn.mav.parse_buffer(data) or []:
-                    packets.append(classify(m, _raw_bytes(m), t))
-        if packets:
+                self.chunks += 1
+                frames = parse_datagram(mav, data) if self._datagrams else (mav.parse_buffer(data) or [])
+                for m in frames:
+                    packets.append(classify(m, _raw_bytes(m), t, mav))
+        # Only frames that count as the spacecraft's (recordable: decoded, and verified when a
+        # key is set) keep the link alive: junk or unsigned packets must not hide a lost link.
+        if any(p.recordable for p in packets):
             now = packets[-1].recv_time_s
             if self.lost:
                 gap = now - self._last_rx_s
@@ -300,26 +368,147 @@ class Receiver:
         return events
 
 
-def packets_from_tlog(path: str | Path, *, key: bytes | None = None) -> Iterator[Packet]:
+class TlogFormatError(ValueError):
+    """The file is not a ``.tlog`` at all (a Rerun recording, say): one line naming it."""
+
+
+# Receive times a .tlog record may carry (UNIX s): 2000-01-01 .. 2100-01-01.
+TLOG_TIME_MIN_S = 946684800.0
+TLOG_TIME_MAX_S = 4102444800.0
+TLOG_STEP_S = 2.0        # a record within this of the one before is taken as it is ...
+TLOG_CONFIRM = 3         # ... a jump further (a link outage, or a damaged timestamp) only when
+#                          the next records agree with it
+TLOG_MAX_HELD = 64       # records held while a jump is undecided
+_MAGIC_NOT_TLOG = {b"RRF": "a Rerun recording (.rrd)", b"PAR1": "a Parquet file",
+                   b"\x89PN": "a PNG image", b"PK\x03": "a zip archive"}
+
+
+def _follows(t: float, prev: float) -> bool:
+    return prev - TLOG_STEP_S <= t <= prev + TLOG_STEP_S
+
+
+class TlogReader:
     """The packets of a ``.tlog`` as :class:`Packet` objects, receive time from its timestamps.
 
-    Reads through pymavlink's own ``mavutil.mavlink_connection(path)`` (the tlog reader), so what
-    comes out is what mavlogdump sees; replay feeds these to the same sinks as live reception.
-    """
-    from pymavlink import mavutil
+    Reads through pymavlink's own tlog reader (``mavutil.mavlogfile``, what mavlogdump and
+    ``mavutil.mavlink_connection(path)`` use), so what comes out is what mavlogdump sees; replay
+    feeds these to the same sinks as live reception. Nothing in the file stops the reading:
 
-    # mavlogfile is mavutil's plain tlog reader (mavlink_connection(path) picks the same class,
-    # or its memory-mapped variant that indexes with the global dialect).
-    conn = mavutil.mavlogfile(str(path), robust_parsing=True)
-    _attach(conn, key, live=False)
-    try:
-        while True:
-            m = conn.recv_msg()
-            if m is None:
-                break
-            yield classify(m, _raw_bytes(m), float(m._timestamp))
-    finally:
-        conn.close()
+    * every record's receive time is checked where it enters. It must lie in 2000..2100, and a
+      record more than ``TLOG_STEP_S`` away from the one before is held until the next
+      ``TLOG_CONFIRM`` records show whether the log really jumps there (a link outage, a log
+      appended to on another day: the times are kept) or went back (a damaged timestamp, a bit
+      flip gives years: the record gets the time of the one before it). Refused times are
+      counted in ``bad_times``;
+    * an exception inside pymavlink's parser on damaged bytes is counted in ``reader_errors``
+      and the reading goes on one byte further;
+    * a file that is plainly something else (a Rerun ``.rrd``, by its magic bytes) raises
+      :class:`TlogFormatError` before anything is read.
+
+    ``records`` counts the packets yielded.
+    """
+
+    def __init__(self, path: str | Path, *, key: bytes | None = None) -> None:
+        self.path = Path(path)
+        self.key = key
+        self.records = 0
+        self.bad_times = 0
+        self.reader_errors = 0
+        with open(self.path, "rb") as f:
+            head = f.read(4)
+        for magic, what in _MAGIC_NOT_TLOG.items():
+            if head.startswith(magic):
+                raise TlogFormatError(f"{self.path} is {what}, not a MAVLink .tlog")
+
+    def _timed(self, p: Packet, t: float) -> list[Packet]:
+        """Packets ready to go out, in file order, with checked receive times."""
+        held = self._held
+        if not (math.isfinite(t) and TLOG_TIME_MIN_S <= t <= TLOG_TIME_MAX_S):
+            self.bad_times += 1
+            held.append((p, None))
+            if self._last is not None and len(held) == 1:
+                return self._release(self._last)
+            return self._release(None) if len(held) > TLOG_MAX_HELD else []
+        if self._last is None or _follows(t, self._last):
+            out = self._release(None, refuse_jumps=True, now=t)
+            p.recv_time_s = t
+            self._last = t
+            return out + [p]
+        # a jump: held until the next records decide
+        own = [x for _, x in held if x is not None]
+        if own and not _follows(t, own[-1]):
+            out = self._release(None, refuse_jumps=True)     # the held jump was alone: damaged
+            held = self._held
+        else:
+            out = []
+        held.append((p, t))
+        own = [x for _, x in held if x is not None]
+        if len(own) >= TLOG_CONFIRM:                         # confirmed: a real jump
+            out += self._release(None, keep_own=True)
+        elif len(held) > TLOG_MAX_HELD:
+            out += self._release(None, refuse_jumps=True)
+        return out
+
+    def _release(self, t_fill: float | None, *, refuse_jumps: bool = False,
+                 keep_own: bool = False, now: float | None = None) -> list[Packet]:
+        """Empty the held records: their own time (``keep_own``), else the last good time."""
+        out = []
+        for p, x in self._held:
+            if keep_own and x is not None:
+                self._last = x
+                p.recv_time_s = x
+            else:
+                if x is not None and refuse_jumps:
+                    self.bad_times += 1
+                fill = t_fill if t_fill is not None else self._last
+                p.recv_time_s = fill if fill is not None else (now or TLOG_TIME_MIN_S)
+            out.append(p)
+        self._held = []
+        return out
+
+    def __iter__(self) -> Iterator[Packet]:
+        from pymavlink import mavutil
+
+        self._last: float | None = None
+        self._held: list = []
+        # mavlogfile is mavutil's plain tlog reader (mavlink_connection(path) picks the same
+        # class, or its memory-mapped variant that indexes with the global dialect).
+        conn = mavutil.mavlogfile(str(self.path), robust_parsing=True)
+        _attach(conn, self.key, live=False)
+        try:
+            while True:
+                pos = conn.f.tell()
+                try:
+                    m = conn.recv_msg()
+                except Exception as exc:  # noqa: BLE001 - pymavlink on damaged bytes
+                    self.reader_errors += 1
+                    if self.reader_errors <= 3:
+                        log.warning("%s: reader error near byte %d: %r", self.path, pos, exc)
+                    _reset_parser(conn.mav)
+                    conn.f.seek(pos + 1)
+                    continue
+                if m is None:
+                    break
+                p = classify(m, _raw_bytes(m), 0.0, conn.mav)
+                ready = self._timed(p, float(m._timestamp))
+                if self._last is not None:
+                    # mavlogfile resynchronises after a damaged frame by scanning for a
+                    # timestamp within 3 days of the last message's; give it the checked one
+                    # (a message with a damaged time would send that scan to the end of file)
+                    conn._last_timestamp = self._last
+                for q in ready:
+                    self.records += 1
+                    yield q
+            for q in self._release(None, refuse_jumps=True):
+                self.records += 1
+                yield q
+        finally:
+            conn.close()
+
+
+def packets_from_tlog(path: str | Path, *, key: bytes | None = None) -> Iterator[Packet]:
+    """The packets of a ``.tlog`` (see :class:`TlogReader`; use that to read its counters)."""
+    return iter(TlogReader(path, key=key))
 
 
 UDP_RCVBUF_BYTES = 8 * 1024 * 1024

@@ -53,7 +53,8 @@ loop/time_slip_s, loop/cpu_load, loop/latency_ms   Scalars   flight-loop health
 link/rate_hz                   Scalars    decoded packets per second (recv_time; onboard_time
                                           at the latest onboard time received)
 link/loss_pct                  Scalars    packet loss from sequence numbers, last window, %
-link/errors                    Scalars    crc, forged, unsigned, unknown (cumulative counts)
+link/errors                    Scalars    crc, forged, unsigned, unknown, refused (cumulative
+                                          counts; refused: a field out of range)
 alarms/active                  Scalars    number of alarms raised and not cleared
 events/mode                    TextLog    mode changes (sun/eclipse)
 events/alarms                  TextLog    alarm raise / clear
@@ -88,13 +89,17 @@ the process started, for the same reason.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
 
 from ads.config import SNUSAT1, SpacecraftSpec
 from ads.rotations import euler_zyx_from_quat, rotate_inverse, to_xyzw
-from ground.decode import BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, decode, nis_bounds, onboard_time_s, sensor_name, sigma
+from ground.decode import (BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, RangeError, check, decode,
+                           nis_bounds, onboard_time_s, sensor_name, sigma)
+
+log = logging.getLogger("ground.view")
 
 ONBOARD = "onboard_time"
 RECV = "recv_time"
@@ -121,7 +126,7 @@ SERIES = {
     "loop/latency_ms": ["latency max"],
     "link/rate_hz": ["rate"],
     "link/loss_pct": ["loss"],
-    "link/errors": ["crc", "forged", "unsigned", "unknown"],
+    "link/errors": ["crc", "forged", "unsigned", "unknown", "refused"],
     "alarms/active": ["active"],
     "vectors/sun_B": ["sun x", "sun y", "sun z"],
     "vectors/mag_B_uT": ["B x", "B y", "B z"],
@@ -159,7 +164,7 @@ class _Series:
     """Rows of one entity waiting to be sent; ``live_sent`` of them have gone to the live stream
     already, all of them go to the archive in one chunk."""
 
-    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows", "live_sent")
+    __slots__ = ("path", "kind", "onboard", "t_on", "t_rx", "rows", "live_sent", "width")
 
     def __init__(self, path: str, kind: str, onboard: bool) -> None:
         self.path = path
@@ -169,6 +174,7 @@ class _Series:
         self.t_rx: list[float] = []
         self.rows: list = []
         self.live_sent = 0
+        self.width: int | None = None
 
 
 def default_blueprint():
@@ -235,11 +241,19 @@ class TelemetryView:
         The archive's chunk limits per entity (module docstring).
     send_blueprint : bool
         Send :func:`default_blueprint` as the recording's default layout.
+    live_check : callable, optional
+        ``live_check()`` -> True while a viewer is there to take the live stream
+        (:class:`ground.app.PortWatch`). While it is False the live rows are dropped (counted in
+        ``live_dropped``), never handed to the SDK: Rerun's gRPC client keeps whatever it is
+        given for a viewer it cannot reach (1.2 KB per packet measured, without limit, and it
+        blocks the caller once its queue is full), so a closed or absent viewer would make the
+        station's memory grow and in the end stall the receive loop.
     """
 
     def __init__(self, recording=None, *, live=None, spacecraft: SpacecraftSpec = SNUSAT1,
                  flush_period_s: float = 0.25, max_rows: int = 8192, chunk_rows: int = 4096,
-                 chunk_span_s: float = 300.0, send_blueprint: bool = True) -> None:
+                 chunk_span_s: float = 300.0, send_blueprint: bool = True,
+                 live_check=None) -> None:
         import rerun as rr
 
         if recording is None and live is None:
@@ -253,6 +267,9 @@ class TelemetryView:
         self.chunk_rows = int(chunk_rows)
         self.chunk_span_s = float(chunk_span_s)
         self._series: dict[tuple[str, bool], _Series] = {}
+        self.live_check = live_check
+        self.live_dropped = 0                      # live rows not sent: no viewer there
+        self._live_up = True
         self.last_onboard_s: float | None = None   # latest onboard time seen (s)
         self._live_rows = 0                        # rows not yet sent to the live stream
         self._live_flushed_rx: float | None = None # receive time of the last live flush
@@ -266,6 +283,8 @@ class TelemetryView:
         self.handled = 0           # messages turned into view data
         self.ignored = 0           # messages with nothing to show (still recorded in the tlog)
         self.undecodable = 0       # parsed, but content this dialect cannot read
+        self.refused = 0           # a field out of range (ground.decode.check), by handle()
+        self.bad_rows = 0          # rows of another width than their entity's (not logged)
         self._handlers = {
             "ADS_ESTIMATE": self._on_estimate,
             "ADS_COVARIANCE": self._on_covariance,
@@ -322,6 +341,15 @@ class TelemetryView:
         s = self._series.get(key)
         if s is None:
             s = self._series[key] = _Series(path, kind, t_on is not None)
+        if kind != "text":
+            # one width per entity: a row of another (a message of another layout) would make
+            # the whole chunk impossible to build; refused and counted instead
+            w = len(row)
+            if s.width is None:
+                s.width = w
+            elif w != s.width:
+                self.bad_rows += 1
+                return
         if t_on is not None:
             s.t_on.append(t_on)
         s.t_rx.append(t_rx)
@@ -329,7 +357,7 @@ class TelemetryView:
         self._live_rows += 1
         if self.rec is not None and (len(s.rows) >= self.chunk_rows
                                      or t_rx - s.t_rx[0] >= self.chunk_span_s):
-            self._send(s, archive=True)
+            self._send(s, archive=True, live_up=self._live_up)
         if self.live is not None:
             if self._live_flushed_rx is None:
                 self._live_flushed_rx = t_rx
@@ -361,12 +389,15 @@ class TelemetryView:
                 [1] * len(rows))
         return idx, cols
 
-    def _send(self, s: _Series, archive: bool) -> None:
-        """Send the live stream what it has not had of ``s``; with ``archive``, send all of
-        ``s`` to the archive as one chunk and empty it."""
+    def _send(self, s: _Series, archive: bool, live_up: bool = True) -> None:
+        """Send the live stream what it has not had of ``s`` (drop it while no viewer is up);
+        with ``archive``, send all of ``s`` to the archive as one chunk and empty it."""
         if self.live is not None and len(s.rows) > s.live_sent:
-            idx, cols = self._columns(s, s.live_sent)
-            self.live.send_columns(s.path, indexes=idx, columns=cols)
+            if live_up:
+                idx, cols = self._columns(s, s.live_sent)
+                self.live.send_columns(s.path, indexes=idx, columns=cols)
+            else:
+                self.live_dropped += len(s.rows) - s.live_sent
             self._live_rows -= len(s.rows) - s.live_sent
             s.live_sent = len(s.rows)
         if archive and s.rows:
@@ -378,12 +409,25 @@ class TelemetryView:
             s.rows.clear()
             s.live_sent = 0
 
+    def _viewer_up(self) -> bool:
+        up = True if self.live_check is None else bool(self.live_check())
+        if up != self._live_up:
+            self._live_up = up
+            if up:
+                log.warning("Rerun viewer back: live view resumed (%d rows were not sent to it; "
+                            "the .rrd and the .tlog have them)", self.live_dropped)
+            else:
+                log.warning("no Rerun viewer listening: live rows are dropped until one is "
+                            "back (the .rrd and the .tlog keep everything)")
+        return up
+
     def flush_live(self) -> None:
         """Send the live stream every row it has not had (no effect on the archive's chunks)."""
         if self.live is None:
             return
+        up = self._viewer_up()
         for s in self._series.values():
-            self._send(s, archive=self.rec is None)
+            self._send(s, archive=self.rec is None, live_up=up)
         self._live_rows = 0
 
     def idle(self) -> None:
@@ -393,8 +437,9 @@ class TelemetryView:
 
     def flush(self) -> None:
         """Send every buffered row to every stream now (ends the archive's current chunks)."""
+        up = self.live is None or self._viewer_up()
         for s in self._series.values():
-            self._send(s, archive=True)
+            self._send(s, archive=True, live_up=up)
         self._live_rows = 0
 
     def close(self) -> None:
@@ -423,7 +468,15 @@ class TelemetryView:
             if self.undecodable == 1:
                 self.log_event("link", f"cannot decode: {exc}", "WARN", recv_time_s)
             return False
-        return self.handle_decoded(msg.get_type(), d, onboard_time_s(msg), recv_time_s)
+        t_on = onboard_time_s(msg)
+        try:
+            check(msg.get_type(), d, t_on)
+        except RangeError as exc:
+            self.refused += 1
+            if self.refused == 1:
+                self.log_event("link", f"refused: {exc}"[:300], "WARN", recv_time_s)
+            return False
+        return self.handle_decoded(msg.get_type(), d, t_on, recv_time_s)
 
     def handle_decoded(self, name: str, d, onboard_s: float | None, recv_time_s: float) -> bool:
         """As :meth:`handle`, for a message already decoded by :func:`ground.decode.decode`."""
@@ -583,7 +636,8 @@ class TelemetryView:
         t_on = self.last_onboard_s
         self._scalars("link/rate_hz", t_on, t, [snap.rate_hz])
         self._scalars("link/loss_pct", t_on, t, [snap.loss_pct])
-        self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned, snap.unknown])
+        self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned,
+                                               snap.unknown, snap.refused])
 
     def log_alarm(self, ev, active: int) -> None:
         """An alarm raise/clear event (:class:`ground.alarms.AlarmEvent`) and the active count."""
