@@ -30,7 +30,7 @@ from drivers.ptylink import PtyLink
 from replay.procs import Child, Supervisor, ads_argv, free_udp_port
 
 START_DELAY_S = 0.5        # heads wait this long after opening their ports before sending
-READY_TIMEOUT_S = 120.0    # longest wait for the flight loop's first heartbeat
+READY_TIMEOUT_S = 600.0    # longest wait for the flight loop's first heartbeat (a cold kernel compile on a busy machine)
 IDLE_EXIT_S = 3.0          # the flight loop stops this long (wall) after the last sample
 GROUND_DRAIN_S = 1.0       # the ground keeps listening this long after the flight loop ends
 SCENARIO = "pass"

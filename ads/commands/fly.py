@@ -63,6 +63,8 @@ def run(args) -> int:
         print(f"ads fly: {exc}", file=sys.stderr)
         return 2
     loop = flight.loop
+    print(f"ads fly: filter kernels and onboard references ready in {flight.warm_up_s:.1f} s, "
+          f"before the ports were opened", file=sys.stderr, flush=True)
 
     def stop(signum, frame):
         loop.stop_requested = True

@@ -28,6 +28,7 @@ class Flight:
     reader: object
     link: object
     rawlog: object
+    warm_up_s: float = 0.0    # s: filter kernels compiled or loaded, references evaluated once
 
     def close(self) -> None:
         self.loop.close()
@@ -191,8 +192,19 @@ class _Reader:
 
 
 def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
-    """Open everything for ``cfg`` and return a :class:`Flight` (``link=False``: no telemetry)."""
-    from ads.filters import make_filter
+    """Open everything for ``cfg`` and return a :class:`Flight` (``link=False``: no telemetry).
+
+    Before any port is opened, every compiled filter kernel is compiled or loaded from its cache
+    (:func:`ads.filters.warm_up`; the cache directory: :func:`ads.filters.backend.cache_dir`, a
+    per-user one unless ``NUMBA_CACHE_DIR`` is set): a cold compile takes tens of CPU-seconds,
+    which inside the running loop would stall the heartbeat and leave the sensors' frames piling
+    up unread. So is the onboard reference's first evaluation (the field model's imports and
+    first interpolation block, about a second). The time both took is logged and kept in
+    :attr:`Flight.warm_up_s`."""
+    import logging
+    import time
+
+    from ads.filters import make_filter, warm_up
     from ads.flight.link import TelemetryLink
     from ads.telemetry.signing import load_key
     from ads.flight.loop import FlightLoop
@@ -203,6 +215,12 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
     name = cfg.filter.name
     make_filter(name, tuning)  # fail here, before any port is opened, on a bad tuning
     reference = onboard_reference(cfg)
+    t0 = time.perf_counter()
+    warm_up()
+    reference.at(0.0)   # the field model's imports and first interpolation block (~1 s)
+    warm_s = time.perf_counter() - t0
+    logging.getLogger("ads.flight").info("filter kernels and onboard references ready in "
+                                         "%.1f s", warm_s)
     rawlog = None
     if cfg.log.enabled:
         lc = cfg.log
@@ -223,4 +241,4 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
             rawlog.discard_if_empty()
         raise
     loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning), reference, rawlog)
-    return Flight(loop, reader, tl, rawlog)
+    return Flight(loop, reader, tl, rawlog, warm_s)

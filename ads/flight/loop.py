@@ -363,9 +363,13 @@ class FlightLoop:
             else:
                 st.invalid += 1
                 f.step(t, sun_valid=False)      # a head that sees no sun: counted, nothing else
-        lat = self.wall() - arrived_wall
+        now = self.wall()
+        lat = now - arrived_wall
         if lat > self._lat_max:
             self._lat_max = lat
+        if now >= self._next_hb_wall:
+            # a long batch (a backlog after a stall) must not hold the heartbeat back
+            self._heartbeat(now)
         self._check_watchdogs(t)
         m = f.mode
         if m != self._mode:
@@ -586,6 +590,15 @@ class FlightLoop:
             self.link.send(codec.sensor_status_message(mav, tr.status))
         self.link.send(codec.loop_status_message(mav, self.lstatus))
 
+    def _heartbeat(self, now: float) -> None:
+        """HEARTBEAT (wall time). Sent from :meth:`_service` between reads and from
+        :meth:`_process` between samples, so no amount of buffered work delays it by more than
+        one sample's processing."""
+        if self.link is not None:
+            critical = self._gyro.silent or self._mag.silent or self._stalled
+            self.link.send(codec.heartbeat_message(self.link.mav, self.filter.mode, critical))
+        self._next_hb_wall = now + self._hb_period
+
     def _service(self, now: float) -> None:
         """Wall-clock duties: heartbeat, ground commands, raw-log flush."""
         summaries = self._texts.due(now)
@@ -593,9 +606,7 @@ class FlightLoop:
             self._send_texts(summaries, SEV_NOTICE)
         if self.link is not None:
             if now >= self._next_hb_wall:
-                critical = self._gyro.silent or self._mag.silent or self._stalled
-                self.link.send(codec.heartbeat_message(self.link.mav, self.filter.mode, critical))
-                self._next_hb_wall = now + self._hb_period
+                self._heartbeat(now)
             if now >= self._next_cmd_wall:
                 for cmd in self.link.poll():
                     self.handle_command(cmd)
