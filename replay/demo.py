@@ -39,6 +39,27 @@ SCENARIO = "pass"
 # paper's Q_dy sweep (Fig. 6) is about, shown on one pass. (x100 the other way changes little:
 # the middle of the sweep is flat, docs/filters.md.)
 REPLAY_Q_DY = 1e-10
+# --- what a healthy pass is (``ok``; the bounds are in ``ads demo --help`` and the README) ------
+#: onboard attitude error vs truth in eclipse, deg: the paper's requirement
+ECLIPSE_MAX_DEG = 10.0
+#: ... on the sun arc, deg: healthy default passes stay under 0.7 deg (README), a broken one
+#: (a diverged filter, a sensor far noisier than configured) goes far beyond
+SUN_MAX_DEG = 2.0
+#: the longest step between consecutive onboard estimates, s of mission time (nominal 0.1);
+#: every estimate's time also within the pass (0 .. duration + this)
+ESTIMATE_GAP_MAX_S = 1.0
+#: samples the flight loop received too late to use, as a fraction of all it received
+LATE_FRACTION_MAX = 0.02
+#: gyro periods missing in the processed gyro stream, as a fraction of the gyro steps
+MISSED_FRACTION_MAX = 0.005
+#: telemetry packets lost (by MAVLink sequence) as a fraction of those sent
+LOSS_FRACTION_MAX = 0.001
+#: the longest silence between two HEARTBEATs at the ground, s
+HEARTBEAT_GAP_MAX_S = 2.0
+#: the offline re-runs with the onboard settings (processed samples; decoded captures) against
+#: the onboard estimates: every estimate matched, to float32 rounding of the telemetry
+RERUN_DIFF_MAX_RAD = 1e-6
+
 _OWN = ("pass.tlog", "pass.rrd", "truth.csv", "flight.toml", "rawlog", "replay",
         "replay_tlog.rrd", "logs", "summary.json")
 
@@ -77,11 +98,15 @@ def flight_overrides(scn, can_spec: str, serial_port: str, udp_port: int, log_di
 
 
 def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, seed: int = 1,
-             replay_q_dy: float | None = None, progress=None, key_file=None) -> dict:
-    """Run the demo (module docstring); returns the summary dict (``ads demo --json``).
+             replay_q_dy: float | None = None, progress=None, key_file=None,
+             sun_noise_scale: float = 1.0) -> dict:
+    """Run the demo (module docstring); returns the summary dict (``ads demo --json``); its
+    ``ok`` is True only when every check of :func:`checks` passed.
 
     ``key_file``: a signing key file (ads.telemetry.signing.load_key): the flight loop signs its
-    telemetry and the ground verifies and records only correctly signed packets."""
+    telemetry and the ground verifies and records only correctly signed packets.
+    ``sun_noise_scale``: the simulated sun heads' noise times this (``ads sim
+    --sun-noise-scale``), a broken input the checks should catch."""
     from ads.flight import config as fc
     from ads.sim.scenarios import get_scenario
 
@@ -133,12 +158,15 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
             logs / "fly.log"))
         # The flight loop is up when its first HEARTBEAT is in the ground's tlog (it opens its
         # ports first; a cold start compiles the filter kernels, which can take many seconds).
+        t_fly0 = time.monotonic()
         _wait_ready(fly, ground, files["tlog"], READY_TIMEOUT_S)
+        t_ready = time.monotonic() - t_fly0
+        broken = [] if sun_noise_scale == 1.0 else ["--sun-noise-scale", f"{sun_noise_scale:g}"]
         sim = sup.start(Child("sim", ads_argv(
             "sim", "--scenario", SCENARIO, "--seed", str(seed), "--duration", f"{duration_s:g}",
             "--speed", f"{speed:g}", "--can", f"slcan:{can_link.paths[0]}?sleep_after_open=0",
             "--serial", ser_link.paths[0], "--truth", str(files["truth"]),
-            "--start-delay", f"{START_DELAY_S:g}"), logs / "sim.log"))
+            "--start-delay", f"{START_DELAY_S:g}", *broken), logs / "sim.log"))
         say(f"ads demo: sim (pid {sim.pid}) -> fly (pid {fly.pid}) -> ground (pid {ground.pid}); "
             f"{duration_s:g} s of the '{SCENARIO}' scenario at {speed:g}x over slcan and serial "
             f"ptys, MAVLink on udp 127.0.0.1:{port}")
@@ -175,7 +203,9 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
     t_fly = time.monotonic() - t_start
     say(f"ads demo: pass flown in {t_fly:.0f} s; replaying")
     summary = analyse(out, files, fly, seed=seed, replay_q_dy=replay_q_dy, scenario=scn)
-    summary["wall_s"] = {"flight": round(t_fly, 1), "total": round(time.monotonic() - t_start, 1)}
+    summary["sun_noise_scale"] = sun_noise_scale
+    summary["wall_s"] = {"flight": round(t_fly, 1), "total": round(time.monotonic() - t_start, 1),
+                         "first_heartbeat": round(t_ready, 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
     summary["files"]["summary"] = str(out / "summary.json")
     return summary
@@ -230,13 +260,16 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
     live = readers.rrd_entities(files["rrd"])
     again = readers.rrd_entities(files["replay_tlog_rrd"])
     equal, why = readers.rrd_compare(files["rrd"], files["replay_tlog_rrd"])
+    raw_run = replay_sensors(session, source="raw", tlog=files["tlog"], truth=files["truth"],
+                             out=None, plot=False, rrd=False)
     est = readers.tlog_estimates(files["tlog"])
+    health = readers.tlog_health(files["tlog"])
     sent, sent_from = _sent(fly.text(), est.received, est.lost)
     v = onboard_run.vs_onboard or {}
-    ok = (onboard_run.onboard_stats is not None and other.stats is not None
-          and v.get("matched", 0) > 0)
-    return {
-        "ok": bool(ok),
+    vr = raw_run.vs_onboard or {}
+    lp = health.loop
+    summary = {
+        "ok": False,
         "scenario": SCENARIO, "seed": seed, "duration_s": scenario.duration_s,
         "onboard": _stats(onboard_run.onboard_stats, onboard_run.run.filter, cfg_q),
         "replay": _stats(other.stats, other.run.filter, q2),
@@ -244,6 +277,16 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
             "q_dy": cfg_q, "matched": v.get("matched", 0), "of": v.get("onboard", 0),
             "max_diff_rad": v.get("max_rad"), "rms_diff_rad": v.get("rms_rad"),
             "replay_truth": _stats(onboard_run.stats, onboard_run.run.filter, cfg_q)},
+        "raw_replay": {"matched": vr.get("matched", 0), "of": vr.get("onboard", 0),
+                       "max_diff_rad": vr.get("max_rad"), "steps": int(len(raw_run.run.t_s)),
+                       "selection": raw_run.run.decode_health.get("selection", {})},
+        "estimate_times": _time_line(est.t_s),
+        "flight": {"samples": health.samples, "late": lp.get("late"),
+                   "gyro_steps": lp.get("steps"), "missed_samples": lp.get("missed_samples"),
+                   "heartbeats": int(health.heartbeat_s.size),
+                   "heartbeat_gap_max_s": _round(health.heartbeat_gap_max_s, 3),
+                   "packets_per_s_max": int(health.per_second.max()) if health.per_second.size
+                   else 0},
         "sent": sent, "sent_counted_by": sent_from, "received": est.received, "lost": est.lost,
         "estimates_received": len(est),
         "tlog_replay": {"packets": tl.packets, "live_entities": len(live),
@@ -255,6 +298,87 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
                         "only_replay": sorted(set(again) - set(live))},
         "files": {k: str(p) for k, p in files.items()},
     }
+    summary["checks"] = checks(summary)
+    summary["ok"] = all(c["ok"] for c in summary["checks"])
+    return summary
+
+
+def _round(v, n):
+    return None if v is None or not math.isfinite(v) else round(float(v), n)
+
+
+def _time_line(t) -> dict:
+    """The onboard estimate times: first, last, the smallest and largest step (s)."""
+    import numpy as np
+
+    t = np.asarray(t, dtype=float)
+    if t.size < 2:
+        return {"n": int(t.size), "first_s": None, "last_s": None, "step_min_s": None,
+                "step_max_s": None}
+    d = np.diff(t)
+    return {"n": int(t.size), "first_s": float(t[0]), "last_s": float(t[-1]),
+            "step_min_s": float(d.min()), "step_max_s": float(d.max())}
+
+
+def _frac(n, of):
+    return None if n is None or not of else n / of
+
+
+def checks(s: dict) -> list[dict]:
+    """The health checks of a demo summary: ``[{"name", "ok", "value", "bound", "what"}]``.
+    The pass is healthy (``ok``) only when every one holds (module constants: the bounds)."""
+    out = []
+
+    def check(name, value, bound, ok, what):
+        out.append({"name": name, "ok": bool(ok), "value": value, "bound": bound, "what": what})
+
+    def below(name, value, bound, what):
+        check(name, value, bound, value is not None and value < bound, what)
+
+    o = s["onboard"]
+    below("eclipse_max_deg", o["eclipse_max_deg"], ECLIPSE_MAX_DEG,
+          "onboard attitude error vs truth in eclipse, max (deg)")
+    below("sun_max_deg", o["sun_max_deg"], SUN_MAX_DEG,
+          "onboard attitude error vs truth on the sun arc, max (deg)")
+    tl = s["estimate_times"]
+    dur = s["duration_s"]
+    in_pass = (tl["first_s"] is not None and tl["first_s"] >= 0.0
+               and tl["last_s"] <= dur + ESTIMATE_GAP_MAX_S)
+    check("estimate_times_in_pass", tl["last_s"], dur + ESTIMATE_GAP_MAX_S, in_pass,
+          "onboard estimate times within the pass (last, s)")
+    step_ok = tl["step_min_s"] is not None and tl["step_min_s"] > 0.0 \
+        and tl["step_max_s"] <= ESTIMATE_GAP_MAX_S
+    check("estimate_step_max_s", tl["step_max_s"], ESTIMATE_GAP_MAX_S, step_ok,
+          "largest step between onboard estimates, increasing (s)")
+    f = s["flight"]
+    below("late_fraction", _frac(f["late"], f["samples"]), LATE_FRACTION_MAX,
+          "samples received too late to use / received")
+    below("missed_fraction", _frac(f["missed_samples"], f["gyro_steps"]), MISSED_FRACTION_MAX,
+          "gyro samples missed / gyro steps")
+    below("loss_fraction", _frac(s["lost"], s["received"] + s["lost"]), LOSS_FRACTION_MAX,
+          "telemetry packets lost / sent")
+    hb = f["heartbeat_gap_max_s"]
+    check("heartbeat_gap_max_s", hb, HEARTBEAT_GAP_MAX_S,
+          hb is not None and hb <= HEARTBEAT_GAP_MAX_S, "longest HEARTBEAT silence (s)")
+    for name, r, what in (("rerun_matched", s["replay_onboard_settings"], "processed samples"),
+                          ("raw_replay_matched", s["raw_replay"], "decoded captures")):
+        d = r["max_diff_rad"]
+        check(name, f"{r['matched']}/{r['of']}", RERUN_DIFF_MAX_RAD,
+              r["of"] > 0 and r["matched"] == r["of"] and d is not None
+              and d < RERUN_DIFF_MAX_RAD,
+              f"re-run ({what}, onboard settings) vs onboard estimates: all matched, max diff "
+              f"(rad) {d if d is None else f'{d:.2g}'}")
+    t = s["tlog_replay"]
+    check("tlog_replay_equal", t["rrd_compare_equal"], True,
+          t["same_entities"] and t["rrd_compare_equal"],
+          "the tlog replayed into Rerun equals the live recording")
+    return out
+
+
+def failed_checks(s: dict) -> list[str]:
+    """One line per failed check of a summary (what ``ads demo`` prints on stderr)."""
+    return [f"check failed: {c['name']} = {c['value']!r} (bound {c['bound']!r}): {c['what']}"
+            for c in s.get("checks", []) if not c["ok"]]
 
 
 def _stats(s, filt: str, q_dy) -> dict:
@@ -290,8 +414,17 @@ def format_summary(s: dict) -> str:
     if r["matched"]:
         lines.append(f"re-run with the onboard settings vs onboard estimates: {r['matched']} of "
                      f"{r['of']} matched, max {r['max_diff_rad']:.2g} rad")
+    rr = s["raw_replay"]
+    if rr["of"]:
+        lines.append(f"re-run of the decoded CAN/serial captures vs onboard: {rr['matched']} of "
+                     f"{rr['of']} matched, max {rr['max_diff_rad']:.2g} rad")
     lines.append(f"telemetry: {s['sent']} messages sent (by {s['sent_counted_by']}), "
                  f"{s['received']} received, {s['lost']} lost")
+    f = s["flight"]
+    lines.append(f"flight loop: {f['samples']} samples received, {f['late']} late, "
+                 f"{f['missed_samples']} gyro samples missed; first HEARTBEAT "
+                 f"{s['wall_s']['first_heartbeat']:.1f} s after start, longest HEARTBEAT gap "
+                 f"{_f(f['heartbeat_gap_max_s'], '{:.2f}')} s")
     t = s["tlog_replay"]
     lines.append(f"tlog replayed into Rerun: {t['replay_entities']} entities, "
                  f"{'the same as' if t['same_entities'] else 'NOT the same as'} the live "
@@ -301,6 +434,12 @@ def format_summary(s: dict) -> str:
     lines.append(f"rerun rrd compare live vs replayed: "
                  + ("equal" if t["rrd_compare_equal"] else f"DIFFERENT ({t['rrd_compare']})")
                  + f"; the live .rrd in {t['live_chunks']} chunks")
+    lines.append("")
+    bad = [c for c in s.get("checks", []) if not c["ok"]]
+    lines.append(f"checks: {len(s.get('checks', [])) - len(bad)} of {len(s.get('checks', []))} "
+                 f"passed: " + ("the pass is healthy (ok)" if s["ok"] else "NOT OK"))
+    for c in bad:
+        lines.append(f"  FAILED {c['name']} = {c['value']!r} (bound {c['bound']!r}): {c['what']}")
     lines.append("")
     for k in ("tlog", "rrd", "rawlog", "truth", "estimates_csv", "replay_rrd", "errors_png",
               "replay_tlog_rrd", "flight_config", "summary"):

@@ -64,10 +64,12 @@ class RawLogSource:
 
     kind: str                                   # KIND_SAMPLES, KIND_RAW or KIND_CONTRACT
     path: Path                                  # what the user named
-    samples: list = field(default_factory=list)  # samples_NNNN.csv files, in order
+    samples: list = field(default_factory=list)  # samples_NNNN.csv files, in order (KIND_RAW:
+    #                                              the index of what the loop processed)
     can: list = field(default_factory=list)      # can_NNNN.* files
     serial: list = field(default_factory=list)   # serial_NNNN.bin files
     config: Path | None = None                  # the session's config.toml, if any
+    late: list = field(default_factory=list)     # late_NNNN.csv: received, not processed
 
     def describe(self) -> str:
         if self.kind == KIND_SAMPLES:
@@ -112,7 +114,8 @@ def open_raw_log(path: str | os.PathLike, source: str = "auto") -> RawLogSource:
         if source == "samples":
             raise RawLogError(f"{p}: no samples_NNNN.csv in this raw-log directory")
         if can or ser:
-            return RawLogSource(KIND_RAW, p, can=can, serial=ser, config=cfg)
+            return RawLogSource(KIND_RAW, p, can=can, serial=ser, config=cfg,
+                                late=_numbered(p, "late", (".csv",)), samples=samples)
         raise RawLogError(f"{p}: not a raw-log directory (no samples_*.csv, can_*.asc/.blf or "
                           f"serial_*.bin)")
     if not p.is_file():
@@ -120,10 +123,11 @@ def open_raw_log(path: str | os.PathLike, source: str = "auto") -> RawLogSource:
     cfg = p.parent / "config.toml"
     cfg = cfg if cfg.is_file() else None
     suf = p.suffix.lower()
+    late = _numbered(p.parent, "late", (".csv",))
     if suf in (".asc", ".blf"):
-        return RawLogSource(KIND_RAW, p, can=[p], config=cfg)
+        return RawLogSource(KIND_RAW, p, can=[p], config=cfg, late=late)
     if suf == ".bin":
-        return RawLogSource(KIND_RAW, p, serial=[p], config=cfg)
+        return RawLogSource(KIND_RAW, p, serial=[p], config=cfg, late=late)
     if suf == ".csv":
         if _is_samples_csv(p):
             return RawLogSource(KIND_SAMPLES, p, samples=[p], config=cfg)
@@ -199,22 +203,35 @@ class _LogBus:
         from replay.player import iter_can_log
 
         class LogBus(can.BusABC):
-            """python-can bus whose ``recv`` returns the next logged frame (None at the end);
-            ``now_s`` is the receive timestamp of the frame last returned (the reader's clock)."""
+            """python-can bus whose ``recv`` returns the next logged frame, then None (one
+            frame per read of the driver), and None at the end; ``now_s`` is the receive
+            timestamp of the frame last returned (the reader's clock).
+
+            One frame per read: the driver decodes a whole read with the clock it has after the
+            read, so a read of many frames (up to its ``MAX_FRAMES_PER_POLL``, 1024: 17 s of a
+            12x pass) would judge the first frame's time against the last frame's clock, and
+            a wall-time gap of more than its ``max_skew_s`` there reads as a time jump. In
+            flight a read takes what arrived since the last one; here each frame is read at
+            its own receive time."""
 
             def __init__(self):
                 self._it = (m for f in files for m in iter_can_log(f))
                 self.now_s = 0.0
                 self.done = False
+                self._gave = False
                 super().__init__(channel="log")
                 self.channel_info = "log:" + ",".join(str(f) for f in files)
 
             def _recv_internal(self, timeout):
+                if self._gave:
+                    self._gave = False
+                    return None, False
                 m = next(self._it, None)
                 if m is None:
                     self.done = True
                     return None, False
                 self.now_s = float(m.timestamp)
+                self._gave = True
                 return m, False
 
             def send(self, msg, timeout=None):  # pragma: no cover - a log is read-only
@@ -223,17 +240,28 @@ class _LogBus:
         return LogBus()
 
 
+#: the CAN reader's tolerance between a frame's time and the time predicted from the receive
+#: clock, offline (in flight 1 s). A flight reader that was starved of CPU for over a second
+#: reads its backlog with a clock that jumped; whether it accepted the first frames after the
+#: jump depended on when exactly it decoded them, which no capture records. Offline the reader
+#: accepts them all (the wrap is still decided by the prediction: 10 s is under half the 42 s
+#: wrap) and the processed-sample index decides what the flight loop used
+#: (:func:`replay.reestimate.load_samples`).
+OFFLINE_SKEW_S = 10.0
+
+
 def decode_can_log(files, layout) -> tuple[list[Sample], dict]:
     """Samples of CAN log files decoded by the drivers' :class:`~drivers.can.CanSensorBus`.
 
     The reader's clock is the log's receive timestamp of the frame being decoded, so its time
-    unwrapping and consistency checks see the pass as they saw it in flight.
+    unwrapping sees the pass as it saw it in flight (its consistency check is wider:
+    :data:`OFFLINE_SKEW_S`).
     Returns ``(samples in decode order, the reader's health counters)``.
     """
     from drivers.can import CanSensorBus
 
     bus = _LogBus.make(list(files))
-    reader = CanSensorBus(bus, layout=layout, clock=lambda: bus.now_s)
+    reader = CanSensorBus(bus, layout=layout, clock=lambda: bus.now_s, max_skew_s=OFFLINE_SKEW_S)
     out: list[Sample] = []
     try:
         while not bus.done:
@@ -333,6 +361,61 @@ def tlog_estimates(path: str | os.PathLike) -> TlogEstimates:
                          np.asarray(sig, dtype=float).reshape(-1, 3), mode,
                          np.asarray(step, dtype=np.int64), n, snap.received, snap.lost,
                          float(np.median(speed)) if speed else float("nan"))
+
+
+@dataclass
+class TlogHealth:
+    """What a pass's tlog says of the flight loop's health: the last ``ADS_LOOP_STATUS`` and
+    ``ADS_SENSOR_STATUS`` counters, the HEARTBEAT receive times, the packets per second."""
+
+    loop: dict                 # the last ADS_LOOP_STATUS (steps, missed_samples, late, ...)
+    sensors: dict              # "gyro0" -> the last ADS_SENSOR_STATUS of that sensor
+    heartbeat_s: np.ndarray    # receive times (UNIX s) of every HEARTBEAT
+    first_packet_s: float      # receive time of the first packet
+    per_second: np.ndarray     # packets received in each whole second from the first packet
+
+    @property
+    def samples(self) -> int:
+        """Samples the flight loop received (every sensor)."""
+        return int(sum(d["samples"] for d in self.sensors.values()))
+
+    @property
+    def heartbeat_gap_max_s(self) -> float:
+        """Longest time between two HEARTBEATs (receive time); NaN with fewer than two."""
+        hb = self.heartbeat_s
+        return float(np.max(np.diff(hb))) if hb.size > 1 else math.nan
+
+
+def tlog_health(path: str | os.PathLike) -> TlogHealth:
+    """Read :class:`TlogHealth` from a ``.tlog`` (pymavlink's reader, as :func:`tlog_estimates`)."""
+    from ads.telemetry import codec
+    from ground.receiver import PacketKind, packets_from_tlog
+
+    loop: dict = {}
+    sensors: dict = {}
+    hb, recv = [], []
+    for p in packets_from_tlog(path):
+        recv.append(p.recv_time_s)
+        if p.kind is not PacketKind.OK:
+            continue
+        name = p.msg.get_type()
+        if name == "HEARTBEAT":
+            hb.append(p.recv_time_s)
+        elif name == "ADS_LOOP_STATUS":
+            loop = _fields(codec.decode(p.msg))
+        elif name == "ADS_SENSOR_STATUS":
+            d = codec.decode(p.msg)
+            sensors[f"{d.kind.value}{d.sensor_id}"] = _fields(d)
+    r = np.asarray(recv, dtype=float)
+    first = float(r[0]) if r.size else math.nan
+    per_s = (np.bincount(np.floor(r - first).astype(np.int64)) if r.size
+             else np.zeros(0, dtype=np.int64))
+    return TlogHealth(loop, sensors, np.asarray(hb, dtype=float), first, per_s)
+
+
+def _fields(obj) -> dict:
+    names = getattr(obj, "__dataclass_fields__", None) or getattr(obj, "__slots__", ())
+    return {n: getattr(obj, n) for n in names}
 
 
 # --- Rerun recordings -----------------------------------------------------------------------

@@ -230,7 +230,46 @@ def load_samples(src, layout=None) -> tuple[list, dict]:
         s, h = readers.decode_serial_capture(src.serial, layout)
         streams.append(s)
         health["serial"] = h
-    return readers.merge_by_time(*streams), health
+    merged = readers.merge_by_time(*streams)
+    return _as_processed(merged, src, health), health
+
+
+def _as_processed(decoded: list, src, health: dict) -> list:
+    """The decoded samples the flight loop processed, in its order.
+
+    Left out: the samples the loop received but did not process (late, ``late_NNNN.csv``) and,
+    when the session has its processed-sample index (``samples_NNNN.csv``), the samples that
+    the drivers did not deliver in flight (a time judged against the reader's wall clock then,
+    which a capture does not repeat to the microsecond). Both are counted in
+    ``health["selection"]``, with the processed samples the captures did not give again
+    (``missing``: 0 unless the captures are damaged)."""
+    from replay import readers
+
+    sel = {"decoded": len(decoded), "late": 0, "not_delivered": 0, "missing": 0}
+    health["selection"] = sel
+    late = {_sample_key(s) for s in readers.read_samples_csv(src.late)} if src.late else set()
+    kept = [s for s in decoded if _sample_key(s) not in late]
+    sel["late"] = len(decoded) - len(kept)
+    if src.samples:
+        done = {_sample_key(s) for s in readers.read_samples_csv(src.samples)}
+        have = {_sample_key(s) for s in kept}
+        n = len(kept)
+        kept = [s for s in kept if _sample_key(s) in done]
+        sel["not_delivered"] = n - len(kept)
+        sel["missing"] = len(done - have)
+    return kept
+
+
+def _sample_key(s) -> tuple:
+    # not the sequence number: the drivers unwrap it counting dropouts, and a sample the
+    # drivers refused in flight but not here (or the other way round) shifts every later one
+    return (s.kind, s.sensor_id, s.t_s)
+
+
+def _sample_key(s) -> tuple:
+    # not the sequence number: the drivers unwrap it counting dropouts, and a sample the
+    # drivers refused in flight but not here (or the other way round) shifts every later one
+    return (s.kind, s.sensor_id, s.t_s)
 
 
 # --- comparisons ----------------------------------------------------------------------------

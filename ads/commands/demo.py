@@ -20,6 +20,20 @@ errors.png) against truth; the re-run with the onboard settings against the onbo
 the tlog replayed into Rerun (``ads replay``: DIR/replay_tlog.rrd) and compared with the live
 DIR/pass.rrd, by entities and by ``rerun rrd compare --unordered`` (the same chunks, the same data). A table (or, with --json, one JSON object) says how it went.
 
+Judged (``ok`` in the summary, exit status 0 only then; each failed check is printed):
+  eclipse_max_deg        onboard error vs truth in eclipse, max < 10 deg (the paper's requirement)
+  sun_max_deg            onboard error vs truth on the sun arc, max < 2 deg
+  estimate_times_in_pass onboard estimate times within 0 .. duration + 1 s
+  estimate_step_max_s    consecutive onboard estimates increasing, at most 1 s apart
+  late_fraction          samples the flight loop received too late to use < 2 % of received
+  missed_fraction        gyro samples missed < 0.5 % of the gyro steps
+  loss_fraction          telemetry packets lost (MAVLink sequence) < 0.1 % of sent
+  heartbeat_gap_max_s    longest HEARTBEAT silence at the ground <= 2 s
+  rerun_matched          the re-run of the processed samples with the onboard settings
+  raw_replay_matched     ... and of the decoded CAN/serial captures: every onboard estimate
+                         matched, max difference < 1e-6 rad
+  tlog_replay_equal      the tlog replayed into Rerun equals the live recording
+
 Defaults: 360 s of mission time (120 s of sun, then eclipse) at 12x: 30-45 s of flying; the whole
 demo took 46 s from a fresh clone on the project's 2-core machine (82 s while it was busy). Ctrl-C stops every child (SIGINT, then
 SIGTERM, then SIGKILL to each process group) and keeps the files written so far.
@@ -48,6 +62,9 @@ def add_arguments(p) -> None:
     p.add_argument("--key", metavar="FILE", default=None,
                    help="sign the telemetry with this key file (64 hex digits or a passphrase); "
                         "the ground verifies it (check the tlog with `ads ground verify`)")
+    p.add_argument("--sun-noise-scale", type=float, default=1.0, metavar="F",
+                   help="a broken input: the simulated sun heads' noise times F (ads sim "
+                        "--sun-noise-scale; default 1); the checks should fail")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -59,6 +76,7 @@ def run(args) -> int:
     try:
         summary = run_demo(out=args.out, duration_s=args.duration, speed=args.speed,
                            seed=args.seed, replay_q_dy=args.replay_q_dy, key_file=args.key,
+                           sun_noise_scale=args.sun_noise_scale,
                            progress=None if args.json else (lambda m: print(m, flush=True)))
     except DemoError as exc:
         print(f"ads demo: {exc}", file=sys.stderr)
@@ -66,6 +84,8 @@ def run(args) -> int:
     except KeyboardInterrupt:
         print("ads demo: interrupted; every child stopped, files kept", file=sys.stderr)
         return 130
+    from replay.demo import failed_checks
+
     if args.json:
         import json
 
@@ -74,4 +94,8 @@ def run(args) -> int:
         from replay.demo import format_summary
 
         print(format_summary(summary))
+    for line in failed_checks(summary):
+        print(f"ads demo: {line}", file=sys.stderr)
+    if not summary.get("ok"):
+        print("ads demo: the pass is NOT healthy (exit 1)", file=sys.stderr)
     return 0 if summary.get("ok") else 1

@@ -13,6 +13,9 @@ prints ``reader: can:slcan:/dev/pts/5?sleep_after_open=0`` and ``reader: serial:
 Faults (all seeded by --fault-seed; rates are probabilities, see drivers/faults.py):
 --dropout, --noise-burst, --stuck-axis, --time-jump (per sample), --garbage (per serial packet),
 --bit-flip (per serial byte / per CAN frame), --wrong-dlc, --unknown-id (per CAN frame).
+A broken sensor, for checking that the pipeline notices: --sun-noise-scale F multiplies the sun
+heads' angular noise by F (the flight loop keeps its configured noise); the true attitude is
+unchanged.
 """
 
 from __future__ import annotations
@@ -37,6 +40,36 @@ def _speed(text: str) -> float:
     if not v > 0:
         raise argparse.ArgumentTypeError("--speed must be > 0")
     return v
+
+
+def _scale(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sun-noise-scale must be a number, got {text!r}")
+    if not (v >= 1.0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"--sun-noise-scale must be >= 1, got {text}")
+    return v
+
+
+def noisier_sun(stream, scale: float, sigma_rad: float, seed: int):
+    """``stream`` with each valid sun vector's angular noise raised from ``sigma_rad`` to
+    ``scale * sigma_rad`` per axis: an independent perpendicular error of
+    ``sqrt(scale^2 - 1) * sigma_rad`` per axis is added and the vector renormalised."""
+    import numpy as np
+
+    from ads.samples import SensorKind
+
+    extra = math.sqrt(scale * scale - 1.0) * sigma_rad
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E5]))
+    for s in stream:
+        if extra > 0 and getattr(s, "kind", None) is SensorKind.SUN and s.valid:
+            v = s.value
+            e = rng.normal(0.0, extra, 3)
+            e -= v * float(e @ v)          # perpendicular to the true direction
+            w = v + e
+            s.value[:] = w / np.linalg.norm(w)
+        yield s
 
 
 def _rate(text: str) -> float:
@@ -69,6 +102,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--linger", type=float, default=1.0,
                    help="keep a pty link up this long (s) after the last sample (default 1)")
     p.add_argument("--quiet", action="store_true", help="no summary on stderr")
+    p.add_argument("--sun-noise-scale", type=_scale, default=1.0, metavar="F",
+                   help="a broken sun sensor: its angular noise times F (default 1)")
     g = p.add_argument_group("faults (probabilities; see drivers/faults.py)")
     for name, what in (("dropout", "per sample"), ("noise-burst", "per sample: a burst starts"),
                        ("stuck-axis", "per sample: an axis sticks"),
@@ -187,7 +222,13 @@ def run(args) -> int:
 
         signal.signal(signal.SIGTERM, _on_term)
         try:
-            stats = run_heads(sample_stream(scn, args.seed, truth=truth is not None), layout,
+            stream = sample_stream(scn, args.seed, truth=truth is not None)
+            if args.sun_noise_scale != 1.0:
+                from ads.config import suite
+
+                stream = noisier_sun(stream, args.sun_noise_scale,
+                                     suite(scn.grade).sun.noise_rad, args.seed)
+            stats = run_heads(stream, layout,
                               writers, speed=args.speed, faults=faults, truth=truth,
                               sent_log=sent)
         except _Stopped:

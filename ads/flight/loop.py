@@ -262,6 +262,8 @@ class FlightLoop:
             if t < self.t_done:
                 st.late += 1
                 self.lstatus.late += 1
+                if self.rawlog is not None:
+                    self.rawlog.late(s)
                 continue
             if t < self.t_newest:
                 st.out_of_order += 1
@@ -310,6 +312,8 @@ class FlightLoop:
             tr = self.tracks[(s.kind, s.sensor_id)]
             tr.status.late += 1
             self.lstatus.late += 1
+            if self.rawlog is not None:
+                self.rawlog.late(s)
             return
         self.t_done = t
         tr = self.tracks[(s.kind, s.sensor_id)]

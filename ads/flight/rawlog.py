@@ -9,6 +9,11 @@ One session directory per run, ``<log.dir>/<UTC start>/``, holding
 * ``samples_NNNN.csv`` — the decoded samples in the sensor-log CSV contract (docs/conventions.md), one row
   per sample (only that sensor's columns filled), with extra columns ``kind, sensor_id, valid,
   seq`` that readers of the contract ignore.
+* ``late_NNNN.csv`` — the samples the drivers delivered but the flight loop did not process
+  (late: older than what it had already processed), same columns. With the captures they say
+  exactly which samples the loop processed: the decoded CAN and serial captures minus these
+  (``ads replay sensors --source raw``). Written even when ``csv`` is off; the file is made
+  only when the first late sample comes.
 
 Crash safety: every stream is flushed to the OS at most ``flush_interval_s`` after a write (the
 flight loop calls :meth:`RawLog.tick`), so a ``kill -9`` loses at most that much. Why ASC is the
@@ -229,7 +234,10 @@ class RawLog:
         self.serial = _BinaryStream(session, "serial", ".bin", rotate_bytes, self)
         self.samples = (_CsvStream(session, "samples", ".csv", rotate_bytes, self,
                                    header_comment=comment) if csv else None)
-        self._streams = [s for s in (self.can, self.serial, self.samples) if s is not None]
+        self.late_samples = _CsvStream(session, "late", ".csv", rotate_bytes, self,
+                                       header_comment=comment)
+        self._streams = [s for s in (self.can, self.serial, self.samples, self.late_samples)
+                         if s is not None]
 
     # the three inputs ----------------------------------------------------------------------
     def can_frame(self, msg) -> None:
@@ -245,6 +253,10 @@ class RawLog:
         """One decoded sample (sensor-log CSV)."""
         if self.samples is not None:
             self.samples.write_sample(s)
+
+    def late(self, s: Sample) -> None:
+        """One sample the flight loop received but did not process (``late_NNNN.csv``)."""
+        self.late_samples.write_sample(s)
 
     # housekeeping -------------------------------------------------------------------------
     def tick(self, wall_s: float) -> None:

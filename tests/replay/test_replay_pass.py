@@ -111,7 +111,8 @@ def test_another_q_dy_gives_other_estimates():
 
 def test_raw_captures_decode_to_what_the_filter_consumed():
     """The CAN log and serial capture, decoded again by the drivers, contain every sample the
-    flight loop processed, bit for bit (they may hold more: samples that came too late)."""
+    flight loop processed, bit for bit; the re-run takes exactly those (not the ones that came
+    too late or that the drivers refused in flight)."""
     from ads.flight.app import sensor_layout
     from replay.reestimate import flight_config, load_samples
 
@@ -126,10 +127,13 @@ def test_raw_captures_decode_to_what_the_filter_consumed():
     missing = {key(s) for s in processed} - {key(s) for s in decoded}
     assert not missing
     assert health["can"]["bus"]["frames_in"] > 0 and health["serial"]["bus"]["bytes_in"] > 0
-    # re-estimated from the decoded captures: the same pass to well under the sensor noise
+    # what load_samples gives is exactly what the loop processed, in its order
+    assert [key(s) for s in decoded] == [key(s) for s in processed]
+    assert health["selection"]["missing"] == 0
+    # re-estimated from the decoded captures: every onboard estimate, to float32 rounding
     res = replay_sensors(RAWLOG, source="raw", tlog=TLOG, plot=False, rrd=False)
     assert res.vs_onboard["matched"] == len(readers.tlog_estimates(TLOG))
-    assert res.vs_onboard["max_rad"] < 1e-2
+    assert res.vs_onboard["max_rad"] < 1e-6
 
 
 def test_cli_sensors_writes_csv_rrd_png(tmp_path, capsys):
