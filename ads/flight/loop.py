@@ -10,7 +10,11 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    newest-time over the live sensors (seen and not silent; a configured sensor not seen yet
    holds too). A sample also goes after waiting ``loop.reorder_hold_wall_s`` of wall time, so a
    stalled sensor delays the others at most that long, and not at all once its watchdog has
-   declared it silent. A sample that arrives after the newest time already processed is *late*:
+   declared it silent; but not past a sensor that is still delivering (it came in the latest
+   batch): after the loop was starved of CPU, each transport has a backlog and a read takes a
+   different span of sensor time from each (up to 1024 CAN frames, 4096 serial bytes), so
+   samples wait longer than the hold while the slower one catches up, and go in time order
+   rather than making its samples late. A sample that arrives after the newest time already processed is *late*:
    dropped and counted; one that arrives older than the newest seen but still in time is *out of
    order*: counted and put back in order. At equal times the gyro comes first (the filter
    propagates to ``t`` and then fuses the vectors at ``t``).
@@ -157,6 +161,7 @@ class FlightLoop:
         self._heap: list = []
         self._arrivals = 0
         self._hold_wall = cfg.loop.reorder_hold_wall_s
+        self._batch_wall = math.nan     # wall time of the latest batch ingested
         self._max_buffered = cfg.loop.max_buffered
         self.t_newest = -math.inf       # newest sensor time seen
         self.t_done = -math.inf         # newest sensor time processed
@@ -252,6 +257,7 @@ class FlightLoop:
     def ingest(self, samples: list[Sample], now_wall: float) -> None:
         """Take one batch from the reader (arrival order) and process what the window releases."""
         heap = self._heap
+        self._batch_wall = now_wall
         for s in samples:
             tr = self.tracks.get((s.kind, s.sensor_id))
             if tr is None:
@@ -291,6 +297,16 @@ class FlightLoop:
                 w = tr.newest_t
         return w
 
+    def _delivering_mark(self) -> float:
+        """Sensor time up to which every live sensor that came in the latest batch has delivered:
+        the wall-time hold never releases a sample past it (module docstring)."""
+        w = math.inf
+        b = self._batch_wall
+        for tr in self._track_list:
+            if not tr.silent and tr.last_rx_wall == b and tr.newest_t < w:
+                w = tr.newest_t
+        return w
+
     def release(self, now_wall: float) -> None:
         """Process the buffered samples that the watermark or the wall-time hold lets go."""
         heap = self._heap
@@ -298,12 +314,22 @@ class FlightLoop:
             return
         w = self.watermark()
         oldest_ok = now_wall - self._hold_wall
-        while heap and (heap[0][0] <= w or heap[0][4] <= oldest_ok):
+        d = None
+        while heap:
+            top = heap[0]
+            if top[0] > w:
+                if top[4] > oldest_ok:
+                    break
+                if d is None:
+                    d = self._delivering_mark()
+                if top[0] > d:
+                    break
             item = heapq.heappop(heap)
             self._process(item[3], item[4])
             if self._silence_changed:
                 self._silence_changed = False
                 w = self.watermark()
+                d = None
 
     # ========================================================================== process
     def _process(self, s: Sample, arrived_wall: float) -> None:
