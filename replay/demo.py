@@ -33,6 +33,11 @@ START_DELAY_S = 0.5        # heads wait this long after opening their ports befo
 READY_TIMEOUT_S = 600.0    # longest wait for the flight loop's first heartbeat (a cold kernel compile on a busy machine)
 IDLE_EXIT_S = 3.0          # the flight loop stops this long (wall) after the last sample
 GROUND_DRAIN_S = 1.0       # the ground keeps listening this long after the flight loop ends
+# The ground's link timeout: longer than the silence between the flight loop's last packet and
+# the ground's stop (idle exit, drain and a busy machine's scheduling: over 3 s at times), which
+# is not in the tlog, so that the live recording and the tlog replayed hold the same events. A
+# silence inside the pass is judged by the HEARTBEAT check (HEARTBEAT_GAP_MAX_S) instead.
+GROUND_LINK_TIMEOUT_S = 10.0
 SCENARIO = "pass"
 # The re-run's Q_dy: the dynamics model trusted 280 times more than onboard (2.8e-8). On the
 # demo pass it roughly doubles the eclipse error and leaves the sun error alone: what the
@@ -146,7 +151,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
         signing = [] if key_file is None else ["--key", str(Path(key_file).resolve())]
         ground = sup.start(Child("ground", ads_argv(
             "ground", "--link", f"udpin:127.0.0.1:{port}", "--tlog", str(files["tlog"]),
-            "--rrd", str(files["rrd"]), *signing), logs / "ground.log"))
+            "--rrd", str(files["rrd"]), "--link-timeout", f"{GROUND_LINK_TIMEOUT_S:g}",
+            *signing), logs / "ground.log"))
         can_spec = f"can:slcan:{can_link.paths[1]}?sleep_after_open=0"
         overrides = flight_overrides(scn, can_spec, ser_link.paths[1], port, out / "rawlog")
         if key_file is not None:
@@ -202,7 +208,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
             signal.signal(s, h)
     t_fly = time.monotonic() - t_start
     say(f"ads demo: pass flown in {t_fly:.0f} s; replaying")
-    summary = analyse(out, files, fly, seed=seed, replay_q_dy=replay_q_dy, scenario=scn)
+    summary = analyse(out, files, fly, seed=seed, replay_q_dy=replay_q_dy, scenario=scn,
+                      speed=speed)
     summary["sun_noise_scale"] = sun_noise_scale
     summary["wall_s"] = {"flight": round(t_fly, 1), "total": round(time.monotonic() - t_start, 1),
                          "first_heartbeat": round(t_ready, 1)}
@@ -238,7 +245,8 @@ def _sent(fly_log: str, received: int, lost: int) -> tuple[int, str]:
     return received + lost, "sequence numbers"
 
 
-def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scenario) -> dict:
+def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scenario,
+            speed: float) -> dict:
     """Everything after the pass: the table's numbers and the files (module docstring)."""
     from replay import readers
     from replay.player import replay_tlog
@@ -255,7 +263,8 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
                            out=out / "replay", label="replay")
     for k, v in other.files.items():
         files[k] = v
-    tl = replay_tlog(files["tlog"], rrd=out / "replay_tlog.rrd")
+    tl = replay_tlog(files["tlog"], rrd=out / "replay_tlog.rrd",
+                     link_timeout_s=GROUND_LINK_TIMEOUT_S)
     files["replay_tlog_rrd"] = out / "replay_tlog.rrd"
     live = readers.rrd_entities(files["rrd"])
     again = readers.rrd_entities(files["replay_tlog_rrd"])
@@ -270,7 +279,7 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
     lp = health.loop
     summary = {
         "ok": False,
-        "scenario": SCENARIO, "seed": seed, "duration_s": scenario.duration_s,
+        "scenario": SCENARIO, "seed": seed, "duration_s": scenario.duration_s, "speed": speed,
         "onboard": _stats(onboard_run.onboard_stats, onboard_run.run.filter, cfg_q),
         "replay": _stats(other.stats, other.run.filter, q2),
         "replay_onboard_settings": {
@@ -285,8 +294,9 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
                    "gyro_steps": lp.get("steps"), "missed_samples": lp.get("missed_samples"),
                    "heartbeats": int(health.heartbeat_s.size),
                    "heartbeat_gap_max_s": _round(health.heartbeat_gap_max_s, 3),
-                   "packets_per_s_max": int(health.per_second.max()) if health.per_second.size
-                   else 0},
+                   "packets_1s_max": health.window_max(1.0),
+                   "packets_1s_configured": round(configured_packets_per_s(
+                       files["flight_config"], speed), 1)},
         "sent": sent, "sent_counted_by": sent_from, "received": est.received, "lost": est.lost,
         "estimates_received": len(est),
         "tlog_replay": {"packets": tl.packets, "live_entities": len(live),
@@ -301,6 +311,19 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
     summary["checks"] = checks(summary)
     summary["ok"] = all(c["ok"] for c in summary["checks"])
     return summary
+
+
+def configured_packets_per_s(cfg_file, speed: float) -> float:
+    """Telemetry packets per wall second that the configured rates ask for at ``speed``: per
+    second of sensor time an estimate is 4 messages, ADS_VECTORS 1, a status 2 plus one per
+    sensor; HEARTBEAT counts wall time."""
+    from ads.flight import config as fc
+
+    cfg = fc.load(str(cfg_file), [])
+    r = cfg.link.rates_hz
+    n_sensors = 2 + (len(cfg.sensors.sun.heads) if cfg.sensors.sun is not None else 0)
+    per_sensor_s = 4 * r.estimate + r.vectors + (2 + n_sensors) * r.status
+    return per_sensor_s * speed + r.heartbeat
 
 
 def _round(v, n):
@@ -425,6 +448,9 @@ def format_summary(s: dict) -> str:
                  f"{f['missed_samples']} gyro samples missed; first HEARTBEAT "
                  f"{s['wall_s']['first_heartbeat']:.1f} s after start, longest HEARTBEAT gap "
                  f"{_f(f['heartbeat_gap_max_s'], '{:.2f}')} s")
+    lines.append(f"telemetry at the ground: at most {f['packets_1s_max']} packets in any 1 s "
+                 f"(receive time, the ground's own scheduling included), "
+                 f"{f['packets_1s_configured']:g} configured at {s['speed']:g}x")
     t = s["tlog_replay"]
     lines.append(f"tlog replayed into Rerun: {t['replay_entities']} entities, "
                  f"{'the same as' if t['same_entities'] else 'NOT the same as'} the live "

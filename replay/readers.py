@@ -374,6 +374,16 @@ class TlogHealth:
     first_packet_s: float      # receive time of the first packet
     per_second: np.ndarray     # packets received in each whole second from the first packet
 
+    recv_s: np.ndarray = field(default_factory=lambda: np.zeros(0))   # every packet's receive time
+
+    def window_max(self, window_s: float = 1.0) -> int:
+        """The most packets received in any ``window_s`` (sliding, from each packet on)."""
+        r = self.recv_s
+        if r.size == 0:
+            return 0
+        j = np.searchsorted(r, r + window_s, side="left")
+        return int(np.max(j - np.arange(r.size)))
+
     @property
     def samples(self) -> int:
         """Samples the flight loop received (every sensor)."""
@@ -410,7 +420,7 @@ def tlog_health(path: str | os.PathLike) -> TlogHealth:
     first = float(r[0]) if r.size else math.nan
     per_s = (np.bincount(np.floor(r - first).astype(np.int64)) if r.size
              else np.zeros(0, dtype=np.int64))
-    return TlogHealth(loop, sensors, np.asarray(hb, dtype=float), first, per_s)
+    return TlogHealth(loop, sensors, np.asarray(hb, dtype=float), first, per_s, np.sort(r))
 
 
 def _fields(obj) -> dict:

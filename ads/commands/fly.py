@@ -78,5 +78,6 @@ def run(args) -> int:
     ls = loop.lstatus
     print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
           f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "
-          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}", file=sys.stderr)
+          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}; held back by pacing: "
+          + ", ".join(f"{k} {p.held}" for k, p in loop.pacers.items()), file=sys.stderr)
     return 0

@@ -46,6 +46,11 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    mode; each answered with COMMAND_ACK, its result as the common dialect's MAV_RESULT defines
    it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT.
 
+Pacing: the estimate, vectors and status streams also pass a token bucket in wall time
+(:mod:`ads.flight.pacing`): in any 1 s at most 1.5x their configured rates times the speed at
+which sensor time arrives, so a backlog worked through after a stall does not burst onto the
+link; what it holds back is counted in :attr:`FlightLoop.pacers`.
+
 Time slip (``ADS_LOOP_STATUS.time_slip``): sensor time that gyro propagation had to bridge in one
 step because samples were missing (the excess of each gap over one nominal period), accumulated;
 ``missed_samples`` counts the gyro periods in those gaps.
@@ -67,6 +72,7 @@ from typing import Callable
 import numpy as np
 
 from ads.filters import Outcome
+from ads.flight.pacing import Pacer, SensorSpeed
 from ads.flight.statustext import RepeatLimiter
 from ads.samples import Sample, SensorKind
 from ads.telemetry import codec
@@ -190,6 +196,10 @@ class FlightLoop:
         self._hb_period = 1.0 / rates.heartbeat
         self._texts = RepeatLimiter(cfg.link.statustext_repeat_s)
         self._vec_period = 1.0 / rates.vectors
+        # wall-time pacing of the sensor-time streams (ads.flight.pacing)
+        self._speed = SensorSpeed()
+        self.pacers = {"estimate": Pacer(rates.estimate), "vectors": Pacer(rates.vectors),
+                       "status": Pacer(rates.status)}
         self._next_est = -math.inf
         self._next_vec = -math.inf
         self._next_status = -math.inf
@@ -265,6 +275,7 @@ class FlightLoop:
             t = s.t_s
             st = tr.status
             st.samples += 1
+            self._speed.arrived(t, now_wall)
             if t < self.t_done:
                 st.late += 1
                 self.lstatus.late += 1
@@ -518,12 +529,17 @@ class FlightLoop:
         if est.nis == est.nis:
             self._last_nis = (float(est.nis), int(est.nis_dof))
         if self.link is not None and est.mode != "init":
+            now = self.wall()
+            speed = self._speed.speed(now)
+            if not self.pacers["estimate"].admit(now, speed):
+                return
             self.link.send_all(codec.estimate_messages(self.link.mav, est, self.step))
             self.estimates_sent += 1
             t = est.t_s
             if t >= self._next_vec - 1e-6:
-                self.link.send(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
                 self._next_vec = (math.floor(t / self._vec_period + 1e-6) + 1) * self._vec_period
+                if self.pacers["vectors"].admit(now, speed):
+                    self.link.send(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
 
     def _fill_vectors(self, t: float) -> codec.VectorsMsg:
         """The ADS_VECTORS record at estimate time ``t``. The sun vector is the last *valid* one
@@ -613,6 +629,9 @@ class FlightLoop:
             st.t_s = t
             st.age_s = t - tr.last_t if tr.last_t == tr.last_t else math.nan
         if self.link is None:
+            return
+        now = self.wall()
+        if not self.pacers["status"].admit(now, self._speed.speed(now)):
             return
         mav = self.link.mav
         self.link.send(codec.filter_status_message(mav, self.fstatus))
