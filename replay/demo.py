@@ -160,7 +160,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
         cfg = fc.load(None, overrides)
         files["flight_config"].write_text(fc.to_toml(cfg), encoding="utf-8")
         fly = sup.start(Child("fly", ads_argv(
-            "fly", "--config", str(files["flight_config"]), "--idle-exit", f"{IDLE_EXIT_S:g}"),
+            "fly", "--config", str(files["flight_config"]), "--idle-exit", f"{IDLE_EXIT_S:g}",
+            "--speed", f"{speed:g}"),
             logs / "fly.log"))
         # The flight loop is up when its first HEARTBEAT is in the ground's tlog (it opens its
         # ports first; a cold start compiles the filter kernels, which can take many seconds).

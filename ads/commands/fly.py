@@ -32,6 +32,11 @@ def add_arguments(parser) -> None:
                         help="stop when no sensor data has arrived for this many wall seconds")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
                         help="raw-log directory (overrides [log] dir)")
+    parser.add_argument("--speed", default="auto", metavar="N",
+                        help="expected speed of sensor time over wall time (a simulation's "
+                             "--speed; 1 on board): telemetry is paced to at most 1.5x the "
+                             "configured rates times N in any 1 s (default auto: measured from "
+                             "the arrivals)")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved configuration and exit")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every status text")
@@ -57,8 +62,18 @@ def run(args) -> int:
     from ads.flight.app import build
     from ads.telemetry.signing import KeyFileError
 
+    speed = args.speed
+    if speed != "auto":
+        try:
+            speed = float(speed)
+            if not speed > 0:
+                raise ValueError
+        except ValueError:
+            print(f"ads fly: --speed must be a number > 0 or 'auto', got {args.speed!r}",
+                  file=sys.stderr)
+            return 2
     try:
-        flight = build(cfg, log_dir=args.log_dir)
+        flight = build(cfg, log_dir=args.log_dir, time_scale=speed)
     except (fc.ConfigError, KeyFileError, ValueError) as exc:
         print(f"ads fly: {exc}", file=sys.stderr)
         return 2

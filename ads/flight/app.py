@@ -191,7 +191,8 @@ class _Reader:
             _close_bus(b)
 
 
-def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
+def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None,
+          time_scale: float | str = "auto"):
     """Open everything for ``cfg`` and return a :class:`Flight` (``link=False``: no telemetry).
 
     Before any port is opened, every compiled filter kernel is compiled or loaded from its cache
@@ -200,7 +201,12 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
     which inside the running loop would stall the heartbeat and leave the sensors' frames piling
     up unread. So is the onboard reference's first evaluation (the field model's imports and
     first interpolation block, about a second). The time both took is logged and kept in
-    :attr:`Flight.warm_up_s`."""
+    :attr:`Flight.warm_up_s`.
+
+    ``time_scale``: the expected speed of sensor time over wall time, by which the telemetry
+    pacing scales the configured rates (:mod:`ads.flight.pacing`): 1.0 in flight, a
+    simulation's speed-up, or ``"auto"`` (measured from the arrivals; conservative in the first
+    second)."""
     import logging
     import time
 
@@ -240,5 +246,6 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None):
         if rawlog is not None:
             rawlog.discard_if_empty()
         raise
-    loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning), reference, rawlog)
+    loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning), reference, rawlog,
+                      time_scale=time_scale)
     return Flight(loop, reader, tl, rawlog, warm_s)

@@ -124,12 +124,16 @@ class FlightLoop:
     on_step : called as ``on_step(filter, step)`` before each gyro step with the state of the
         step before (all its vector updates included: what the estimate telemetry sends);
         replay records its estimates there.
+    time_scale : wall-time pacing of the telemetry (:mod:`ads.flight.pacing`): the expected
+        speed of sensor time over wall time (1.0 in flight, a simulation's speed-up), ``"auto"``
+        to measure it from the arrivals, or None for no pacing (offline runs, unit tests that
+        feed samples as fast as they can).
     """
 
     def __init__(self, cfg, reader, link, make_filter: Callable, reference, rawlog=None,
                  wall: Callable[[], float] = time.monotonic,
                  cpu: Callable[[], float] = time.process_time,
-                 on_step: Callable | None = None):
+                 on_step: Callable | None = None, time_scale: float | str | None = None):
         self.cfg = cfg
         self.reader = reader
         self.link = link
@@ -198,6 +202,10 @@ class FlightLoop:
         self._vec_period = 1.0 / rates.vectors
         # wall-time pacing of the sensor-time streams (ads.flight.pacing)
         self._speed = SensorSpeed()
+        if time_scale not in (None, "auto") and not (float(time_scale) > 0):
+            raise ValueError(f"time_scale must be > 0, 'auto' or None, got {time_scale!r}")
+        self._pace = time_scale is not None
+        self._time_scale = None if time_scale in (None, "auto") else float(time_scale)
         self.pacers = {"estimate": Pacer(rates.estimate), "vectors": Pacer(rates.vectors),
                        "status": Pacer(rates.status)}
         self._next_est = -math.inf
@@ -530,15 +538,15 @@ class FlightLoop:
             self._last_nis = (float(est.nis), int(est.nis_dof))
         if self.link is not None and est.mode != "init":
             now = self.wall()
-            speed = self._speed.speed(now)
-            if not self.pacers["estimate"].admit(now, speed):
+            speed = self._pace_speed(now)
+            if speed and not self.pacers["estimate"].admit(now, speed):
                 return
             self.link.send_all(codec.estimate_messages(self.link.mav, est, self.step))
             self.estimates_sent += 1
             t = est.t_s
             if t >= self._next_vec - 1e-6:
                 self._next_vec = (math.floor(t / self._vec_period + 1e-6) + 1) * self._vec_period
-                if self.pacers["vectors"].admit(now, speed):
+                if not speed or self.pacers["vectors"].admit(now, speed):
                     self.link.send(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
 
     def _fill_vectors(self, t: float) -> codec.VectorsMsg:
@@ -630,14 +638,21 @@ class FlightLoop:
             st.age_s = t - tr.last_t if tr.last_t == tr.last_t else math.nan
         if self.link is None:
             return
-        now = self.wall()
-        if not self.pacers["status"].admit(now, self._speed.speed(now)):
-            return
+        if self._pace:
+            now = self.wall()
+            if not self.pacers["status"].admit(now, self._pace_speed(now)):
+                return
         mav = self.link.mav
         self.link.send(codec.filter_status_message(mav, self.fstatus))
         for tr in self._track_list:
             self.link.send(codec.sensor_status_message(mav, tr.status))
         self.link.send(codec.loop_status_message(mav, self.lstatus))
+
+    def _pace_speed(self, now: float) -> float:
+        """The speed the pacers scale the configured rates by; 0.0: no pacing."""
+        if not self._pace:
+            return 0.0
+        return self._time_scale if self._time_scale is not None else self._speed.speed(now)
 
     def _heartbeat(self, now: float) -> None:
         """HEARTBEAT (wall time). Sent from :meth:`_service` between reads and from

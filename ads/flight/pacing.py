@@ -8,10 +8,12 @@ saw about 3x the nominal packet rate for seconds after a stall, and a stock MAVP
 socket buffers lost part of it.
 
 So each stream passes through a token bucket in wall time. Its nominal rate is the configured
-rate times the pass's speed of sensor time: the sensor time that *arrived* (newest sample time
-minus the first) over the wall time since the first arrival (at least 1 s, so the first batch
-cannot claim a huge speed). Arrival, not processing: a backlog the loop works through quickly
-does not raise it, while a simulation at 12x gives 12. The bucket refills at 1.2x that rate and
+rate times the expected speed of sensor time over wall time: 1 in flight, a simulation's
+speed-up (``ads fly --speed``, which ``ads demo`` sets), or, with ``auto``, the speed measured
+from the arrivals: the sensor time that *arrived* (newest sample time minus the first) over the
+wall time since the first arrival (at least 1 s, so that a first batch cannot claim a huge
+speed; so in the first second at a speed-up ``auto`` holds back some estimates). Arrival, not
+processing: a backlog the loop works through quickly does not raise it. The bucket refills at 1.2x that rate and
 holds 0.3 s of it (at least one message), so that in any 1 s window a stream sends at most
 1.5x its nominal count; the nominal flow itself (with its jitter) passes untouched.
 

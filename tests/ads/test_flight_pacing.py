@@ -75,7 +75,8 @@ def _capture(sock, out, stop):
 
 
 @pytest.mark.skipif(SO_TIMESTAMPNS is None, reason="needs SO_TIMESTAMPNS (Linux)")
-def test_a_backlog_after_a_stall_is_paced_on_the_wire(tmp_path):
+@pytest.mark.parametrize("time_scale", [SPEED, "auto"])
+def test_a_backlog_after_a_stall_is_paced_on_the_wire(tmp_path, time_scale):
     from ads.filters import make_filter, warm_up
     from ads.flight import config as fc
     from ads.flight.app import filter_tuning, onboard_reference
@@ -112,7 +113,8 @@ def test_a_backlog_after_a_stall_is_paced_on_the_wire(tmp_path):
     th.start()
     link = TelemetryLink(cfg.link.url, sysid=cfg.link.sysid)
     reader = _PacedReader(samples)
-    loop = FlightLoop(cfg, reader, link, lambda: make_filter(cfg.filter.name, tuning), ref)
+    loop = FlightLoop(cfg, reader, link, lambda: make_filter(cfg.filter.name, tuning), ref,
+                      time_scale=time_scale)
     try:
         loop.run(duration_s=scn.duration_s - 1.0, idle_exit_s=2.0)
     finally:
