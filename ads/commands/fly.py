@@ -134,6 +134,7 @@ def run(args) -> int:
         return 1
     print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
           f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "
-          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}; held back by pacing: "
-          + ", ".join(f"{k} {p.held}" for k, p in loop.pacers.items()), file=sys.stderr)
+          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}; paced: "
+          + ", ".join(f"{k} {p.deferred} deferred, {p.dropped + len(p.pending)} dropped"
+                      for k, p in loop.pacers.items()), file=sys.stderr)
     return 0

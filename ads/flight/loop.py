@@ -46,10 +46,10 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    mode; each answered with COMMAND_ACK, its result as the common dialect's MAV_RESULT defines
    it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT.
 
-Pacing: the estimate, vectors and status streams also pass a token bucket in wall time
-(:mod:`ads.flight.pacing`): in any 1 s at most 1.5x their configured rates times the speed at
-which sensor time arrives, so a backlog worked through after a stall does not burst onto the
-link; what it holds back is counted in :attr:`FlightLoop.pacers`.
+Pacing: the estimate (with its ADS_VECTORS) and status streams also pass a token bucket in wall
+time (:mod:`ads.flight.pacing`): in any 1 s at most 1.5x their configured rates times the
+expected speed of sensor time, so a backlog worked through after a stall does not burst onto the
+link; a group without a token waits in a queue (counted in :attr:`FlightLoop.pacers`).
 
 Time slip (``ADS_LOOP_STATUS.time_slip``): sensor time that gyro propagation had to bridge in one
 step because samples were missing (the excess of each gap over one nominal period), accumulated;
@@ -209,8 +209,8 @@ class FlightLoop:
             raise ValueError(f"time_scale must be > 0, 'auto' or None, got {time_scale!r}")
         self._pace = time_scale is not None
         self._time_scale = None if time_scale in (None, "auto") else float(time_scale)
-        self.pacers = {"estimate": Pacer(rates.estimate), "vectors": Pacer(rates.vectors),
-                       "status": Pacer(rates.status)}
+        # (ADS_VECTORS goes in its estimate's group: the same token)
+        self.pacers = {"estimate": Pacer(rates.estimate), "status": Pacer(rates.status)}
         self._next_est = -math.inf
         self._next_vec = -math.inf
         self._next_status = -math.inf
@@ -590,17 +590,22 @@ class FlightLoop:
         if est.nis == est.nis:
             self._last_nis = (float(est.nis), int(est.nis_dof))
         if self.link is not None and est.mode != "init":
-            now = self.wall()
-            speed = self._pace_speed(now)
-            if speed and not self.pacers["estimate"].admit(now, speed):
-                return
-            self.link.send_all(codec.estimate_messages(self.link.mav, est, self.step))
+            group = codec.estimate_messages(self.link.mav, est, self.step)
             self.estimates_sent += 1
             t = est.t_s
             if t >= self._next_vec - 1e-6:
                 self._next_vec = (math.floor(t / self._vec_period + 1e-6) + 1) * self._vec_period
-                if not speed or self.pacers["vectors"].admit(now, speed):
-                    self.link.send(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
+                group.append(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
+            self._paced("estimate", group)
+
+    def _paced(self, stream: str, group: list) -> None:
+        """Send a message group now, or through its stream's pacer (module docstring)."""
+        if not self._pace:
+            for m in group:
+                self.link.send(m)
+            return
+        now = self.wall()
+        self.pacers[stream].offer(group, now, self._pace_speed(now), self.link.send)
 
     def _fill_vectors(self, t: float) -> codec.VectorsMsg:
         """The ADS_VECTORS record at estimate time ``t``. The sun vector is the last *valid* one
@@ -691,15 +696,11 @@ class FlightLoop:
             st.age_s = t - tr.last_t if tr.last_t == tr.last_t else math.nan
         if self.link is None:
             return
-        if self._pace:
-            now = self.wall()
-            if not self.pacers["status"].admit(now, self._pace_speed(now)):
-                return
         mav = self.link.mav
-        self.link.send(codec.filter_status_message(mav, self.fstatus))
-        for tr in self._track_list:
-            self.link.send(codec.sensor_status_message(mav, tr.status))
-        self.link.send(codec.loop_status_message(mav, self.lstatus))
+        group = [codec.filter_status_message(mav, self.fstatus)]
+        group += [codec.sensor_status_message(mav, tr.status) for tr in self._track_list]
+        group.append(codec.loop_status_message(mav, self.lstatus))
+        self._paced("status", group)
 
     def _pace_speed(self, now: float) -> float:
         """The speed the pacers scale the configured rates by; 0.0: no pacing."""
@@ -722,6 +723,10 @@ class FlightLoop:
         if summaries:
             self._send_texts(summaries, SEV_NOTICE)
         if self.link is not None:
+            if self._pace:
+                speed = self._pace_speed(now)
+                for p in self.pacers.values():
+                    p.flush(now, speed, self.link.send)
             if now >= self._next_hb_wall:
                 self._heartbeat(now)
             if now >= self._next_cmd_wall:

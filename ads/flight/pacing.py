@@ -13,20 +13,25 @@ speed-up (``ads fly --speed``, which ``ads demo`` sets), or, with ``auto``, the 
 from the arrivals: the sensor time that *arrived* (newest sample time minus the first) over the
 wall time since the first arrival (at least 1 s, so that a first batch cannot claim a huge
 speed; so in the first second at a speed-up ``auto`` holds back some estimates). Arrival, not
-processing: a backlog the loop works through quickly does not raise it. The bucket refills at 1.2x that rate and
-holds 0.3 s of it (at least one message), so that in any 1 s window a stream sends at most
-1.5x its nominal count; the nominal flow itself (with its jitter) passes untouched.
+processing: a backlog the loop works through quickly does not raise it. The bucket refills at
+1.35x that rate and holds 0.05 s of it (at least one message), so that in any 1 s window a
+stream sends well under 1.5x its nominal count (room for the unpaced HEARTBEAT and
+STATUSTEXT), a backlog drains at 1.35x, and the nominal flow
+with its jitter passes untouched.
 
-A message the bucket refuses is not sent and is counted (:attr:`Pacer.held`); the estimate and
-status records are cumulative, so the next one that goes carries everything.
+A message group (an estimate's four messages and its ADS_VECTORS; a status's) that finds no
+token waits in the stream's queue and goes as tokens come, in order, with its own time stamps:
+the ground gets every estimate, later. Counted: :attr:`Pacer.deferred`; a queue longer than
+10 s of the nominal rate drops its oldest (:attr:`Pacer.dropped`).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 
-REFILL = 1.2      # bucket refill / nominal rate
-BURST_S = 0.3     # bucket size, in seconds of the nominal rate
+REFILL = 1.35     # bucket refill / nominal rate (the rest of 1.5: bursts, unpaced messages)
+BURST_S = 0.05    # bucket size, in seconds of the nominal rate
 SPEED_MIN_WALL_S = 1.0
 
 
@@ -54,29 +59,51 @@ class SensorSpeed:
 
 
 class Pacer:
-    """One stream's token bucket (module docstring); ``rate_hz`` is per second of sensor time."""
+    """One stream's token bucket with a queue (module docstring); ``rate_hz`` is per second of
+    sensor time. A message group is sent at once if a token is there, else queued and sent as
+    tokens come (:meth:`flush`); the queue holds at most ``max_pending_s`` of the nominal rate,
+    beyond which the oldest group is dropped and counted."""
 
-    __slots__ = ("rate_hz", "tokens", "wall", "held", "sent")
+    __slots__ = ("rate_hz", "tokens", "wall", "pending", "deferred", "dropped", "sent",
+                 "max_pending_s")
 
-    def __init__(self, rate_hz: float):
+    def __init__(self, rate_hz: float, max_pending_s: float = 10.0):
         self.rate_hz = float(rate_hz)
         self.tokens = 1.0
         self.wall = math.nan
-        self.held = 0
+        self.pending: deque = deque()
+        self.deferred = 0       # groups that waited for a token
+        self.dropped = 0        # groups dropped from a full queue
         self.sent = 0
+        self.max_pending_s = max_pending_s
 
-    def admit(self, wall_s: float, speed: float) -> bool:
-        """Take one token if there is one (True: send now); else count the message held back."""
-        nominal = self.rate_hz * max(speed, 0.0)
+    def _refill(self, wall_s: float, nominal: float) -> None:
         cap = max(BURST_S * nominal, 1.0)
         if self.wall == self.wall:
             self.tokens = min(cap, self.tokens + REFILL * nominal * max(wall_s - self.wall, 0.0))
         else:
             self.tokens = min(cap, self.tokens)
         self.wall = wall_s
-        if self.tokens >= 1.0:
+
+    def offer(self, group, wall_s: float, speed: float, send) -> None:
+        """Send ``group`` (a list of messages, through ``send(msg)``) now or when a token comes."""
+        self.pending.append(group)
+        nominal = self.rate_hz * max(speed, 0.0)
+        limit = max(int(self.max_pending_s * nominal), 1)
+        while len(self.pending) > limit:
+            self.pending.popleft()
+            self.dropped += 1
+        self.flush(wall_s, speed, send)
+        if self.pending and self.pending[-1] is group:
+            self.deferred += 1
+
+    def flush(self, wall_s: float, speed: float, send) -> None:
+        """Send the queued groups the bucket allows now."""
+        if not self.pending:
+            return
+        self._refill(wall_s, self.rate_hz * max(speed, 0.0))
+        while self.pending and self.tokens >= 1.0:
             self.tokens -= 1.0
+            for m in self.pending.popleft():
+                send(m)
             self.sent += 1
-            return True
-        self.held += 1
-        return False

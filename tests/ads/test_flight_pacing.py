@@ -23,6 +23,7 @@ import pytest
 # Python does not name it; Linux's asm-generic value (x86-64, arm64)
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 SPEED = 4.0
+ESTIMATE_ID = None   # set in the test from the dialect
 STALL_AT_S, STALL_S = 2.0, 3.0
 
 
@@ -60,6 +61,11 @@ class _PacedReader:
         return {}
 
 
+def _msg_id(data: bytes) -> int:
+    """The message id of a MAVLink 2 frame (bytes 7..9, little-endian)."""
+    return data[7] | data[8] << 8 | data[9] << 16 if data[:1] == b"\xfd" else -1
+
+
 def _capture(sock, out, stop):
     while not stop.is_set():
         try:
@@ -90,6 +96,10 @@ def test_a_backlog_after_a_stall_is_paced_on_the_wire(tmp_path, time_scale):
     except ImportError:
         from ads.sim.truth import sample_stream
 
+    global ESTIMATE_ID
+    from ads.telemetry import codec
+
+    ESTIMATE_ID = codec.mavlink.MAVLINK_MSG_ID_ADS_ESTIMATE
     scn = get_scenario("pass", duration_s=40.0)
     samples = list(sample_stream(scn, 1, truth=False))
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -132,8 +142,12 @@ def test_a_backlog_after_a_stall_is_paced_on_the_wire(tmp_path, time_scale):
     slack = 20
     assert per_window.max() <= 1.5 * configured + slack, (per_window.max(), configured)
     # the bucket did work: without it the backlog would have gone out at once
-    held = sum(p.held for p in loop.pacers.values())
-    assert held > 0, {k: p.held for k, p in loop.pacers.items()}
+    held = sum(p.deferred for p in loop.pacers.values())
+    assert held > 0, {k: p.deferred for k, p in loop.pacers.items()}
+    # deferred, not lost: every estimate the loop made went out
+    assert all(p.dropped == 0 for p in loop.pacers.values())
+    n_est = sum(1 for _, d in got if _msg_id(d) == ESTIMATE_ID)
+    assert n_est == loop.estimates_sent - len(loop.pacers["estimate"].pending)
     # and the nominal flow is not starved: over the whole run about the configured count went
     wall = t[-1] - t[0]
     assert t.size > 0.5 * configured * (wall - STALL_S)
