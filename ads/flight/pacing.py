@@ -65,7 +65,7 @@ class Pacer:
     beyond which the oldest group is dropped and counted."""
 
     __slots__ = ("rate_hz", "tokens", "wall", "pending", "deferred", "dropped", "sent",
-                 "max_pending_s")
+                 "max_pending_s", "_waited")
 
     def __init__(self, rate_hz: float, max_pending_s: float = 10.0):
         self.rate_hz = float(rate_hz)
@@ -76,14 +76,19 @@ class Pacer:
         self.dropped = 0        # groups dropped from a full queue
         self.sent = 0
         self.max_pending_s = max_pending_s
+        self._waited = False    # groups waited since the last refill
 
-    def _refill(self, wall_s: float, nominal: float) -> None:
+    def _refill(self, wall_s: float, nominal: float) -> float:
+        """Add the tokens of the wall time since the last call; returns the bucket size. While
+        groups waited since then, the tokens are not capped: they would have been spent on
+        those groups as they came (the flushes are only as frequent as the loop's reads)."""
         cap = max(BURST_S * nominal, 1.0)
         if self.wall == self.wall:
-            self.tokens = min(cap, self.tokens + REFILL * nominal * max(wall_s - self.wall, 0.0))
-        else:
+            self.tokens += REFILL * nominal * max(wall_s - self.wall, 0.0)
+        if not self._waited:
             self.tokens = min(cap, self.tokens)
         self.wall = wall_s
+        return cap
 
     def offer(self, group, wall_s: float, speed: float, send) -> None:
         """Send ``group`` (a list of messages, through ``send(msg)``) now or when a token comes."""
@@ -101,9 +106,12 @@ class Pacer:
         """Send the queued groups the bucket allows now."""
         if not self.pending:
             return
-        self._refill(wall_s, self.rate_hz * max(speed, 0.0))
+        cap = self._refill(wall_s, self.rate_hz * max(speed, 0.0))
         while self.pending and self.tokens >= 1.0:
             self.tokens -= 1.0
             for m in self.pending.popleft():
                 send(m)
             self.sent += 1
+        self._waited = bool(self.pending)
+        if not self._waited:
+            self.tokens = min(cap, self.tokens)
