@@ -14,9 +14,9 @@ from the arrivals: the sensor time that *arrived* (newest sample time minus the 
 wall time since the first arrival (at least 1 s, so that a first batch cannot claim a huge
 speed; so in the first second at a speed-up ``auto`` holds back some estimates). Arrival, not
 processing: a backlog the loop works through quickly does not raise it. The bucket refills at
-1.35x that rate and holds 0.05 s of it (at least one message), so that in any 1 s window a
-stream sends well under 1.5x its nominal count (room for the unpaced HEARTBEAT and
-STATUSTEXT), a backlog drains at 1.35x, and the nominal flow
+1.2x that rate and holds 0.05 s of it (at least one message; 0.2 s more while groups wait, as
+the loop flushes only between reads), so that in any 1 s window a stream sends under 1.5x its
+nominal count, a backlog drains at 1.2x, and the nominal flow
 with its jitter passes untouched.
 
 A message group (an estimate's four messages and its ADS_VECTORS; a status's) that finds no
@@ -30,8 +30,10 @@ from __future__ import annotations
 import math
 from collections import deque
 
-REFILL = 1.35     # bucket refill / nominal rate (the rest of 1.5: bursts, unpaced messages)
+REFILL = 1.2      # bucket refill / nominal rate
 BURST_S = 0.05    # bucket size, in seconds of the nominal rate
+WAIT_S = 0.2      # while groups wait: tokens of at most this much wall time kept on top
+#                   (1.2 + 0.05 + 1.2 * 0.2 < 1.5 nominal in any 1 s)
 SPEED_MIN_WALL_S = 1.0
 
 
@@ -80,13 +82,14 @@ class Pacer:
 
     def _refill(self, wall_s: float, nominal: float) -> float:
         """Add the tokens of the wall time since the last call; returns the bucket size. While
-        groups waited since then, the tokens are not capped: they would have been spent on
-        those groups as they came (the flushes are only as frequent as the loop's reads)."""
+        groups waited since then, up to ``WAIT_S`` of tokens more are kept: they would have
+        been spent on those groups as they came (the flushes are only as frequent as the loop's
+        reads), but not those of a loop that was stopped."""
         cap = max(BURST_S * nominal, 1.0)
         if self.wall == self.wall:
             self.tokens += REFILL * nominal * max(wall_s - self.wall, 0.0)
-        if not self._waited:
-            self.tokens = min(cap, self.tokens)
+        self.tokens = min(cap + (REFILL * nominal * WAIT_S if self._waited else 0.0),
+                          self.tokens)
         self.wall = wall_s
         return cap
 
