@@ -57,6 +57,11 @@ def add_arguments(parser) -> None:
                              "from the start of the loop (default: the --idle-exit value)")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
                         help="raw-log directory (overrides [log] dir)")
+    parser.add_argument("--speed", default="auto", metavar="N",
+                        help="expected speed of sensor time over wall time (a simulation's "
+                             "--speed; 1 on board): telemetry is paced to at most 1.5x the "
+                             "configured rates times N in any 1 s (default auto: measured from "
+                             "the arrivals)")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved configuration and exit")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every status text")
@@ -86,8 +91,18 @@ def run(args) -> int:
         print(f"ads fly: {cfg.source}: [link] no signing_key_file: telemetry unsigned and every "
               f"command refused (allow_unsigned_commands = true accepts unsigned ones)",
               file=sys.stderr)
+    speed = args.speed
+    if speed != "auto":
+        try:
+            speed = float(speed)
+            if not speed > 0:
+                raise ValueError
+        except ValueError:
+            print(f"ads fly: --speed must be a number > 0 or 'auto', got {args.speed!r}",
+                  file=sys.stderr)
+            return 2
     try:
-        flight = build(cfg, log_dir=args.log_dir)
+        flight = build(cfg, log_dir=args.log_dir, time_scale=speed)
     except (fc.ConfigError, KeyFileError, ValueError) as exc:
         print(f"ads fly: {exc}", file=sys.stderr)
         return 2
@@ -96,6 +111,8 @@ def run(args) -> int:
         print(f"ads fly: {what}{exc.strerror or exc}", file=sys.stderr)
         return 2
     loop = flight.loop
+    print(f"ads fly: filter kernels and onboard references ready in {flight.warm_up_s:.1f} s, "
+          f"before the ports were opened", file=sys.stderr, flush=True)
 
     def stop(signum, frame):
         if loop.stop_requested:       # a second signal: stop now (the finally below closes)
@@ -117,5 +134,7 @@ def run(args) -> int:
         return 1
     print(f"ads fly: {ls.steps} steps, {loop.estimates_sent} estimates sent, "
           f"{ls.missed_samples} gyro samples missed, {ls.late} late, {ls.out_of_order} reordered, "
-          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}", file=sys.stderr)
+          f"raw log {flight.rawlog.session if flight.rawlog else 'off'}; paced: "
+          + ", ".join(f"{k} {p.deferred} deferred, {p.dropped + len(p.pending)} dropped"
+                      for k, p in loop.pacers.items()), file=sys.stderr)
     return 0

@@ -10,7 +10,11 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    newest-time over the live sensors (seen and not silent; a configured sensor not seen yet
    holds too). A sample also goes after waiting ``loop.reorder_hold_wall_s`` of wall time, so a
    stalled sensor delays the others at most that long, and not at all once its watchdog has
-   declared it silent. A sample that arrives after the newest time already processed is *late*:
+   declared it silent; but not past a sensor that is still delivering (it came in the latest
+   batch): after the loop was starved of CPU, each transport has a backlog and a read takes a
+   different span of sensor time from each (up to 1024 CAN frames, 4096 serial bytes), so
+   samples wait longer than the hold while the slower one catches up, and go in time order
+   rather than making its samples late. A sample that arrives after the newest time already processed is *late*:
    dropped and counted; one that arrives older than the newest seen but still in time is *out of
    order*: counted and put back in order. At equal times the gyro comes first (the filter
    propagates to ``t`` and then fuses the vectors at ``t``).
@@ -42,6 +46,11 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    mode; each answered with COMMAND_ACK, its result as the common dialect's MAV_RESULT defines
    it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT.
 
+Pacing: the estimate (with its ADS_VECTORS) and status streams also pass a token bucket in wall
+time (:mod:`ads.flight.pacing`): in any 1 s at most 1.5x their configured rates times the
+expected speed of sensor time, so a backlog worked through after a stall does not burst onto the
+link; a group without a token waits in a queue (counted in :attr:`FlightLoop.pacers`).
+
 Time slip (``ADS_LOOP_STATUS.time_slip``): sensor time that gyro propagation had to bridge in one
 step because samples were missing (the excess of each gap over one nominal period), accumulated;
 ``missed_samples`` counts the gyro periods in those gaps.
@@ -63,6 +72,7 @@ from typing import Callable
 import numpy as np
 
 from ads.filters import Outcome
+from ads.flight.pacing import Pacer, SensorSpeed
 from ads.flight.statustext import RepeatLimiter
 from ads.samples import Sample, SensorKind
 from ads.telemetry import codec
@@ -114,12 +124,16 @@ class FlightLoop:
     on_step : called as ``on_step(filter, step)`` before each gyro step with the state of the
         step before (all its vector updates included: what the estimate telemetry sends);
         replay records its estimates there.
+    time_scale : wall-time pacing of the telemetry (:mod:`ads.flight.pacing`): the expected
+        speed of sensor time over wall time (1.0 in flight, a simulation's speed-up), ``"auto"``
+        to measure it from the arrivals, or None for no pacing (offline runs, unit tests that
+        feed samples as fast as they can).
     """
 
     def __init__(self, cfg, reader, link, make_filter: Callable, reference, rawlog=None,
                  wall: Callable[[], float] = time.monotonic,
                  cpu: Callable[[], float] = time.process_time,
-                 on_step: Callable | None = None):
+                 on_step: Callable | None = None, time_scale: float | str | None = None):
         self.cfg = cfg
         self.reader = reader
         self.link = link
@@ -157,6 +171,7 @@ class FlightLoop:
         self._heap: list = []
         self._arrivals = 0
         self._hold_wall = cfg.loop.reorder_hold_wall_s
+        self._batch_wall = math.nan     # wall time of the latest batch ingested
         self._max_buffered = cfg.loop.max_buffered
         self.t_newest = -math.inf       # newest sensor time seen
         self.t_done = -math.inf         # newest sensor time processed
@@ -188,6 +203,14 @@ class FlightLoop:
         self._hb_period = 1.0 / rates.heartbeat
         self._texts = RepeatLimiter(cfg.link.statustext_repeat_s)
         self._vec_period = 1.0 / rates.vectors
+        # wall-time pacing of the sensor-time streams (ads.flight.pacing)
+        self._speed = SensorSpeed()
+        if time_scale not in (None, "auto") and not (float(time_scale) > 0):
+            raise ValueError(f"time_scale must be > 0, 'auto' or None, got {time_scale!r}")
+        self._pace = time_scale is not None
+        self._time_scale = None if time_scale in (None, "auto") else float(time_scale)
+        # (ADS_VECTORS goes in its estimate's group: the same token)
+        self.pacers = {"estimate": Pacer(rates.estimate), "status": Pacer(rates.status)}
         self._next_est = -math.inf
         self._next_vec = -math.inf
         self._next_status = -math.inf
@@ -268,6 +291,7 @@ class FlightLoop:
     def ingest(self, samples: list[Sample], now_wall: float) -> None:
         """Take one batch from the reader (arrival order) and process what the window releases."""
         heap = self._heap
+        self._batch_wall = now_wall
         for s in samples:
             tr = self.tracks.get((s.kind, s.sensor_id))
             if tr is None:
@@ -275,9 +299,12 @@ class FlightLoop:
             t = s.t_s
             st = tr.status
             st.samples += 1
+            self._speed.arrived(t, now_wall)
             if t < self.t_done:
                 st.late += 1
                 self.lstatus.late += 1
+                if self.rawlog is not None:
+                    self.rawlog.late(s)
                 continue
             if t < self.t_newest:
                 st.out_of_order += 1
@@ -305,6 +332,16 @@ class FlightLoop:
                 w = tr.newest_t
         return w
 
+    def _delivering_mark(self) -> float:
+        """Sensor time up to which every live sensor that came in the latest batch has delivered:
+        the wall-time hold never releases a sample past it (module docstring)."""
+        w = math.inf
+        b = self._batch_wall
+        for tr in self._track_list:
+            if not tr.silent and tr.last_rx_wall == b and tr.newest_t < w:
+                w = tr.newest_t
+        return w
+
     def release(self, now_wall: float) -> None:
         """Process the buffered samples that the watermark or the wall-time hold lets go."""
         heap = self._heap
@@ -312,12 +349,22 @@ class FlightLoop:
             return
         w = self.watermark()
         oldest_ok = now_wall - self._hold_wall
-        while heap and (heap[0][0] <= w or heap[0][4] <= oldest_ok):
+        d = None
+        while heap:
+            top = heap[0]
+            if top[0] > w:
+                if top[4] > oldest_ok:
+                    break
+                if d is None:
+                    d = self._delivering_mark()
+                if top[0] > d:
+                    break
             item = heapq.heappop(heap)
             self._process(item[3], item[4])
             if self._silence_changed:
                 self._silence_changed = False
                 w = self.watermark()
+                d = None
 
     # ========================================================================== process
     def _process(self, s: Sample, arrived_wall: float) -> None:
@@ -326,6 +373,8 @@ class FlightLoop:
             tr = self.tracks[(s.kind, s.sensor_id)]
             tr.status.late += 1
             self.lstatus.late += 1
+            if self.rawlog is not None:
+                self.rawlog.late(s)
             return
         self.t_done = t
         tr = self.tracks[(s.kind, s.sensor_id)]
@@ -379,9 +428,13 @@ class FlightLoop:
             else:
                 st.invalid += 1
                 f.step(t, sun_valid=False)      # a head that sees no sun: counted, nothing else
-        lat = self.wall() - arrived_wall
+        now = self.wall()
+        lat = now - arrived_wall
         if lat > self._lat_max:
             self._lat_max = lat
+        if now >= self._next_hb_wall:
+            # a long batch (a backlog after a stall) must not hold the heartbeat back
+            self._heartbeat(now)
         self._check_watchdogs(t)
         m = f.mode
         if m != self._mode:
@@ -553,12 +606,22 @@ class FlightLoop:
         if est.nis == est.nis:
             self._last_nis = (float(est.nis), int(est.nis_dof))
         if self.link is not None and est.mode != "init":
-            self.link.send_all(codec.estimate_messages(self.link.mav, est, self.step))
+            group = codec.estimate_messages(self.link.mav, est, self.step)
             self.estimates_sent += 1
             t = est.t_s
             if t >= self._next_vec - 1e-6:
-                self.link.send(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
                 self._next_vec = (math.floor(t / self._vec_period + 1e-6) + 1) * self._vec_period
+                group.append(codec.vectors_message(self.link.mav, self._fill_vectors(t)))
+            self._paced("estimate", group)
+
+    def _paced(self, stream: str, group: list) -> None:
+        """Send a message group now, or through its stream's pacer (module docstring)."""
+        if not self._pace:
+            for m in group:
+                self.link.send(m)
+            return
+        now = self.wall()
+        self.pacers[stream].offer(group, now, self._pace_speed(now), self.link.send)
 
     def _fill_vectors(self, t: float) -> codec.VectorsMsg:
         """The ADS_VECTORS record at estimate time ``t``. The sun vector is the last *valid* one
@@ -653,10 +716,25 @@ class FlightLoop:
         if self.link is None:
             return
         mav = self.link.mav
-        self.link.send(codec.filter_status_message(mav, self.fstatus))
-        for tr in self._track_list:
-            self.link.send(codec.sensor_status_message(mav, tr.status))
-        self.link.send(codec.loop_status_message(mav, self.lstatus))
+        group = [codec.filter_status_message(mav, self.fstatus)]
+        group += [codec.sensor_status_message(mav, tr.status) for tr in self._track_list]
+        group.append(codec.loop_status_message(mav, self.lstatus))
+        self._paced("status", group)
+
+    def _pace_speed(self, now: float) -> float:
+        """The speed the pacers scale the configured rates by; 0.0: no pacing."""
+        if not self._pace:
+            return 0.0
+        return self._time_scale if self._time_scale is not None else self._speed.speed(now)
+
+    def _heartbeat(self, now: float) -> None:
+        """HEARTBEAT (wall time). Sent from :meth:`_service` between reads and from
+        :meth:`_process` between samples, so no amount of buffered work delays it by more than
+        one sample's processing."""
+        if self.link is not None:
+            critical = self._gyro.silent or self._mag.silent or self._stalled
+            self.link.send(codec.heartbeat_message(self.link.mav, self.filter.mode, critical))
+        self._next_hb_wall = now + self._hb_period
 
     def _service(self, now: float) -> None:
         """Wall-clock duties: heartbeat, ground commands, raw-log flush, the drivers' events
@@ -669,10 +747,12 @@ class FlightLoop:
             for text in events():
                 self._text(text, SEV_WARNING)
         if self.link is not None:
+            if self._pace:
+                speed = self._pace_speed(now)
+                for p in self.pacers.values():
+                    p.flush(now, speed, self.link.send)
             if now >= self._next_hb_wall:
-                critical = self._gyro.silent or self._mag.silent or self._stalled
-                self.link.send(codec.heartbeat_message(self.link.mav, self.filter.mode, critical))
-                self._next_hb_wall = now + self._hb_period
+                self._heartbeat(now)
             if now >= self._next_cmd_wall:
                 for cmd in self.link.poll():
                     self.handle_command(cmd)
