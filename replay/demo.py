@@ -361,8 +361,13 @@ def checks(s: dict) -> list[dict]:
         check(name, value, bound, value is not None and value < bound, what)
 
     o = s["onboard"]
-    below("eclipse_max_deg", o["eclipse_max_deg"], ECLIPSE_MAX_DEG,
-          "onboard attitude error vs truth in eclipse, max (deg)")
+    if o.get("rows_eclipse", 1) == 0:
+        # a pass too short to reach the eclipse: nothing to judge there, and said so
+        check("eclipse_max_deg", None, ECLIPSE_MAX_DEG, True,
+              "onboard attitude error vs truth in eclipse, max (deg): no eclipse in this pass")
+    else:
+        below("eclipse_max_deg", o["eclipse_max_deg"], ECLIPSE_MAX_DEG,
+              "onboard attitude error vs truth in eclipse, max (deg)")
     below("sun_max_deg", o["sun_max_deg"], SUN_MAX_DEG,
           "onboard attitude error vs truth on the sun arc, max (deg)")
     tl = s["estimate_times"]

@@ -712,7 +712,8 @@ class FlightLoop:
         for tr in self._track_list:
             st = tr.status
             st.t_s = t
-            st.age_s = t - tr.last_t if tr.last_t == tr.last_t else math.nan
+            # a head's newest sample may be up to a sample ahead of the loop's time
+            st.age_s = max(0.0, t - tr.last_t) if tr.last_t == tr.last_t else math.nan
         if self.link is None:
             return
         mav = self.link.mav

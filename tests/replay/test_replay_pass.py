@@ -142,7 +142,7 @@ def test_cli_sensors_writes_csv_rrd_png(tmp_path, capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["q_dy"] == 1e-6 and out["vs_onboard"]["matched"] > 150
-    from ads.commands.estimate import ESTIMATE_COLUMNS
+    from ads.estimation import ESTIMATE_COLUMNS
 
     lines = [ln for ln in (tmp_path / "estimates.csv").read_text().splitlines()
              if not ln.startswith("#")]
