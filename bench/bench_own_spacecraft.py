@@ -9,7 +9,8 @@ inertia included, and residual dipole) with the configuration's sensors (noise, 
 heads). The filter is tuned as ``ads estimate --config`` tunes it (``ads.flight.app
 .filter_tuning`` of the same file, the [spacecraft] tensor in its dynamics model), then with
 every noise spec (gyro ARW and RRW, magnetometer noise and residual bias, sun noise) multiplied
-by 1/3 and by 3; and, for comparison, the right specs with SNUSAT-1's diagonal J in the dynamics
+by 1/3 and by 3, without and with adaptive noise (``adaptive``: the white-noise levels estimated
+online; the scaled residual-bias prior stays as given); and, for comparison, the right specs with SNUSAT-1's diagonal J in the dynamics
 model instead of the configured tensor (what the filter ran before the [spacecraft] table).
 Prints eclipse max / RMS attitude error (deg) per tuning: the mean over the
 runs of each run's max and RMS, and the max over the runs. Runs are the campaign's seeds
@@ -67,9 +68,11 @@ def main(argv=None) -> int:
            "duration_s": float(sim.scenario.duration_s), "sim_s": round(t_sim, 1), "tunings": {}}
     from ads.config import SNUSAT1
 
-    for label, k, sc in (("right specs", 1.0, body), ("specs / 3", 1 / 3, body),
-                         ("specs x 3", 3.0, body), ("SNUSAT-1 J", 1.0, SNUSAT1)):
-        tu = dataclasses.replace(right, **{f: getattr(right, f) * k for f in SCALED})
+    for label, k, sc, ad in (("right specs", 1.0, body, False), ("specs / 3", 1 / 3, body, False),
+                             ("specs x 3", 3.0, body, False), ("SNUSAT-1 J", 1.0, SNUSAT1, False),
+                             ("adaptive, specs / 3", 1 / 3, body, True),
+                             ("adaptive, specs x 3", 3.0, body, True)):
+        tu = dataclasses.replace(right, adaptive=ad, **{f: getattr(right, f) * k for f in SCALED})
         over = {f: getattr(tu, f) for f in fields}
         t1 = time.perf_counter()
         res = batched.evaluate(scn, args.seed, range(args.runs), [(args.filter, (None,))],
@@ -87,10 +90,10 @@ def main(argv=None) -> int:
         return 0
     print(f"{args.config}: {args.filter}, {args.runs} runs of one orbit "
           f"({out['duration_s']:.0f} s, eclipse {out['eclipse_s']:.0f} s), simulated in {t_sim:.0f} s")
-    print(f"{'tuning':<13}{'eclipse max (deg)':>20}{'eclipse RMS (deg)':>20}{'resets':>8}{'rejected':>10}")
-    print(f"{'':<13}{'mean / worst':>20}{'mean / worst':>20}")
+    print(f"{'tuning':<21}{'eclipse max (deg)':>20}{'eclipse RMS (deg)':>20}{'resets':>8}{'rejected':>10}")
+    print(f"{'':<21}{'mean / worst':>20}{'mean / worst':>20}")
     for label, r in out["tunings"].items():
-        print(f"{label:<13}{r['max_deg_mean']:>11.3f} / {r['max_deg_worst']:<6.3f}"
+        print(f"{label:<21}{r['max_deg_mean']:>11.3f} / {r['max_deg_worst']:<6.3f}"
               f"{r['rms_deg_mean']:>11.3f} / {r['rms_deg_worst']:<6.3f}{r['resets']:>8}{r['rejected']:>10}")
     return 0
 
