@@ -308,7 +308,7 @@ def test_through_the_stress_scenario_the_error_stays_bounded_and_every_fault_is_
         stress, name, bound_deg):
     """Every fault of ads.sim.stress.STRESS in one pass. The paper's hybrid alone loses the
     attitude at the bias jump (measured: 180 deg, 51 resets; asserted below); with the FDIR
-    the error stays under ``bound_deg`` (measured 2.27 and 0.98 deg, seed 5)."""
+    the error stays under ``bound_deg`` (measured 2.27 and 0.96 deg, seed 5)."""
     sim = stress
     kind, tu = resolve(name, tuning_for({"name": "stress", "grade": "default"},
                                         consider_mag_bias=True))
