@@ -229,9 +229,10 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None,
     tuning = filter_tuning(cfg)
     body = spacecraft_spec(cfg)
     name = cfg.filter.name
+    # the first filter gets the compiled backend, which compiles or loads every kernel: timed
+    t0 = time.perf_counter()
     make_filter(name, tuning, body)  # fail here, before any port is opened, on a bad tuning
     reference = onboard_reference(cfg)
-    t0 = time.perf_counter()
     warm_up()
     reference.at(0.0)   # the field model's imports and first interpolation block (~1 s)
     warm_s = time.perf_counter() - t0
