@@ -250,14 +250,17 @@ def test_estimated_magnetometer_bias_nees_inside_the_95_percent_band():
         assert lo <= m <= hi, (k, m, (lo, hi), means)
 
 
-def test_dipole_states_nees_is_not_overconfident_through_an_eclipse():
-    """[dtheta, dbias] (6 dof) of the hybrid with dipole states, 20 runs of the physical-torque
-    pass (gravity gradient, drag and solar pressure stay in Q_dy), in the sun and 150 s into
-    the eclipse: not overconfident (below the upper 97.5 % bound), not grossly pessimistic."""
+@pytest.mark.parametrize("variant", ["hybrid+dipole", "hybrid+fdir"])
+def test_rate_model_variants_nees_is_not_overconfident_through_an_eclipse(variant):
+    """[dtheta, dbias] (6 dof) of the hybrid with dipole states, and with the FDIR (both run
+    the rate model in the sun too), 20 runs of the physical-torque pass (gravity gradient, drag
+    and solar pressure stay in Q_dy), in the sun and 150 s into the eclipse: not overconfident
+    (below the upper 97.5 % bound), not grossly pessimistic. Measured: 6.03 / 4.71 and
+    5.97 / 4.84 against [4.58, 7.61]."""
     N = 20
     sim = simulate_batch(get_scenario("pass", duration_s=270.0), list(range(400, 400 + N)))
-    kind, tu = resolve("hybrid+dipole", tuning_for({"name": "pass", "grade": "default"},
-                                                   consider_mag_bias=False))
+    kind, tu = resolve(variant, tuning_for({"name": "pass", "grade": "default"},
+                                           consider_mag_bias=False))
     su = suite("default")
     tu = replace(tu, mag_sigma_T=su.mag.noise_T)
     mag_clean = sim.mag_B - sim.mag_bias_B[:, None, :]
