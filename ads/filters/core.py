@@ -696,24 +696,28 @@ def try_pair_init(X, XI, M, PV, t):
 
 
 # ============================================================================ propagation
+def conv_noise(X, XI, M, PV, dt, stuck_var):
+    """Qd of the gyro-driven attitude and bias (equations.process_noise_conventional), the
+    gyro's white-noise scale applied; ``stuck_var`` added on the attitude of a stuck axis."""
+    Q = M[M_Q]
+    arw2 = PV[P_ARW2] * X[X_NVAR + 2]
+    rrw2 = PV[P_RRW2]
+    q11 = arw2 * dt + rrw2 * dt * dt * dt / 3.0
+    q12 = -0.5 * rrw2 * dt * dt
+    for i in range(3):
+        Q[E_ATT + i, E_ATT + i] = q11 + (stuck_var if XI[I_STUCK + i] else 0.0)
+        Q[E_ATT + i, E_BIAS + i] = q12
+        Q[E_BIAS + i, E_ATT + i] = q12
+        Q[E_BIAS + i, E_BIAS + i] = rrw2 * dt
+
+
 def prop_conv(X, XI, M, PV, dt, wx, wy, wz):
     """Gyro-driven step (paper 2.1, eq. 3): attitude by the mean bias-corrected rate; Phi and Qd
     of equations.transition_conventional / process_noise_conventional."""
     quat_step(X, X_Q, wx, wy, wz, dt)
     fresh_transition(M, XI, 1)
     write_att_blocks(M[M_PHI], E_ATT, E_ATT, E_BIAS, wx, wy, wz, dt, -1.0)
-    Q = M[M_Q]
-    arw2 = PV[P_ARW2] * X[X_NVAR + 2]
-    rrw2 = PV[P_RRW2]
-    q11 = arw2 * dt + rrw2 * dt * dt * dt / 3.0
-    q12 = -0.5 * rrw2 * dt * dt
-    q22 = rrw2 * dt
-    stuck_var = PV[P_STUCKSIG] * PV[P_STUCKSIG] * dt
-    for i in range(3):
-        Q[E_ATT + i, E_ATT + i] = q11 + (stuck_var if XI[I_STUCK + i] else 0.0)
-        Q[E_ATT + i, E_BIAS + i] = q12
-        Q[E_BIAS + i, E_ATT + i] = q12
-        Q[E_BIAS + i, E_BIAS + i] = q22
+    conv_noise(X, XI, M, PV, dt, PV[P_STUCKSIG] * PV[P_STUCKSIG] * dt)
     magb_noise(XI, M, PV, dt)
     la_sandwich(M, XI)
 
@@ -860,16 +864,9 @@ def prop_gyro_attitude(X, XI, M, PV, dt, wx, wy, wz, tx, ty, tz):
     A = M[M_PHI]
     write_att_blocks(A, E_ATT, E_ATT, E_BIAS, wx, wy, wz, dt, -1.0)
     pr = write_rate_block(A, PV, 0.5 * (w0x + w1x), 0.5 * (w0y + w1y), 0.5 * (w0z + w1z), dt)
+    conv_noise(X, XI, M, PV, dt, 0.0)
     Q = M[M_Q]
-    arw2 = PV[P_ARW2] * X[X_NVAR + 2]
-    rrw2 = PV[P_RRW2]
-    q11 = arw2 * dt + rrw2 * dt * dt * dt / 3.0
-    q12 = -0.5 * rrw2 * dt * dt
     for i in range(3):
-        Q[E_ATT + i, E_ATT + i] = q11
-        Q[E_ATT + i, E_BIAS + i] = q12
-        Q[E_BIAS + i, E_ATT + i] = q12
-        Q[E_BIAS + i, E_BIAS + i] = rrw2 * dt
         Q[E_DOMEGA + i, E_DOMEGA + i] = PV[P_QDY] * X[X_QVAR] * dt
     if XI[I_ACTIVE] & B_DIPOLE:
         write_dipole_blocks(X, XI, M, PV, dt, pr, pr, False)
