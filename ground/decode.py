@@ -157,7 +157,7 @@ def decode(msg):
     try:
         if f is not None:
             return f(msg)
-        if name == "COMMAND_LONG":
+        if name in codec.UPLINK_MESSAGES:
             return None
         return codec.decode(msg)
     except (KeyError, ValueError, IndexError) as exc:

@@ -2,7 +2,9 @@
 
 With no --config, the example configuration shipped in the package (ads/flight/flight.toml,
 every key documented there) is used. --set TABLE.KEY=VALUE overrides one key (TOML value, or a
-bare word taken as a string); precedence: defaults < file < --set. Examples:
+bare word taken as a string). Values a ground station set over MAVLink (the parameter
+protocol, docs/telemetry.md) are kept in [params] overlay_file and read back at the next start;
+precedence: defaults < file < overlay < --set. Examples:
 
   ads fly
   ads fly --config flight.toml
@@ -75,10 +77,13 @@ def run(args) -> int:
     from ads.flight import config as fc
 
     try:
-        cfg = fc.load(args.config, args.overrides)
+        cfg = fc.load(args.config, args.overrides, overlay=True)
     except fc.ConfigError as exc:
         print(f"ads fly: {exc}", file=sys.stderr)
         return 2
+    if cfg.overlay:
+        print(f"ads fly: parameters kept from earlier sets ({cfg.overlay}): "
+              + ", ".join(cfg.overlay_keys), file=sys.stderr)
     if args.print_config:
         sys.stdout.write(fc.to_toml(cfg))
         return 0

@@ -258,6 +258,9 @@ def build(cfg: FlightConfig, *, link=True, log_dir: str | None = None,
         if rawlog is not None:
             rawlog.discard_if_empty()
         raise
+    from ads.flight.params import FlightParams
+
+    params = FlightParams(cfg, overlay_path=cfg.params.overlay_file or None)
     loop = FlightLoop(cfg, reader, tl, lambda: make_filter(name, tuning, body), reference,
-                      rawlog, time_scale=time_scale)
+                      rawlog, time_scale=time_scale, params=params)
     return Flight(loop, reader, tl, rawlog, warm_s)

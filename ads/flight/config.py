@@ -247,6 +247,18 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class ParamsConfig:
+    """The MAVLink parameter protocol (:mod:`ads.flight.params`, docs/telemetry.md). Every value
+    a ground station sets is kept in ``overlay_file`` (TOML in this file's own tables, rewritten
+    atomically on each set), which ``ads fly`` reads back over the configuration file at the next
+    start, so a restart keeps what was set: defaults < the file < the overlay < ``--set``.
+    Relative to the working directory, like ``[log] dir``; "" keeps nothing (sets last until
+    the process ends)."""
+
+    overlay_file: str = _f("params-overlay.toml")
+
+
+@dataclass(frozen=True)
 class FlightConfig:
     """The whole flight configuration (``ads fly --config FILE``)."""
 
@@ -260,7 +272,11 @@ class FlightConfig:
     filter: FilterConfig = _lst(FilterConfig)
     loop: LoopConfig = _lst(LoopConfig)
     log: LogConfig = _lst(LogConfig)
+    params: ParamsConfig = _lst(ParamsConfig)
     source: str = field(default="<defaults>", compare=False)
+    # the parameter overlay read over the file at load ("" when none), and the keys it set
+    overlay: str = field(default="", compare=False)
+    overlay_keys: tuple = field(default=(), compare=False)
 
     def uses(self, transport: str) -> bool:
         """True if some configured sensor uses ``transport`` (``"can"`` or ``"serial"``)."""
@@ -336,7 +352,8 @@ _MOVED = {("filter", "sun_timeout_s"): "[sensors.sun] valid_window_s (the one su
 
 def _build(cls, table: dict, path: str):
     hints = typing.get_type_hints(cls)
-    flds = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "source"}
+    flds = {f.name: f for f in dataclasses.fields(cls)
+            if f.init and f.name not in ("source", "overlay", "overlay_keys")}
     for k in table:
         if (path, k) in _MOVED:
             raise ConfigError(f"{_loc(path)} {k} is now {_MOVED[(path, k)]}")
@@ -429,13 +446,7 @@ def example_path() -> Path:
     return Path(str(resources.files("ads.flight").joinpath(EXAMPLE_CONFIG)))
 
 
-def load(path: str | Path | None = None, overrides: list[str] | None = None) -> FlightConfig:
-    """Load ``path`` (the shipped example when None), apply ``KEY.PATH=VALUE`` overrides, validate.
-
-    An override's value is read as TOML (``link.sysid=3``, ``filter.name="hybrid"``; a bare word
-    that is not valid TOML is taken as a string: ``link.url=udpout:127.0.0.1:14551``).
-    """
-    p = Path(path) if path is not None else example_path()
+def read_toml(p: Path) -> dict:
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
@@ -445,12 +456,68 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None) -> 
         raise ConfigError(f"{p}:{line}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at "
                           f"offset {exc.start})") from None
     try:
-        table = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None, *,
+         overlay: bool = False) -> FlightConfig:
+    """Load ``path`` (the shipped example when None), apply ``KEY.PATH=VALUE`` overrides, validate.
+
+    An override's value is read as TOML (``link.sysid=3``, ``filter.name="hybrid"``; a bare word
+    that is not valid TOML is taken as a string: ``link.url=udpout:127.0.0.1:14551``).
+
+    ``overlay=True`` (``ads fly``): the parameter overlay (``[params] overlay_file``, when it
+    exists) is read over the file before the overrides; it may hold only keys the parameter
+    protocol sets (:data:`ads.flight.params.PARAMS`), anything else is an error naming it.
+    """
+    p = Path(path) if path is not None else example_path()
+    table = read_toml(p)
     for ov in overrides or ():
         apply_override(table, ov)
-    return from_dict(table, source=str(p))
+    if not overlay:
+        return from_dict(table, source=str(p))
+    where = table.get("params", {}).get("overlay_file", ParamsConfig.overlay_file) \
+        if isinstance(table.get("params", {}), dict) else ""
+    if not isinstance(where, str) or not where or not Path(where).is_file():
+        return from_dict(table, source=str(p))
+    from ads.flight.params import overlay_keys
+
+    extra = read_toml(Path(where))
+    keys = overlay_keys(extra, where)       # raises ConfigError naming a key it may not hold
+    table = read_toml(p)
+    for dotted in keys:
+        *parents, leaf = dotted.split(".")
+        node, src = table, extra
+        for part in parents:
+            node = node.setdefault(part, {})
+            src = src[part]
+        node[leaf] = src[leaf]
+    for ov in overrides or ():
+        apply_override(table, ov)
+    cfg = from_dict(table, source=f"{p} + {where}")
+    return dataclasses.replace(cfg, overlay=where, overlay_keys=tuple(keys))
+
+
+def with_value(cfg: FlightConfig, dotted: str, value) -> FlightConfig:
+    """``cfg`` with one key changed (``"filter.q_dy_rad2_s3"``), checked as the loader checks a
+    file's value (type, range, and the whole configuration's consistency); ConfigError if not."""
+    *parents, leaf = dotted.split(".")
+    chain = [cfg]
+    for part in parents:
+        chain.append(getattr(chain[-1], part))
+    obj = chain[-1]
+    if obj is None:
+        raise ConfigError(f"[{'.'.join(parents)}] not configured")
+    fld = {f.name: f for f in dataclasses.fields(obj)}[leaf]
+    hint = typing.get_type_hints(type(obj))[leaf]
+    v = _convert(".".join(parents), leaf, hint, dict(fld.metadata), value)
+    new = dataclasses.replace(obj, **{leaf: v})
+    for part, parent in zip(reversed(parents), reversed(chain[:-1])):
+        new = dataclasses.replace(parent, **{part: new})
+    _validate(new)
+    return new
 
 
 def apply_override(table: dict, text: str) -> None:
@@ -487,7 +554,7 @@ def to_toml(cfg) -> str:
     def emit(obj, path: str):
         scalars, tables, arrays = [], [], []
         for f in dataclasses.fields(obj):
-            if f.name == "source":
+            if f.name in ("source", "overlay", "overlay_keys"):
                 continue
             v = getattr(obj, f.name)
             if v is None:

@@ -44,9 +44,11 @@ from ads.telemetry.signing import KEY_BYTES, check_signature, signing_timestamp
 
 mavlink = codec.mavlink
 
-# Message ids that command the vehicle: never accepted unsigned while signing is on.
+# Message ids that command the vehicle: never accepted unsigned while signing is on. PARAM_SET
+# changes the tuning: a command. The parameter reads (PARAM_REQUEST_LIST/READ) are not.
 COMMAND_MSG_IDS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
-                             mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
+                             mavlink.MAVLINK_MSG_ID_SETUP_SIGNING, mavlink.MAVLINK_MSG_ID_PARAM_SET})
+_PARAM_MSGS = frozenset({"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"})
 
 
 class LinkError(ValueError):
@@ -142,10 +144,11 @@ class TelemetryLink:
         return True
 
     def poll(self, max_messages: int = 64) -> list:
-        """Drain what has arrived (non-blocking); return the ground commands addressed to us.
+        """Drain what has arrived (non-blocking); return the ground requests addressed to us.
 
-        Returns a list of :class:`ads.telemetry.codec.Command`. Messages other than our commands
-        are read and dropped (the flight side listens only for commands).
+        Returns a list of :class:`ads.telemetry.codec.Command` (COMMAND_LONG, COMMAND_INT) and
+        :class:`ads.telemetry.codec.ParamRequest` (the parameter protocol), in arrival order.
+        Other messages are read and dropped (the flight side listens only for requests).
         """
         out = []
         for _ in range(max_messages):
@@ -159,6 +162,11 @@ class TelemetryLink:
             t = m.get_type()
             if t == "BAD_DATA":
                 self.counters.rx_bad_data += 1
+                continue
+            if t in _PARAM_MSGS:
+                req = self._param_request(m)
+                if req is not None:
+                    out.append(req)
                 continue
             if t not in ("COMMAND_LONG", "COMMAND_INT") or m.target_system not in (0, self.sysid):
                 continue
@@ -175,6 +183,17 @@ class TelemetryLink:
                 continue
             out.append(cmd)
         return out
+
+    def _param_request(self, m):
+        """A parameter-protocol message for us as a ParamRequest; None if it is not for us or
+        is an unsigned PARAM_SET that may not be acted on (counted as a refused command)."""
+        if m.target_system != self.sysid or m.target_component not in (0, 1):
+            return None
+        req = codec.decode(m)
+        if req.kind == "set" and not req.signed and not self.allow_unsigned_commands:
+            self.counters.rejected_unsigned += 1   # (with a key pymavlink dropped it already)
+            return None
+        return req
 
     def close(self) -> None:
         try:

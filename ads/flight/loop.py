@@ -45,6 +45,10 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
 5. **Commands** from the ground (:mod:`ads.flight.link`): reset the filter, set Q_dy, force a
    mode; each answered with COMMAND_ACK, its result as the common dialect's MAV_RESULT defines
    it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT.
+6. **Parameters** (:mod:`ads.flight.params`): the tuning, modes and rates read and set with the
+   MAVLink parameter protocol (:meth:`FlightLoop.handle_param`), a set taking effect from the next
+   sample and kept in the overlay file. The Q_dy and force-mode commands are those parameters'
+   sets: one setting, whichever way it was changed.
 
 Pacing: the estimate (with its ADS_VECTORS) and status streams also pass a token bucket in wall
 time (:mod:`ads.flight.pacing`): in any 1 s at most 1.5x their configured rates times the
@@ -73,6 +77,7 @@ import numpy as np
 
 from ads.filters import Outcome
 from ads.flight.pacing import Pacer, SensorSpeed
+from ads.flight.params import FlightParams, SetRefused
 from ads.flight.statustext import RepeatLimiter
 from ads.samples import Sample, SensorKind
 from ads.telemetry import codec
@@ -128,13 +133,19 @@ class FlightLoop:
         speed of sensor time over wall time (1.0 in flight, a simulation's speed-up), ``"auto"``
         to measure it from the arrivals, or None for no pacing (offline runs, unit tests that
         feed samples as fast as they can).
+    params : ads.flight.params.FlightParams or None: the parameter table (with its overlay
+        file); None makes one on ``cfg`` that keeps nothing across a restart.
     """
 
     def __init__(self, cfg, reader, link, make_filter: Callable, reference, rawlog=None,
                  wall: Callable[[], float] = time.monotonic,
                  cpu: Callable[[], float] = time.process_time,
-                 on_step: Callable | None = None, time_scale: float | str | None = None):
+                 on_step: Callable | None = None, time_scale: float | str | None = None,
+                 params: FlightParams | None = None):
         self.cfg = cfg
+        self.params = params if params is not None else FlightParams(cfg)
+        # the tuning fields the parameters changed, applied to every filter made from now on
+        self._tuning_delta: dict = {}
         self.reader = reader
         self.link = link
         self.make_filter = make_filter
@@ -755,8 +766,11 @@ class FlightLoop:
             if now >= self._next_hb_wall:
                 self._heartbeat(now)
             if now >= self._next_cmd_wall:
-                for cmd in self.link.poll():
-                    self.handle_command(cmd)
+                for req in self.link.poll():
+                    if isinstance(req, codec.ParamRequest):
+                        self.handle_param(req)
+                    else:
+                        self.handle_command(req)
                 self._next_cmd_wall = now + 0.02
         if self.rawlog is not None:
             self.rawlog.tick(now)
@@ -787,15 +801,15 @@ class FlightLoop:
         elif cmd.kind == "set_q_dy":
             v = cmd.value
             if isinstance(v, float) and math.isfinite(v) and v > 0:
-                self._q_dy = v
-                self._apply_q_dy()
-                self._text(f"Q_dy set to {v:.3g} by ground command", SEV_NOTICE)
+                ok = self._set_param("ADS_Q_DY", v, count=False)
+                if ok:
+                    self._text(f"Q_dy set to {v:.3g} by ground command", SEV_NOTICE)
             else:
                 ok = False
         elif cmd.kind == "force_mode":
             if cmd.value in ("auto", "sun", "eclipse"):
-                self._forced = None if cmd.value == "auto" else cmd.value
-                self.filter.force_mode(self._forced)
+                self._set_param("ADS_MODE", float(("auto", "sun", "eclipse").index(cmd.value)),
+                                count=False)
                 self._text(f"mode request {cmd.value} by ground command", SEV_NOTICE)
             else:
                 ok = False
@@ -821,11 +835,109 @@ class FlightLoop:
             self._send_status(self.t_done if self.t_done > -math.inf else 0.0)
         return result
 
-    def _apply_q_dy(self) -> None:
-        """The commanded Q_dy into the running filter (it computes the next step with it)."""
+    # ======================================================================== parameters
+    def handle_param(self, req: codec.ParamRequest) -> None:
+        """Answer one request of the parameter protocol (:mod:`ads.flight.params`): PARAM_VALUE
+        for every parameter (list), for one (read; an unknown name or index gets no answer, as
+        the protocol says), or for the one set, with its new value if the set was applied and
+        its current one if not (then a STATUSTEXT says why)."""
+        p = self.params
+        send = self.link.send if self.link is not None else None
+        mav = self.link.mav if self.link is not None else None
+        if req.kind == "list":
+            if send is not None:
+                for m in p.messages(mav):
+                    send(m)
+            return
+        i = req.index if req.kind == "read" and req.index >= 0 else p.index(req.name)
+        if req.kind == "set":
+            self._set_param(req.name, req.value, req.param_type)
+        if 0 <= i < len(p) and send is not None:
+            send(p.messages(mav, [i])[0])
+
+    def _set_param(self, name: str, value: float, param_type: int | None = None,
+                   count: bool = True) -> bool:
+        """One set, through the table's checks; its effect applied at once. True if applied
+        (or already the value). ``count``: counted in the status's accepted/refused commands,
+        announced in a STATUSTEXT and followed by a status at once; False for a ground command
+        that sets a parameter (the command is counted, announced and answered as itself)."""
+        p = self.params
+        old_cfg = p.cfg
+        try:
+            spec = p.set(name, value, param_type)
+        except SetRefused as exc:
+            p.refused += 1
+            if count:
+                self.fstatus.cmd_invalid += 1
+            self._text(f"param {exc}", SEV_WARNING)
+            return False
+        if count:
+            self.fstatus.cmd_accepted += 1
+        if spec is None:
+            return True
+        if spec.effect == "mode":
+            self._forced = p.forced
+            self.filter.force_mode(self._forced)
+        elif spec.effect == "tuning":
+            self._retune(old_cfg, p.cfg)
+        elif spec.effect == "rates":
+            self._apply_rates(p.cfg.link.rates_hz)
+        elif spec.effect == "filter":
+            self.make_filter = self._filter_from_params
+            self._reset_filter()
+            self._text(f"filter {old_cfg.filter.name} -> {p.cfg.filter.name}: new filter",
+                       SEV_NOTICE)
+        self.cfg = p.cfg
+        if p.overlay_errors:
+            self._text(f"param overlay {p.overlay_path} not written ({p.overlay_errors})",
+                       SEV_WARNING)
+        if count:
+            self._text(f"param {name} = {p.value(spec):.4g}", SEV_NOTICE)
+            self._send_status(self.t_done if self.t_done > -math.inf else 0.0)
+        return True
+
+    def _retune(self, old_cfg, new_cfg) -> None:
+        """The tuning fields that ``new_cfg`` changes into the running filter and every later one
+        (the rest of the filter's tuning, whoever made it, is kept)."""
+        from ads.flight.app import filter_tuning
+
+        a, b = filter_tuning(old_cfg), filter_tuning(new_cfg)
+        for fld in a.__dataclass_fields__:
+            if getattr(a, fld) != getattr(b, fld):
+                self._tuning_delta[fld] = getattr(b, fld)
+        self._q_dy = new_cfg.filter.q_dy_rad2_s3
+        self.fstatus.q_dy = self._q_dy
+        if new_cfg.sensors.sun is not None:
+            self._sun_window = new_cfg.sensors.sun.valid_window_s
+        self._apply_tuning()
+
+    def _apply_tuning(self) -> None:
+        """The parameters' tuning changes into the running filter (it computes the next step
+        with them)."""
         f = self.filter
-        if f.tuning.q_dy_rad2_s3 != self._q_dy:
-            f.retune(replace(f.tuning, q_dy_rad2_s3=self._q_dy))
+        if not self._tuning_delta:
+            return
+        t = replace(f.tuning, **self._tuning_delta)
+        if t != f.tuning:
+            f.retune(t)
+
+    def _apply_rates(self, rates) -> None:
+        self._est_period = 1.0 / rates.estimate
+        self._status_period = 1.0 / rates.status
+        self._hb_period = 1.0 / rates.heartbeat
+        self._vec_period = 1.0 / rates.vectors
+        self.pacers["estimate"].rate_hz = float(rates.estimate)
+        self.pacers["status"].rate_hz = float(rates.status)
+        self._next_est = self._next_vec = self._next_status = -math.inf
+
+    def _filter_from_params(self):
+        """A new filter of the configured kind, tuning and spacecraft (ADS_FILTER changed)."""
+        from ads.filters import make_filter
+        from ads.flight.app import filter_tuning
+        from ads.flight.spacecraft import spacecraft_spec
+
+        c = self.params.cfg
+        return make_filter(c.filter.name, filter_tuning(c), spacecraft_spec(c))
 
     def _reset_filter(self) -> None:
         c = self.filter.counters
@@ -840,7 +952,7 @@ class FlightLoop:
             self._fault_base[k] += self._faults[0][k]
         self._faults = ((0, 0, 0, 0), (False, False, False), False)
         self.filter = self.make_filter()
-        self._apply_q_dy()
+        self._apply_tuning()
         self.filter.force_mode(self._forced)
         self._last_gyro_t = math.nan
         self.step = 0

@@ -341,6 +341,22 @@ class Command:
     extras: dict = field(default_factory=dict)
 
 
+@dataclass(slots=True)
+class ParamRequest:
+    """A request of the MAVLink parameter protocol (:mod:`ads.flight.params`). ``kind``:
+    ``"list"`` (PARAM_REQUEST_LIST), ``"read"`` (PARAM_REQUEST_READ: by ``name``, or by ``index``
+    when it is >= 0) or ``"set"`` (PARAM_SET: ``name``, ``value`` as sent, ``param_type``)."""
+
+    kind: str
+    name: str = ""
+    index: int = -1
+    value: float = math.nan
+    param_type: int = 0
+    src_system: int = 0
+    src_component: int = 0
+    signed: bool = False
+
+
 # ---------------------------------------------------------------------------------- encode
 def estimate_messages(mav, est: Estimate, step: int = 0) -> list:
     """The four messages of one estimate: standard attitude pair plus the dialect's pair.
@@ -451,6 +467,11 @@ def command_message(mav, kind: str, value: float | str | None = None, target_sys
                                    p1, 0, 0, 0, 0, 0, 0)
 
 
+def param_value_message(mav, name: str, value: float, param_type: int, count: int, index: int):
+    """PARAM_VALUE: one parameter's value as sent (float32; integers C-cast: ``float(n)``)."""
+    return mav.param_value_encode(name.encode("ascii"), float(value), param_type, count, index)
+
+
 def command_ack_message(mav, cmd: Command, result: int):
     """COMMAND_ACK for ``cmd`` with ``result`` (a ``MAV_RESULT``), addressed to its sender."""
     return mav.command_ack_encode(cmd.command_id, result, 0, 0, cmd.src_system, cmd.src_component)
@@ -531,6 +552,27 @@ def _decode_command(m) -> Command | None:
     return Command(kind, value, m.command, m.get_srcSystem(), m.get_srcComponent(), signed)
 
 
+def _param_id(m) -> str:
+    """The 16-character ``param_id`` as text (pymavlink gives str or bytes, NUL-padded)."""
+    v = m.param_id
+    if isinstance(v, (bytes, bytearray)):
+        v = v.decode("ascii", "replace")
+    return v.split("\0", 1)[0]
+
+
+def _decode_param(m) -> ParamRequest:
+    t = m.get_type()
+    signed = bool(m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED)
+    src = (m.get_srcSystem(), m.get_srcComponent())
+    if t == "PARAM_REQUEST_LIST":
+        return ParamRequest("list", src_system=src[0], src_component=src[1], signed=signed)
+    if t == "PARAM_REQUEST_READ":
+        return ParamRequest("read", _param_id(m), int(m.param_index), src_system=src[0],
+                            src_component=src[1], signed=signed)
+    return ParamRequest("set", _param_id(m), -1, float(m.param_value), int(m.param_type),
+                        src[0], src[1], signed)
+
+
 _DECODERS = {
     "ADS_ESTIMATE": _decode_estimate,
     "ADS_COVARIANCE": _decode_covariance,
@@ -539,7 +581,15 @@ _DECODERS = {
     "ADS_SENSOR_STATUS": _decode_sensor_status,
     "ADS_LOOP_STATUS": _decode_loop_status,
     "COMMAND_LONG": _decode_command,
+    "PARAM_REQUEST_LIST": _decode_param,
+    "PARAM_REQUEST_READ": _decode_param,
+    "PARAM_SET": _decode_param,
 }
+
+
+#: messages the ground sends to the spacecraft: the flight link decodes them; a ground that sees
+#: one (another station's uplink relayed to it) records it and shows nothing
+UPLINK_MESSAGES = frozenset({"COMMAND_LONG", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"})
 
 
 def decode(msg):
