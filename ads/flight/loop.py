@@ -661,7 +661,7 @@ class FlightLoop:
         fs.mode = f.mode
         fs.mode_request = self._forced or "auto"
         fs.nis, fs.nis_dof = self._last_nis
-        fs.q_dy = self._q_dy
+        fs.q_dy = f.tuning.q_dy_rad2_s3   # what the running filter computes with
         fs.fused_total = b["fused"] + c["fused"]
         fs.rejected_sun = b["sun"] + c["rejected"]["sun"]
         fs.rejected_mag = b["mag"] + c["rejected"]["mag"]
@@ -869,7 +869,7 @@ class FlightLoop:
             p.refused += 1
             if count:
                 self.fstatus.cmd_invalid += 1
-            self._text(f"param {exc}", SEV_WARNING)
+            self._text(f"param {exc}", SEV_WARNING)   # "param ADS_Q_DY=-5 refused: out of range (> 0)"
             return False
         if count:
             self.fstatus.cmd_accepted += 1

@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -237,7 +238,10 @@ class FlightParams:
         try:
             cfg = fc.with_value(self.cfg, spec.key, new)
         except fc.ConfigError as exc:
-            raise SetRefused(f"{name}: {exc}") from None
+            # "[filter] q_dy_rad2_s3 = -5.0 out of range (> 0)" -> "out of range (> 0)": the
+            # STATUSTEXT has 50 characters, and the parameter's name says which key it is
+            why = re.sub(r"^\[[^\]]*\] \S+ = \S+ ", "", str(exc))
+            raise SetRefused(f"{name}={value:g} refused: {why}") from None
         self.cfg = cfg
         self.sets += 1
         self._write_overlay(spec.key, new)
