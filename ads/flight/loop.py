@@ -465,6 +465,11 @@ class FlightLoop:
             if f.t_s >= self._next_status - 1e-6:
                 self._send_status(f.t_s)
                 self._next_status = (math.floor(f.t_s / self._status_period + 1e-6) + 1) * self._status_period
+        elif t >= self._next_status - 1e-6:
+            # not initialised (no sun yet: a start or a reset in eclipse): the status still goes
+            # out on the gyro's time, so the ground sees the sensors and the filter waiting
+            self._send_status(t)
+            self._next_status = (math.floor(t / self._status_period + 1e-6) + 1) * self._status_period
         last = self._last_gyro_t
         if last == last:
             dt = t - last

@@ -19,7 +19,9 @@ Encoding (what MAVProxy and ArduPilot do): PARAM_VALUE's ``param_value`` is a fl
 boolean parameters are sent as the float of their value (C cast; exact below 2^24), with
 ``param_type`` MAV_PARAM_TYPE_INT32 or _UINT8. A float parameter is kept at full precision on
 board; a set whose float32 equals the float32 of the current value changes nothing (a ground
-station writing back what it read does not perturb the tuning).
+station writing back what it read does not perturb the tuning), and a new value is kept as the
+shortest decimal with that float32 (``1e-9`` typed at the ground is 1e-9 on board, not
+1.0000000031710769e-09).
 
 A refused set (unknown name, a value out of range, a wrong type) is answered, as the protocol
 says, with PARAM_VALUE of the current value, and a STATUSTEXT says why. PARAM_SET is a command:
@@ -142,6 +144,12 @@ def _f32(v: float) -> float:
     return float(np.float32(v))
 
 
+def _shortest(v: float) -> float:
+    """The float32 a ground sent, as the shortest decimal that is that float32 (what its
+    operator typed: ``1e-9`` arrives as 1.0000000031710769e-09 and is kept as 1e-09)."""
+    return float(str(np.float32(v)))
+
+
 class SetRefused(ValueError):
     """A PARAM_SET that was not applied; the message says why (sent in a STATUSTEXT)."""
 
@@ -230,7 +238,7 @@ class FlightParams:
         elif spec.ptype == REAL32:
             if _f32(value) == _f32(current):
                 return None
-            new = float(value)
+            new = _shortest(value)
         else:
             new = value
         if new == current:

@@ -429,3 +429,17 @@ def test_a_stuck_gyro_axis_is_told_counted_and_flagged_in_the_telemetry(samples,
     assert not last.flags & mavlink.ADS_STATUS_FLAGS_GYRO_LOST
     before = [s for s in status if s.t_s < 20.0]
     assert before and all(s.gyro_faults == 0 for s in before)
+
+
+def test_status_goes_out_while_the_filter_waits_for_its_first_sun(samples, scn):
+    """A start (or a reset) in eclipse: the filter cannot initialise without a sun vector, and the
+    ground must still see the sensors and the filter waiting: the status at its rate, mode init."""
+    cap = Capture()
+    reader = StreamReader(samples, drop=lambda s: s.kind is SensorKind.SUN)
+    loop = make_loop(reader, scn, link=cap)
+    loop.run(idle_exit_s=0.5)
+    assert not loop.filter.initialized
+    fs = [codec.decode(m) for m in cap.of("ADS_FILTER_STATUS")]
+    assert {s.mode for s in fs} == {"init"}
+    assert len(fs) >= DURATION_S - 2, len(fs)
+    assert cap.of("ADS_ESTIMATE") == []
