@@ -66,7 +66,7 @@ HEARTBEAT_GAP_MAX_S = 2.0
 RERUN_DIFF_MAX_RAD = 1e-6
 
 _OWN = ("pass.tlog", "pass.rrd", "truth.csv", "flight.toml", "rawlog", "replay",
-        "replay_tlog.rrd", "logs", "summary.json")
+        "replay_tlog.rrd", "logs", "summary.json", "params-overlay.toml")
 
 
 class DemoError(RuntimeError):
@@ -93,6 +93,9 @@ def flight_overrides(scn, can_spec: str, serial_port: str, udp_port: int, log_di
         f'serial.port="{serial_port}"',
         f'link.url="udpout:127.0.0.1:{udp_port}"',
         f'log.dir="{log_dir}"',
+        # the demo's own parameter overlay (cleaned with its other files): a flight loop run from
+        # the user's working directory must not fly on parameters set in another session there
+        f'params.overlay_file="{log_dir.parent / "params-overlay.toml"}"',
         f'mission.epoch_utc="{epoch}"',
         f'mission.field="{scn.field}"',
         f'mission.eclipse_model="{scn.eclipse_model}"',
