@@ -293,3 +293,28 @@ def test_a_filter_kind_set_builds_a_new_filter_and_rates_change_the_schedule(sam
     # 2 Hz from the set on (the first estimate is the new filter's first, off the grid)
     assert np.allclose(np.diff(t)[1:], 0.5, atol=1e-6), np.diff(t)
     assert codec.decode(cap.of("ADS_FILTER_STATUS")[-1]).mode != "init"
+
+
+def test_hostile_sets_are_refused_or_applied_and_never_leave_a_bad_configuration():
+    """Any name, any float32 value, any type: the table either applies the set (and the
+    configuration still loads from its own TOML) or refuses it with SetRefused; nothing else."""
+    from hypothesis import given, settings, strategies as st
+
+    names = st.one_of(st.sampled_from([p.name for p in PARAMS]), st.text(max_size=16))
+    values = st.floats(width=32, allow_nan=True, allow_infinity=True)
+    types = st.sampled_from([0, 1, 2, 6, 9, 10, 255])
+    base = fc.load()
+
+    @settings(max_examples=150, deadline=None)
+    @given(st.lists(st.tuples(names, values, types), max_size=12))
+    def run(sets):
+        p = FlightParams(base)
+        for name, value, ptype in sets:
+            try:
+                p.set(name, value, ptype)
+            except SetRefused:
+                pass
+            again = fc.from_dict(fc.tomllib.loads(fc.to_toml(p.cfg)))
+            assert again == p.cfg
+
+    run()
