@@ -22,12 +22,17 @@ measurement is left out (its NIS may be of an earlier measurement). Vector measu
 2 dof (the projected residual, ads.filters.equations).
 
 Pure: arrays in, a :class:`TuningCheck` out. ``ads estimate`` prints its :meth:`lines`.
+
+The rule of one window (its length :data:`WINDOW`, :func:`window_band`, :func:`window_verdict`)
+is written here once: :func:`check_nis` applies it to a whole run, :class:`NisWindows` to a
+stream one NIS at a time (the ground's tuning alarm, ``ground.alarms.TuningSignals``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -35,10 +40,22 @@ from ads.filters import ROW
 from ads.filters.core import HAS_GYRO, HAS_MAG, HAS_SUN
 from ads.filters.tuning import chi2_quantile
 
-__all__ = ["SensorFit", "TuningCheck", "check_nis", "nis_band", "DOF"]
+__all__ = ["SensorFit", "TuningCheck", "check_nis", "nis_band", "window_band", "window_verdict",
+           "NisWindows", "WindowFit", "DOF", "WINDOW", "ALPHA", "RATIO",
+           "SUGGEST_ALLAN", "SUGGEST_ADAPTIVE"]
 
 #: degrees of freedom of each sensor's update
 DOF = {"sun": 2, "mag": 2, "gyro": 3}
+#: NIS values per window and sensor
+WINDOW = 200
+#: two-sided probability that one window of a consistent filter falls outside the chi-square band
+ALPHA = 0.01
+#: the band is at least ``[dof / RATIO, dof * RATIO]`` (module docstring)
+RATIO = 2.0
+#: what to do about a tuning that does not fit (``ads estimate`` and the ground's alarm)
+SUGGEST_ALLAN = ("measure the gyro with `ads tune allan` on a static bench recording and put its "
+                 "[sensors.gyro] lines in the configuration (docs/your-spacecraft.md)")
+SUGGEST_ADAPTIVE = "run `ads estimate --adaptive` (noise levels estimated online from the innovations)"
 _NIS = ROW.offset("nis")
 _REJ = ROW.offset("rejected")
 _MODE = ROW.offset("mode")
@@ -48,6 +65,83 @@ def nis_band(n: int, dof: int, alpha: float = 0.01) -> tuple[float, float]:
     """The two-sided ``1 - alpha`` band of the mean of ``n`` NIS values of ``dof`` dof."""
     k = n * dof
     return chi2_quantile(alpha / 2.0, k) / n, chi2_quantile(1.0 - alpha / 2.0, k) / n
+
+
+@lru_cache(maxsize=64)
+def window_band(n: int, dof: int, alpha: float = ALPHA, ratio: float = RATIO) -> tuple[float, float]:
+    """The band a window's mean NIS is tested against: :func:`nis_band` widened to at least
+    ``[dof / ratio, dof * ratio]`` (module docstring). Cached: the same few windows recur."""
+    lo, hi = nis_band(n, dof, alpha)
+    return min(lo, dof / ratio), max(hi, dof * ratio)
+
+
+def window_verdict(mean_nis: float, band: tuple[float, float]) -> str:
+    """``"overconfident"`` (mean above the band: innovations larger than the tuning expects),
+    ``"underconfident"`` (below it) or ``"fits"``."""
+    lo, hi = band
+    if mean_nis > hi:
+        return "overconfident"
+    if mean_nis < lo:
+        return "underconfident"
+    return "fits"
+
+
+@dataclass(frozen=True)
+class WindowFit:
+    """One complete window of one sensor's NIS: its mean, band and verdict, times in s."""
+
+    sensor: str
+    dof: int
+    n: int
+    mean_nis: float
+    band: tuple
+    verdict: str
+    t0_s: float
+    t1_s: float
+
+    @property
+    def over_band(self) -> float:
+        """Mean NIS over the band's upper edge: > 1 is an overconfident window."""
+        return self.mean_nis / self.band[1]
+
+    @property
+    def under_band(self) -> float:
+        """The band's lower edge over the mean NIS: > 1 is an underconfident window."""
+        return self.band[0] / self.mean_nis if self.mean_nis > 0.0 else math.inf
+
+
+class NisWindows:
+    """:func:`check_nis`'s windows over a stream: consecutive windows of ``window`` NIS values
+    per sensor; :meth:`add` returns the :class:`WindowFit` of a window it completes.
+
+    A sensor's window starts afresh when its dof changes or time goes back (a restart of the
+    flight loop); :meth:`reset` forgets everything.
+    """
+
+    def __init__(self, window: int = WINDOW, alpha: float = ALPHA, ratio: float = RATIO):
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.window, self.alpha, self.ratio = int(window), float(alpha), float(ratio)
+        self._acc: dict = {}        # sensor -> [dof, n, sum, t0, t_last]
+
+    def reset(self) -> None:
+        self._acc.clear()
+
+    def add(self, sensor: str, dof: int, nis: float, t_s: float) -> WindowFit | None:
+        """One NIS value (finite, of a fused measurement) of ``sensor`` at ``t_s``."""
+        a = self._acc.get(sensor)
+        if a is None or a[0] != dof or t_s < a[4]:
+            a = self._acc[sensor] = [dof, 0, 0.0, t_s, t_s]
+        a[1] += 1
+        a[2] += nis
+        a[4] = t_s
+        if a[1] < self.window:
+            return None
+        mean = a[2] / a[1]
+        band = window_band(self.window, dof, self.alpha, self.ratio)
+        fit = WindowFit(sensor, dof, a[1], mean, band, window_verdict(mean, band), a[3], t_s)
+        del self._acc[sensor]
+        return fit
 
 
 @dataclass
@@ -111,17 +205,14 @@ class TuningCheck:
                        f"{s.above + s.below} of {s.windows} windows (worst "
                        f"t = {t0:.0f}..{t1:.0f} s); {why}.")
         if bad:
-            hint = ("measure the gyro with `ads tune allan` on a static bench recording and put "
-                    "its [sensors.gyro] lines in the configuration (docs/your-spacecraft.md)")
-            if self.adaptive_available:
-                hint += ", or run with --adaptive"
+            hint = SUGGEST_ALLAN + (f", or {SUGGEST_ADAPTIVE}" if self.adaptive_available else "")
             out.append(f"  suggestion: {hint}.")
         return out
 
 
 def check_nis(has: np.ndarray, rows: np.ndarray, t_s: np.ndarray | None = None, *,
-              window: int = 200, alpha: float = 0.01, min_fraction: float = 0.25,
-              ratio: float = 2.0, adaptive_available: bool = False) -> TuningCheck:
+              window: int = WINDOW, alpha: float = ALPHA, min_fraction: float = 0.25,
+              ratio: float = RATIO, adaptive_available: bool = False) -> TuningCheck:
     """The time-average NIS test of a run (module docstring).
 
     Parameters
@@ -152,8 +243,7 @@ def check_nis(has: np.ndarray, rows: np.ndarray, t_s: np.ndarray | None = None, 
         if nw == 0:
             continue
         dof = DOF[name]
-        lo, hi = nis_band(window, dof, alpha)
-        lo, hi = min(lo, dof / ratio), max(hi, dof * ratio)
+        lo, hi = window_band(int(window), dof, alpha, ratio)
         v = nis[idx[:nw * window]].reshape(nw, window)
         means = v.mean(axis=1)
         above = int(np.sum(means > hi))

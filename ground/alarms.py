@@ -33,6 +33,11 @@ Signals (units in the names):
 * ``link.loss_pct``, ``link.rate_hz``, ``link.crc_errors``, ``link.forged``, ``link.unsigned``,
   ``link.refused`` (messages refused by the range checks, cumulative)
 * ``record.failed`` (0/1): the ``.tlog`` could not be written and recording has stopped
+* ``tuning.<sensor>.nis_over_band``, ``tuning.<sensor>.nis_under_band``: one value per complete
+  window of that sensor's NIS (:class:`TuningSignals`): the window's mean NIS over the upper
+  edge of its chi-square band, and the lower edge over the mean; either above 1 says the tuning
+  does not fit the data (overconfident, underconfident). ``<sensor>`` is ``sun``, ``mag`` or
+  ``gyro`` (:func:`estimate_sensor`).
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 import numpy as np
 
+from ads.tuning_check import DOF, WINDOW, NisWindows, WindowFit
 from ground.decode import nis_bounds, sensor_name, sigma
 
 SEVERITY_LEVEL = {"warning": "WARN", "critical": "ERROR"}
@@ -169,6 +175,54 @@ def link_signals(snap) -> dict[str, float]:
     return {"link.loss_pct": snap.loss_pct, "link.rate_hz": snap.rate_hz,
             "link.crc_errors": float(snap.crc_errors), "link.forged": float(snap.forged),
             "link.unsigned": float(snap.unsigned), "link.refused": float(snap.refused)}
+
+
+def estimate_sensor(nis_dof: int, mode: str) -> str:
+    """The sensor an ADS_ESTIMATE's NIS is most likely from (the message does not say).
+
+    The NIS is of the last measurement fused in the step, in the one order of every caller
+    (gyro, magnetometer, sun; ``ads.tuning_check``): 3 dof is the gyro-minus-dynamics update
+    (eq. 7); 2 dof is the magnetometer in eclipse and the sun sensor in sun mode (at a step with
+    a field but no sun sample it is the magnetometer's: then a ``sun`` window mixes the two,
+    which a consistent filter passes all the same). Any other dof: ``dof<k>``.
+    """
+    if nis_dof == DOF["gyro"]:
+        return "gyro"
+    if nis_dof == DOF["sun"]:
+        return "mag" if mode == "eclipse" else "sun"
+    return f"dof{nis_dof}"
+
+
+class TuningSignals:
+    """The tuning check of ``ads estimate`` (``ads.tuning_check``) over the telemetry stream.
+
+    Each clean NIS of ``ADS_ESTIMATE`` (finite, nothing gated out that step, filter past init)
+    goes into the window of its sensor (:func:`estimate_sensor`); each complete window of
+    ``window`` values gives a :class:`ads.tuning_check.WindowFit` and the two alarm signals
+    ``tuning.<sensor>.nis_over_band`` / ``nis_under_band`` (module docstring). The same window
+    length, band and verdict as ``ads estimate``'s, from the same code. Between windows there
+    are no such signals, so an alarm raised by one window stays until a window fits again.
+    """
+
+    def __init__(self, window: int = WINDOW):
+        self.windows = NisWindows(window)
+        self.last: dict[str, WindowFit] = {}
+
+    def update(self, msg_type: str, d, t_s: float | None) -> WindowFit | None:
+        """Feed one decoded message; the fit of a window it completes, else None."""
+        if msg_type != "ADS_ESTIMATE" or t_s is None:
+            return None
+        if not math.isfinite(d.nis) or d.rejected or d.mode == "init" or d.nis_dof < 1:
+            return None
+        fit = self.windows.add(estimate_sensor(d.nis_dof, d.mode), d.nis_dof, d.nis, t_s)
+        if fit is not None:
+            self.last[fit.sensor] = fit
+        return fit
+
+    @staticmethod
+    def signals(fit: WindowFit) -> dict[str, float]:
+        return {f"tuning.{fit.sensor}.nis_over_band": fit.over_band,
+                f"tuning.{fit.sensor}.nis_under_band": fit.under_band}
 
 
 @dataclass

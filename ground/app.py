@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ground.alarms import AlarmTable, link_signals, signals_from
+from ground.alarms import AlarmTable, TuningSignals, link_signals, signals_from
 from ground.decode import LIMITS, DecodeError, Limits, RangeError, check, decode, onboard_time_s
 from ground.linkstats import LinkStats
 from ground.receiver import LinkEvent, Packet, PacketKind
@@ -56,6 +56,7 @@ class Pipeline:
     view: object = None              # ground.view.TelemetryView
     alarms: AlarmTable | None = None
     exporter: object = None          # ground.export.PassExporter
+    tuning: TuningSignals | None = field(default_factory=TuningSignals)   # windowed NIS test
     stats: LinkStats = field(default_factory=LinkStats)
     link_report_s: float = 1.0
     bad_report_s: float = 10.0
@@ -129,8 +130,13 @@ class Pipeline:
             self.view.handle_decoded(name, d, t_on, t)
         if self.exporter is not None:
             self.exporter.handle_decoded(name, d, t_on, t)
+        fit = self.tuning.update(name, d, t_on) if self.tuning is not None else None
+        if fit is not None and self.view is not None:
+            self.view.log_nis_window(fit, t_on, t)
         if self.alarms is not None:
             sig = signals_from(name, d)
+            if fit is not None:
+                sig.update(TuningSignals.signals(fit))
             if sig:
                 self._alarm_events(self.alarms.evaluate(sig, t_on if t_on is not None else t, t, t_on))
 

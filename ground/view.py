@@ -41,6 +41,9 @@ domega_dy/sigma3_dps           Scalars    3-sigma of d_omega_dy, from ADS_COVARI
 sigma3/att_deg                 Scalars    3-sigma attitude error per body axis (deg)
 nis/value                      Scalars    NIS of the last fused measurement
 nis/chi2_lower, nis/chi2_upper Scalars    two-sided 95 % chi-square bounds for its dof
+tuning/<sensor>                Scalars    per complete window of that sensor's NIS (sun, mag,
+                                          gyro): its mean, and the band of the tuning check
+                                          (ads.tuning_check; ground.alarms.TuningSignals)
 filter/mode                    Scalars    0 init, 1 sun, 2 eclipse, 3 other
 filter/rejected                Scalars    sun, mag, dyn measurements gated out (cumulative)
 sensors/<kind><id>/age_s       Scalars    time since that head's last sample (s)
@@ -119,6 +122,8 @@ SERIES = {
     "nis/value": ["NIS"],
     "nis/chi2_lower": ["χ² 2.5 %"],
     "nis/chi2_upper": ["χ² 97.5 %"],
+    **{f"tuning/{k}": [f"{k} window mean NIS", f"{k} band low", f"{k} band high"]
+       for k in ("sun", "mag", "gyro")},
     "filter/mode": ["mode"],
     "filter/rejected": ["sun", "mag", "dyn"],
     "loop/time_slip_s": ["time slip"],
@@ -209,6 +214,7 @@ def default_blueprint():
                 ts(name="Gyro bias and 3σ (deg/s)", origin="/gyro_bias"),
                 ts(name="d_omega_dy and 3σ (deg/s)", origin="/domega_dy"),
                 ts(name="NIS and χ² 95 % bounds", origin="/nis"),
+                ts(name="Tuning check: window mean NIS and its band", origin="/tuning"),
                 ts(name="Filter mode (1 sun, 2 eclipse)", origin="/filter/mode"),
                 ts(name="Sensor age (s)", origin="/sensors"),
                 ts(name="Measured vs estimate: sun, field (deg)", origin="/vectors/angle_deg"),
@@ -638,6 +644,10 @@ class TelemetryView:
         self._scalars("link/loss_pct", t_on, t, [snap.loss_pct])
         self._scalars("link/errors", t_on, t, [snap.crc_errors, snap.forged, snap.unsigned,
                                                snap.unknown, snap.refused])
+
+    def log_nis_window(self, fit, t_on, t_rx) -> None:
+        """A complete NIS window (:class:`ads.tuning_check.WindowFit`), at its last value's time."""
+        self._scalars(f"tuning/{fit.sensor}", t_on, t_rx, [fit.mean_nis, *fit.band])
 
     def log_alarm(self, ev, active: int) -> None:
         """An alarm raise/clear event (:class:`ground.alarms.AlarmEvent`) and the active count."""

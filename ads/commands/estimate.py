@@ -96,8 +96,9 @@ def add_arguments(p) -> None:
                    help="with --adaptive, Q_dy too, from the gyro-minus-dynamics innovations "
                         "(docs/filters.md: it makes the rate model consistent, not the eclipse "
                         "more accurate)")
-    p.add_argument("--nis-window", type=int, default=200, metavar="N",
-                   help="updates per window of the tuning check (default 200; 0: no check)")
+    p.add_argument("--nis-window", type=int, default=None, metavar="N",
+                   help="updates per window of the tuning check (default: ads.tuning_check.WINDOW, "
+                        "200; 0: no check)")
     p.add_argument("--out", default=None, help="write the estimate CSV here")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
@@ -158,11 +159,12 @@ def run(args) -> int:
     except TruthError as exc:     # the estimates are written; errors against it would lie
         print(f"ads estimate: {exc}", file=sys.stderr)
         return 2
-    from ads.tuning_check import check_nis
+    from ads.tuning_check import WINDOW, check_nis
 
-    fit = (check_nis(log_inputs(log, sun_I, mag_I)[1], rows, log.t, window=args.nis_window,
+    window = WINDOW if args.nis_window is None else args.nis_window
+    fit = (check_nis(log_inputs(log, sun_I, mag_I)[1], rows, log.t, window=window,
                      adaptive_available=hasattr(args, "adaptive"))
-           if args.nis_window else None)
+           if window else None)
     result = {"filter": args.filter, "grade": grade, "q_dy": tuning.q_dy_rad2_s3,
               "consider_mag_bias": tuning.consider_mag_bias, "described_by": described,
               "inertia_kg_m2": body.J.tolist(),
