@@ -65,7 +65,13 @@ def rates_from(meta: dict, t) -> dict:
 
 
 def references(log, epoch_arg=None):
-    """(sun_I, mag_I) arrays (K, 3): the log's reference columns or the onboard models."""
+    """(sun_I, mag_I) arrays (K, 3): the log's reference columns or the onboard models.
+
+    The models are those of the header's ``[mission]`` table when it has one (the flight
+    configuration at the head of a raw log ``samples_NNNN.csv``: built as ``ads fly`` builds
+    them, ``ads.flight.app.onboard_reference``), else of its ``# epoch``/``# orbit``/``# field``
+    lines (``ads simulate``); ``epoch_arg`` replaces the epoch of either.
+    """
     if log.has_reference:
         return log.sun_I, log.mag_I
     from ads.models.environment import OnboardReference, parse_epoch
@@ -73,11 +79,22 @@ def references(log, epoch_arg=None):
     meta = dict(log.meta)
     if epoch_arg:
         meta["epoch"] = epoch_arg
-    if "epoch" not in meta:
+    if any(k.startswith("config.mission.") for k in meta):
+        from ads.flight import config as fc
+        from ads.flight.app import onboard_reference
+        from ads.flight.spacecraft import table_from_meta
+
+        table = table_from_meta(meta)
+        if epoch_arg:
+            parse_epoch(epoch_arg)
+            table["mission"]["epoch_utc"] = epoch_arg
+        ref = onboard_reference(fc.from_dict(table, source=f"{log.path} header"))
+    elif "epoch" not in meta:
         raise ValueError("the log has no sun_ref_*/mag_ref_* columns and no '# epoch' line: "
                          "give --epoch for the onboard models")
-    parse_epoch(meta["epoch"])  # a clear error for a bad epoch
-    ref = OnboardReference.from_meta(meta)
+    else:
+        parse_epoch(meta["epoch"])  # a clear error for a bad epoch
+        ref = OnboardReference.from_meta(meta)
     sun_I, mag_I, _ = ref.at(log.t)
     sun_I = np.asarray(sun_I, dtype=float).reshape(len(log.t), 3)
     mag_I = np.asarray(mag_I, dtype=float).reshape(len(log.t), 3)

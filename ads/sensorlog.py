@@ -32,6 +32,18 @@ require the header to carry ``t`` *and* all nine measurement columns (a log says
 could have carried, and an empty cell says "no sample this step"), and an optional group is
 all-or-nothing (``sun_ref_x`` without ``sun_ref_y`` is an error, not a silently ignored column).
 
+Header comments
+---------------
+``# key: value`` lines are recorded as text in :attr:`SensorLog.meta` (``ads simulate`` writes
+the description it used as ``# config.TABLE.KEY: VALUE`` lines, VALUE a TOML value). A ``# key =
+value`` line is a TOML assignment: a quoted string's value is recorded without its quotes and a
+trailing ``# comment`` is dropped (``# field = "igrf"  # the model`` gives ``igrf``). When the
+comments before the header row hold a whole commented TOML document (a ``# [table]`` line among
+them, and the block parses: what the flight loop's raw log ``samples_NNNN.csv`` writes, its
+resolved configuration), the document is recorded in the same ``config.TABLE.KEY`` form as
+``ads simulate``'s lines (arrays of tables as one inline array), and none of its keys bare:
+a key such as ``rate_hz`` means nothing outside its table.
+
 Errors
 ------
 Every problem with a file raises :class:`SensorLogError` (a ``ValueError``) whose one-line message
@@ -54,11 +66,17 @@ loses at most the rows of the block being written.
 from __future__ import annotations
 
 import io
+import json
 import math
 import os
 import re
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 
 import numpy as np
 
@@ -110,7 +128,7 @@ class SensorLog:
     """A sensor log in memory. Shapes ``(K,)``/``(K, 3)``/``(K, 4)``; NaN where a sensor gave nothing.
 
     Optional groups are ``None`` when the file has no such columns. ``meta`` holds the ``# key:
-    value`` comment lines (strings); ``extra`` the names of the columns outside the contract
+    value`` comment lines (strings; module docstring, "Header comments"); ``extra`` the names of the columns outside the contract
     (ignored: not parsed).
     """
 
@@ -144,17 +162,78 @@ class SensorLog:
 _META_RE = re.compile(r"^#\s*([A-Za-z0-9_.\-]+)\s*[:=]\s*(.*?)\s*$")
 
 
+_TABLE_RE = re.compile(r"^#\s*\[\[?\s*[A-Za-z0-9_.\-]+\s*\]\]?\s*$")
+_ASSIGN_RE = re.compile(r"^#\s*[A-Za-z0-9_.\-]+\s*=")
+
+
+def _toml_value(text: str):
+    """The value of a TOML assignment's right-hand side (comment allowed), or None."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return None
+
+
+def _toml_text(v) -> str:
+    """A TOML value's text (inline form): what :func:`_toml_value` reads back to ``v``."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v == math.inf else "-inf" if v == -math.inf else repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)      # a TOML basic string
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_text(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml_text(x)}" for k, x in v.items()) + "}"
+    return json.dumps(str(v))            # dates and times: as their text
+
+
 def _skip(line: str, meta: dict) -> bool:
-    """True for a blank or comment line; a ``# key: value`` comment is recorded in ``meta``."""
+    """True for a blank or comment line; a ``# key: value`` or ``# key = value`` comment is
+    recorded in ``meta`` (module docstring, "Header comments")."""
     s = line.strip()
     if not s:
         return True
     if s.startswith("#"):
         m = _META_RE.match(s)
         if m:
-            meta.setdefault(m.group(1), m.group(2))
+            value = m.group(2)
+            if _ASSIGN_RE.match(s):
+                v = _toml_value(value)
+                if isinstance(v, str):
+                    value = v
+                elif v is not None:
+                    value = _toml_text(v)
+            meta.setdefault(m.group(1), value)
         return True
     return False
+
+
+def _toml_document(comments: list[str]) -> dict | None:
+    """The ``config.TABLE.KEY -> TOML text`` lines of a commented TOML document (the comment
+    lines before the header), or None when they are not one (module docstring)."""
+    if not any(_TABLE_RE.match(c.strip()) for c in comments):
+        return None
+    text = "\n".join(c.strip()[2:] if c.strip().startswith("# ") else c.strip()[1:]
+                     for c in comments)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        return None
+    out: dict[str, str] = {}
+
+    def flatten(node: dict, prefix: str) -> None:
+        for k, v in node.items():
+            if isinstance(v, dict):
+                flatten(v, f"{prefix}{k}.")
+            else:
+                out[f"config.{prefix}{k}"] = _toml_text(v)
+
+    flatten(doc, "")
+    return out
 
 
 _NUMBER_RE = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|nan|inf|infinity)",
@@ -222,6 +301,7 @@ def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLU
     meta: dict[str, str] = {}
     header: list[str] | None = None
     header_line = 0
+    comments: list[str] = []
     # The header and the comments before it are found line by line; the data in bulk below.
     pos = 0
     lineno = 0
@@ -231,13 +311,20 @@ def read_log(path: str | os.PathLike, *, required: Iterable[str] = REQUIRED_COLU
         lineno += 1
         line = raw[pos:end].decode("utf-8", errors="replace")
         pos = end + 1
-        if _skip(line, meta):
+        if _skip(line, {}):
+            comments.append(line)
             continue
         header = [c.strip() for c in line.strip().split(",")]
         header_line = lineno
         break
     if header is None:
         raise SensorLogError(path, None, "no header row")
+    document = _toml_document(comments)
+    if document is not None:
+        meta.update(document)
+    else:
+        for line in comments:
+            _skip(line, meta)
     dup = {c for c in header if header.count(c) > 1}
     if dup:
         raise SensorLogError(path, header_line, f"duplicate column(s) {sorted(dup)}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,3 +227,57 @@ def test_round_trip_property(tmp_path_factory, rows, dts):
     np.testing.assert_array_equal(np.isnan(got), np.isnan(vals))
     np.testing.assert_allclose(got, vals, rtol=1e-11, atol=1e-300, equal_nan=True)
     np.testing.assert_array_equal(log.eclipse, ecl)
+
+
+RAW_LOG = Path(__file__).resolve().parents[1] / "data" / "pass_small" / "rawlog"
+
+
+def test_toml_assignments_in_comments_are_read_as_toml(tmp_path):
+    """``# key = value`` is TOML: the quotes and a trailing comment are not part of the value
+    (``# key: value`` stays text, as before)."""
+    p = _write(tmp_path / "a.csv", '# field = "igrf"     # magnetic field model\n'
+                                   "# a_m = 6728137.0  # m\n# note: \"as is\"  # kept\n"
+                                   "# free = not toml\n"
+                                   f"{HEADER}\n{_row(0.0, 1, 2, 3)}\n")
+    meta = read_log(p).meta
+    assert meta["field"] == "igrf" and meta["a_m"] == "6728137.0"
+    assert meta["note"] == '"as is"  # kept' and meta["free"] == "not toml"
+
+
+def test_a_raw_log_header_is_its_flight_configuration():
+    """The flight loop's raw log carries its resolved configuration as a commented TOML
+    document: read in the ``config.TABLE.KEY`` form of ``ads simulate``'s header (arrays of
+    tables too), the same values as the session's config.toml, and no bare keys."""
+    from ads.flight import config as fc
+    from ads.flight.spacecraft import table_from_meta
+
+    log = read_log(RAW_LOG / "samples_0000.csv")
+    assert log.meta["config.mission.field"] == '"igrf"'
+    assert not any(k in log.meta for k in ("field", "rate_hz", "epoch_utc"))
+    table = table_from_meta(log.meta)
+    assert len(table["sensors"]["sun"]["heads"]) == 5
+    assert fc.from_dict(table) == fc.from_dict(fc.tomllib.loads(
+        (RAW_LOG / "config.toml").read_text()))
+
+
+def test_ads_estimate_runs_on_a_raw_log_with_the_flight_s_references(capsys):
+    """``ads estimate samples_0000.csv`` (it failed on the quoted field model): the sensors and
+    body of the header, and the onboard references of its [mission] exactly as ``ads fly``
+    built them (the pass's own epoch and true anomaly, not a default orbit)."""
+    import json
+
+    from ads.cli import main
+    from ads.estimation import references
+    from ads.flight import config as fc
+    from ads.flight.app import onboard_reference
+
+    f = RAW_LOG / "samples_0000.csv"
+    assert main(["estimate", str(f), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["described_by"] == "the log's header" and res["steps"] > 300
+    assert res["rejected"] == 0
+    log = read_log(f)
+    sun_I, mag_I = references(log)
+    want_sun, want_mag, _ = onboard_reference(fc.load(RAW_LOG / "config.toml")).at(log.t)
+    np.testing.assert_allclose(sun_I, np.reshape(want_sun, (-1, 3)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mag_I, np.reshape(want_mag, (-1, 3)), rtol=0, atol=1e-15)
