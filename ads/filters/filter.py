@@ -15,6 +15,8 @@ decision is the core's. Its API::
     f.retune(tuning)                            # takes effect at the next sample
     f.force_mode("sun" | "eclipse" | None), f.reset(), f.initialize(t, q_ib)
     f.counters (dict), f.mode, f.n, f.t_s, f.q_ib, f.bias_B, f.omega_B, f.P ...
+    f.last_nis("mag"), f.gate("mag"), f.test_ratio("mag")   # the last innovation test per sensor
+    f.reinit_pending                            # diverged: waiting for a TRIAD re-initialisation
 
 Samples the filter refuses are counted, never raised; a bad tuning or spacecraft raises
 ``ValueError`` at construction or in :meth:`retune`.
@@ -32,8 +34,8 @@ from ads.filters import backend as _backend
 from ads.filters import core
 from ads.filters.layout import (
     COUNTERS, ERR, ISTATE, MATS, MODE_NAMES, N_BLOCKS, NP, NX, NXI, PARAMS, ROW, STATE, B_DOMEGA,
-    B_MAGB, I_ACTIVE, I_CNT, I_FORCED, I_INIT, I_MODE, I_N, I_OUT_G, I_OUT_M, I_OUT_S, I_STEPDOF,
-    I_STEPFUSED, I_STEPREJ, M_P, Outcome, X_STEPNIS, block_position,
+    B_MAGB, I_ACTIVE, I_CNT, I_FORCED, I_INIT, I_MODE, I_N, I_OUT_G, I_OUT_M, I_OUT_S, I_PENDING,
+    I_STEPDOF, I_STEPFUSED, I_STEPREJ, M_P, Outcome, X_STEPNIS, block_position,
 )
 from ads.filters.params import check_kind, pack_params
 from ads.filters.state import new_state, prepare_inputs
@@ -52,6 +54,10 @@ _COUNTER_OFFSETS = {name: I_CNT + COUNTERS.offset(name) for name in COUNTERS.fie
 _STUCK, _GYROLOST = ISTATE.offset("stuck"), ISTATE.offset("gyro_lost")
 GYRO_FAULT_COUNTERS = ("gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost")
 _FAULT_OFFSETS = tuple(_COUNTER_OFFSETS[n] for n in GYRO_FAULT_COUNTERS)
+#: The vector sensors' innovation test: both are unit-vector residuals projected on the plane
+#: normal to the prediction (2 dof), gated at ``gate2`` (core.fuse_vector)
+VECTOR_SENSORS = ("mag", "sun")
+_GATE2 = PARAMS.offset("gate2")
 
 
 class StepReport(NamedTuple):
@@ -362,6 +368,27 @@ class AttitudeFilter:
     def last_nis(self, sensor: str) -> float:
         """The last NIS computed for ``sensor`` (``gyro``, ``mag``, ``sun``), fused or gated."""
         return float(self._X[STATE.offset(f"nis_{sensor}")])
+
+    def gate(self, sensor: str) -> float:
+        """The chi-square threshold the core gates a ``mag`` or ``sun`` sample's NIS against
+        (2 dof at ``tuning.gate_prob``; a NIS above it is GATED). The gyro's test has as many
+        dof as axes in use that step, so it has no single gate and is not offered here."""
+        if sensor not in VECTOR_SENSORS:
+            raise ValueError(f"gate of a vector sensor {VECTOR_SENSORS}, not {sensor!r}")
+        return float(self._PV[_GATE2])
+
+    def test_ratio(self, sensor: str) -> float:
+        """The innovation test ratio of the last ``mag`` or ``sun`` sample tested (fused or
+        gated): :meth:`last_nis` over :meth:`gate`, so above 1 means it was refused (the ratio
+        MAVLink ``ESTIMATOR_STATUS`` carries, as PX4's ekf2 defines it). NaN before the first
+        test and after :meth:`reset`."""
+        return self.last_nis(sensor) / self.gate(sensor)
+
+    @property
+    def reinit_pending(self) -> bool:
+        """The filter declared divergence (vector samples gated out ``diverge_consecutive``
+        times in a row) and waits for the next consistent pair to re-initialise by TRIAD."""
+        return bool(self._XI[I_PENDING])
 
     def estimate(self) -> Estimate:
         """The current estimate (copies; not the hot path)."""
