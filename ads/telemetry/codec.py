@@ -17,11 +17,15 @@ Flight side (encode)
     :func:`estimate_messages` (Estimate -> ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV,
     ADS_ESTIMATE, ADS_COVARIANCE), :func:`vectors_message` (ADS_VECTORS from a :class:`VectorsMsg`),
     :func:`filter_status_message`, :func:`sensor_status_message`, :func:`loop_status_message`,
-    :func:`heartbeat_message`, :func:`statustext_message`, :func:`command_ack_message`.
+    :func:`heartbeat_message`, :func:`statustext_message`, :func:`command_ack_message`; the
+    common dialect's status a stock GCS shows: :func:`sys_status_message` (SYS_STATUS from a
+    :class:`SysStatus`), :func:`estimator_status_message` (ESTIMATOR_STATUS from an
+    :class:`EstimatorStatus`), and :func:`timesync_reply_message` (TIMESYNC answered).
 Ground side (decode)
     :func:`decode` takes any received message and returns a dataclass (:class:`EstimateMsg`,
     :class:`CovarianceMsg`, :class:`VectorsMsg`, :class:`FilterStatus`, :class:`SensorStatus`,
-    :class:`LoopStatus`, :class:`Command`) or ``None`` for messages this codec does not interpret (HEARTBEAT,
+    :class:`LoopStatus`, :class:`SysStatus`, :class:`EstimatorStatus`, :class:`Command`) or
+    ``None`` for messages this codec does not interpret (HEARTBEAT,
     STATUSTEXT, ATTITUDE_QUATERNION ... are read from the pymavlink message directly).
     :func:`to_dict` turns any of those into a plain dict of floats/lists (for Rerun, CSV, JSON).
     :func:`estimate_from_messages` rebuilds an :class:`ads.samples.Estimate` from an
@@ -64,12 +68,19 @@ __all__ = [
     "FilterStatus",
     "SensorStatus",
     "LoopStatus",
+    "SysStatus",
+    "EstimatorStatus",
+    "SYS_SENSOR_BITS",
+    "SUN_RATIO_FIELD",
     "Command",
     "estimate_messages",
     "vectors_message",
     "filter_status_message",
     "sensor_status_message",
     "loop_status_message",
+    "sys_status_message",
+    "estimator_status_message",
+    "timesync_reply_message",
     "heartbeat_message",
     "statustext_message",
     "command_message",
@@ -116,6 +127,24 @@ COMMAND_IDS: dict[str, int] = {
     "force_mode": mavlink.MAV_CMD_ADS_FORCE_MODE,
 }
 COMMAND_KINDS: dict[int, str] = {v: k for k, v in COMMAND_IDS.items()}
+
+#: SYS_STATUS: the MAV_SYS_STATUS_SENSOR bit of each part of the estimator, by name. The common
+#: dialect has no sun-sensor bit: the sun heads take OPTICAL_FLOW, the one bit for an onboard
+#: optical sensor that aids the estimator (not VISION_POSITION, a camera's position fix, nor
+#: EXTERNAL_GROUND_TRUTH, which says the data is truth); MAVProxy shows it as "FLO", and only
+#: when present. ``ahrs`` is the attitude estimator itself (docs/telemetry.md, "Standard status").
+SYS_SENSOR_BITS: dict[str, int] = {
+    "gyro": mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO,
+    "mag": mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG,
+    "sun": mavlink.MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW,
+    "ahrs": mavlink.MAV_SYS_STATUS_AHRS,
+}
+#: ESTIMATOR_STATUS: the field that carries the sun sensor's innovation test ratio. The message
+#: has one attitude-reference ratio (``mag_ratio``); the rest are translational, which an
+#: attitude-only estimator has none of. ``vel_ratio`` is the ratio of the primary aiding
+#: measurement in PX4's ekf2 (GPS velocity) and the first every tool lists; the sun is ours in
+#: sunlight. ESTIMATOR_VELOCITY_* are never set, so no tool takes it for a velocity solution.
+SUN_RATIO_FIELD = "vel_ratio"
 
 _UINT32 = 0xFFFFFFFF
 _UINT16 = 0xFFFF
@@ -193,6 +222,13 @@ def _mode_code(mode: str) -> int:
 
 def _f(x) -> float:
     return float(x)
+
+
+def _fixed(fraction: float, full: int) -> int:
+    """A fraction in [0, 1] as an integer out of ``full`` (permille, c%); 0 if not finite."""
+    if not math.isfinite(fraction):
+        return 0
+    return min(max(int(round(fraction * full)), 0), full)
 
 
 # ------------------------------------------------------------------------------- dataclasses
@@ -325,6 +361,47 @@ class LoopStatus:
 
 
 @dataclass(slots=True)
+class SysStatus:
+    """SYS_STATUS (common, msg 1) as the flight side fills it. ``present``, ``enabled``,
+    ``health``: MAV_SYS_STATUS_SENSOR bitmasks (:data:`SYS_SENSOR_BITS`; a health bit is set
+    only for a present part that has no error). ``load``: CPU seconds per wall second of the
+    process (the wire's permille / 1000, at most 1; NaN: not measured yet, 0 on the wire).
+    ``drop_rate``: the fraction of received packets that were corrupt or refused (the wire's
+    c% / 10000); ``errors_comm``: how many. Battery fields go as "not sent" (UINT16_MAX, -1, -1)."""
+
+    present: int = 0
+    enabled: int = 0
+    health: int = 0
+    load: float = float("nan")
+    drop_rate: float = 0.0
+    errors_comm: int = 0
+
+    def healthy(self, name: str) -> bool | None:
+        """Health of the part ``name`` (:data:`SYS_SENSOR_BITS`), None when it is not present."""
+        bit = SYS_SENSOR_BITS[name]
+        return None if not self.present & bit else bool(self.health & bit)
+
+
+@dataclass(slots=True)
+class EstimatorStatus:
+    """ESTIMATOR_STATUS (common, msg 230). ``flags``: ESTIMATOR_STATUS_FLAGS (only
+    ESTIMATOR_ATTITUDE applies to an attitude estimator). ``mag_ratio``, ``sun_ratio``: the
+    innovation test ratios (NIS over the gate: above 1, the sample was refused), 0 while that
+    sensor has not been tested lately (what PX4 sends for an aiding source not in use); the sun's
+    travels in :data:`SUN_RATIO_FIELD`. The other ratios go as 0, the accuracies as NaN (no
+    position estimate)."""
+
+    t_s: float = 0.0
+    flags: int = 0
+    mag_ratio: float = 0.0
+    sun_ratio: float = 0.0
+
+    @property
+    def attitude_good(self) -> bool:
+        return bool(self.flags & mavlink.ESTIMATOR_ATTITUDE)
+
+
+@dataclass(slots=True)
 class Command:
     """A ground command. ``kind``: ``"reset"``, ``"set_q_dy"`` (``value`` = Q_dy) or
     ``"force_mode"`` (``value`` = ``"auto" | "sun" | "eclipse"``); ``None`` value if not needed.
@@ -414,6 +491,37 @@ def loop_status_message(mav, s: LoopStatus):
         min(s.steps, _UINT32), min(s.missed_samples, _UINT32), min(s.late, _UINT32),
         min(s.out_of_order, _UINT32), min(s.overruns, _UINT32), s.log_bytes & _UINT32,
         min(s.log_errors, _UINT16), min(s.log_files, _UINT16), min(s.tx_dropped, _UINT32))
+
+
+def sys_status_message(mav, s: SysStatus):
+    """SYS_STATUS from a :class:`SysStatus`: the sensor bits, ``load`` in permille (0 when not
+    measured), battery "not sent", ``drop_rate_comm`` in c%, the autopilot-specific error
+    counters 0."""
+    return mav.sys_status_encode(
+        s.present & _UINT32, s.enabled & _UINT32, s.health & _UINT32, _fixed(s.load, 1000),
+        _UINT16, -1, -1, _fixed(s.drop_rate, 10000), min(s.errors_comm, _UINT16), 0, 0, 0, 0)
+
+
+def estimator_status_message(mav, s: EstimatorStatus):
+    """ESTIMATOR_STATUS from an :class:`EstimatorStatus` (the sun's ratio in
+    :data:`SUN_RATIO_FIELD`)."""
+    ratios = dict(vel_ratio=0.0, pos_horiz_ratio=0.0, pos_vert_ratio=0.0, hagl_ratio=0.0,
+                  tas_ratio=0.0)
+    ratios[SUN_RATIO_FIELD] = _f(s.sun_ratio)
+    return mav.estimator_status_encode(
+        time_usec(s.t_s), s.flags & _UINT16, mag_ratio=_f(s.mag_ratio),
+        pos_horiz_accuracy=math.nan, pos_vert_accuracy=math.nan, **ratios)
+
+
+def timesync_reply_message(mav, request, tc1_ns: int):
+    """The TIMESYNC answer to ``request`` (a received TIMESYNC with ``tc1 == 0``): ``tc1`` our
+    clock (ns, non-zero), ``ts1`` the request's, mirrored. A common dialect with the
+    ``target_system``/``target_component`` extensions addresses it to the requester (pymavlink
+    2.4.50's has not got them)."""
+    kw = {}
+    if "target_system" in mavlink.MAVLink_timesync_message.fieldnames:
+        kw = dict(target_system=request.get_srcSystem(), target_component=request.get_srcComponent())
+    return mav.timesync_encode(max(int(tc1_ns), 1), int(request.ts1), **kw)
 
 
 def heartbeat_message(mav, mode: str = "init", critical: bool = False):
@@ -518,6 +626,17 @@ def _decode_loop_status(m) -> LoopStatus:
         log_errors=m.log_errors, log_files=m.log_files, tx_dropped=getattr(m, "tx_dropped", 0))
 
 
+def _decode_sys_status(m) -> SysStatus:
+    load = m.load / 1000.0
+    return SysStatus(m.onboard_control_sensors_present, m.onboard_control_sensors_enabled,
+                     m.onboard_control_sensors_health, load, m.drop_rate_comm / 10000.0,
+                     m.errors_comm)
+
+
+def _decode_estimator_status(m) -> EstimatorStatus:
+    return EstimatorStatus(_t(m), m.flags, float(m.mag_ratio), float(getattr(m, SUN_RATIO_FIELD)))
+
+
 def _decode_command(m) -> Command | None:
     kind = COMMAND_KINDS.get(m.command)
     if kind is None:
@@ -538,6 +657,8 @@ _DECODERS = {
     "ADS_FILTER_STATUS": _decode_filter_status,
     "ADS_SENSOR_STATUS": _decode_sensor_status,
     "ADS_LOOP_STATUS": _decode_loop_status,
+    "SYS_STATUS": _decode_sys_status,
+    "ESTIMATOR_STATUS": _decode_estimator_status,
     "COMMAND_LONG": _decode_command,
 }
 
