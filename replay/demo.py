@@ -317,14 +317,15 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
 
 def configured_packets_per_s(cfg_file, speed: float) -> float:
     """Telemetry packets per wall second that the configured rates ask for at ``speed``: per
-    second of sensor time an estimate is 4 messages, ADS_VECTORS 1, a status 2 plus one per
-    sensor; HEARTBEAT counts wall time."""
+    second of sensor time an estimate is 4 messages, ADS_VECTORS 1, a status 4 (ADS_FILTER_STATUS,
+    ADS_LOOP_STATUS, SYS_STATUS, ESTIMATOR_STATUS) plus one per sensor; HEARTBEAT counts wall
+    time."""
     from ads.flight import config as fc
 
     cfg = fc.load(str(cfg_file), [])
     r = cfg.link.rates_hz
     n_sensors = 2 + (len(cfg.sensors.sun.heads) if cfg.sensors.sun is not None else 0)
-    per_sensor_s = 4 * r.estimate + r.vectors + (2 + n_sensors) * r.status
+    per_sensor_s = 4 * r.estimate + r.vectors + (4 + n_sensors) * r.status
     return per_sensor_s * speed + r.heartbeat
 
 

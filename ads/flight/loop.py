@@ -35,7 +35,11 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    silent the filter is not propagated and vector samples are not fused (they would be fused at
    a stale filter time); they are counted in ``ADS_SENSOR_STATUS.invalid``.
 4. **Telemetry**: the estimate at ``link.rates_hz.estimate`` and the status at ``status``, both in
-   sensor time (every simulated second is covered equally at any speed-up); ADS_VECTORS (the
+   sensor time (every simulated second is covered equally at any speed-up). The status group is
+   ADS_FILTER_STATUS, one ADS_SENSOR_STATUS per head, ADS_LOOP_STATUS, and the common dialect's
+   SYS_STATUS (sensor present/enabled/health bits, load, receive errors) and ESTIMATOR_STATUS
+   (ESTIMATOR_ATTITUDE, the magnetometer's and the sun's innovation test ratios), which a stock
+   GCS shows (:meth:`FlightLoop._fill_standard_status`, docs/telemetry.md); ADS_VECTORS (the
    last sun and magnetometer measurements offered to the filter and their onboard references)
    right after an estimate, on its own ``vectors`` grid, with that estimate's time; HEARTBEAT at
    ``heartbeat`` in wall time (it says the process is alive); STATUSTEXT and an immediate status
@@ -44,7 +48,8 @@ library has no I/O; this loop feeds it samples, owns time and reports its own he
    (:mod:`ads.flight.statustext`).
 5. **Commands** from the ground (:mod:`ads.flight.link`): reset the filter, set Q_dy, force a
    mode; each answered with COMMAND_ACK, its result as the common dialect's MAV_RESULT defines
-   it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT.
+   it (:meth:`FlightLoop.handle_command`), and a STATUSTEXT. A TIMESYNC request is answered by
+   the link itself (:meth:`ads.flight.link.TelemetryLink.poll`), with the monotonic clock.
 
 Pacing: the estimate (with its ADS_VECTORS) and status streams also pass a token bucket in wall
 time (:mod:`ads.flight.pacing`): in any 1 s at most 1.5x their configured rates times the
@@ -84,10 +89,18 @@ _ORDER = {SensorKind.GYRO: 0, SensorKind.MAG: 1, SensorKind.SUN: 2}
 _NAN3 = np.full(3, np.nan)
 _REFUSED = (Outcome.GATED, Outcome.INCONSISTENT)     # counted as rejected in ADS_SENSOR_STATUS
 _ACCEPTED = (Outcome.FUSED, Outcome.INITIALIZED)
+_TESTED = (Outcome.FUSED, Outcome.GATED)            # the filter computed an innovation test
 SEV_INFO = mavlink.MAV_SEVERITY_INFO
 SEV_NOTICE = mavlink.MAV_SEVERITY_NOTICE
 SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
 SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+
+
+def _ratio(f, sensor: str, recent: bool) -> float:
+    """The filter's innovation test ratio of ``sensor`` while its last test is ``recent``; 0 (no
+    test: what PX4 sends for an aiding source not in use) otherwise or before the first."""
+    r = f.test_ratio(sensor) if recent else 0.0
+    return r if r == r else 0.0
 
 
 class SensorTrack:
@@ -165,6 +178,16 @@ class FlightLoop:
         # status records (telemetry schema objects, updated in place)
         self.fstatus = codec.FilterStatus(q_dy=self._q_dy)
         self.lstatus = codec.LoopStatus()
+        self.sys_status = codec.SysStatus()
+        self.est_status = codec.EstimatorStatus()
+        bits = codec.SYS_SENSOR_BITS
+        self.sys_status.present = self.sys_status.enabled = (
+            bits["gyro"] | bits["mag"] | bits["ahrs"] | (bits["sun"] if s.sun is not None else 0))
+        # the newest sample of each vector sensor that the filter tested (fused or gated) and
+        # how long its test ratio stands for the sensor (its watchdog)
+        self._mag_tested_t = -math.inf
+        self._sun_tested_t = -math.inf
+        self._sun_watchdog = s.sun.watchdog_s if s.sun is not None else math.inf
         if link is not None and link.signing:
             self.fstatus.flags |= mavlink.ADS_STATUS_FLAGS_SIGNING
         # reorder buffer
@@ -398,6 +421,8 @@ class FlightLoop:
             if s.valid:
                 self._ref(t)
                 out = f.step(t, mag_B=s.value, mag_I=self._mag_I).mag
+                if out in _TESTED:
+                    self._mag_tested_t = t
                 gated = out in _REFUSED
                 if gated:
                     st.rejected += 1
@@ -414,6 +439,8 @@ class FlightLoop:
             if s.valid:
                 self._ref(t)
                 out = f.step(t, sun_B=s.value, sun_I=self._sun_I).sun
+                if out in _TESTED:
+                    self._sun_tested_t = t
                 gated = out in _REFUSED
                 if gated:
                     st.rejected += 1
@@ -692,6 +719,43 @@ class FlightLoop:
         if self.link is not None:
             ls.tx_dropped = self.link.counters.tx_dropped
 
+    def attitude_good(self) -> bool:
+        """The attitude estimate is usable: the filter is initialised and not waiting to
+        re-initialise after a divergence, and it is being propagated (the gyro is not silent,
+        sensor data flows). ESTIMATOR_ATTITUDE and the AHRS health bit of SYS_STATUS."""
+        f = self.filter
+        return f.initialized and not f.reinit_pending and not self._gyro.silent and not self._stalled
+
+    def _fill_standard_status(self, t: float) -> None:
+        """SYS_STATUS and ESTIMATOR_STATUS, the common dialect's status (docs/telemetry.md,
+        "Standard status")."""
+        bits = codec.SYS_SENSOR_BITS
+        ss = self.sys_status
+        good = self.attitude_good()
+        _, axes, lost = self._faults
+        health = 0
+        if not self._gyro.silent and not any(axes) and not lost:
+            health |= bits["gyro"]
+        if not self._mag.silent:
+            health |= bits["mag"]
+        if self.sun_ids and not any(self.tracks[(SensorKind.SUN, i)].silent for i in self.sun_ids):
+            health |= bits["sun"]
+        if good:
+            health |= bits["ahrs"]
+        ss.health = health
+        ls = self.lstatus
+        ss.load = ls.cpu_load * ls.speed      # CPU s per sensor s times sensor s per wall s
+        if self.link is not None:
+            lc = self.link.counters
+            ss.errors_comm = lc.rx_bad_data
+            ss.drop_rate = lc.rx_bad_data / lc.rx_packets if lc.rx_packets else 0.0
+        es = self.est_status
+        es.t_s = t
+        es.flags = mavlink.ESTIMATOR_ATTITUDE if good else 0
+        f = self.filter
+        es.mag_ratio = _ratio(f, "mag", t - self._mag_tested_t <= self._mag.watchdog_s)
+        es.sun_ratio = _ratio(f, "sun", t - self._sun_tested_t <= self._sun_watchdog)
+
     def _fill_driver_errors(self) -> None:
         health = getattr(self.reader, "health", None)
         if health is None:
@@ -708,6 +772,7 @@ class FlightLoop:
     def _send_status(self, t: float) -> None:
         self._fill_filter_status(t)
         self._fill_loop_status(t)
+        self._fill_standard_status(t)
         self._fill_driver_errors()
         for tr in self._track_list:
             st = tr.status
@@ -720,6 +785,8 @@ class FlightLoop:
         group = [codec.filter_status_message(mav, self.fstatus)]
         group += [codec.sensor_status_message(mav, tr.status) for tr in self._track_list]
         group.append(codec.loop_status_message(mav, self.lstatus))
+        group.append(codec.sys_status_message(mav, self.sys_status))
+        group.append(codec.estimator_status_message(mav, self.est_status))
         self._paced("status", group)
 
     def _pace_speed(self, now: float) -> float:

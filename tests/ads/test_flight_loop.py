@@ -11,6 +11,7 @@ import pytest
 from ads.filters import make_filter
 from ads.flight import config as fc
 from ads.flight.app import filter_tuning, onboard_reference
+from ads.flight.link import LinkCounters
 from ads.flight.loop import FlightLoop
 from ads.samples import Sample, SensorKind, TruthSample
 from ads.sim.scenarios import get_scenario
@@ -79,8 +80,7 @@ class Capture:
     def __init__(self):
         self.mav = codec.new_mav(None)
         self.sent = []
-        self.counters = type("C", (), {"rejected_unsigned": 0, "rejected_badsig_cmd": 0,
-                                       "tx_dropped": 0})()
+        self.counters = LinkCounters()
         self.inbox = []
 
     def send(self, msg):
