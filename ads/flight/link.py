@@ -18,6 +18,7 @@ COMMAND_INT, SETUP_SIGNING) is acted on only if correctly signed. pymavlink call
 incremented just before the callback for a bad signature), counts them, rejects every badly signed
 packet and every unsigned command, and lets other unsigned traffic (a GCS's HEARTBEAT) through.
 A rejected packet never reaches :meth:`poll`: pymavlink turns it into BAD_DATA, counted here too.
+TIMESYNC is not a command: unsigned, it is let through and answered like any other.
 The signature check is :func:`ads.telemetry.signing.check_signature` (the ground's too), not
 pymavlink 2.4.50's, which keeps a forged packet's timestamp: one badly signed command stamped a
 year ahead would otherwise make every later genuine command of that stream look replayed.
@@ -26,6 +27,12 @@ Binding: ``udpout:HOST:PORT`` sockets are bound, before anything is sent, to the
 address that routes to HOST (127.0.0.1 for a loopback ground), not to every interface as the
 operating system would on the first send; ``udpin:``/``tcpin:`` bind the address the URL names.
 A URL that cannot be opened raises :class:`LinkError` (a ``ValueError``) with one line naming it.
+
+Time synchronisation (https://mavlink.io/en/services/timesync.html): a TIMESYNC with ``tc1 == 0``
+addressed to us (or to everyone) is a request, answered at once with ``tc1`` = this process's
+monotonic clock in ns and the request's ``ts1`` mirrored, addressed to the requester where the
+dialect has the target fields; counted in ``timesync_answered``. One with ``tc1 != 0`` is a reply
+(to someone's request; the flight side asks nothing) and is ignored.
 
 Errors writing to the port (serial unplugged, TCP peer gone) are counted in ``tx_dropped`` and
 never raised into the flight loop. UDP sends are fire-and-forget (mavutil swallows ``sendto``
@@ -63,6 +70,7 @@ class LinkCounters:
     rejected_badsig: int = 0      # badly signed packets of any kind
     rejected_badsig_cmd: int = 0  # ... of which commands
     tx_dropped: int = 0
+    timesync_answered: int = 0    # TIMESYNC requests answered
 
 
 class TelemetryLink:
@@ -87,6 +95,7 @@ class TelemetryLink:
         self.url = url
         self.sysid = sysid
         self.counters = LinkCounters()
+        self.clock_ns = time.monotonic_ns    # the clock TIMESYNC answers with
         try:
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=sysid,
                                                    source_component=1, autoreconnect=True)
@@ -144,8 +153,9 @@ class TelemetryLink:
     def poll(self, max_messages: int = 64) -> list:
         """Drain what has arrived (non-blocking); return the ground commands addressed to us.
 
-        Returns a list of :class:`ads.telemetry.codec.Command`. Messages other than our commands
-        are read and dropped (the flight side listens only for commands).
+        Returns a list of :class:`ads.telemetry.codec.Command`. A TIMESYNC request is answered
+        here (:meth:`_answer_timesync`); other messages are read and dropped (the flight side
+        listens only for commands).
         """
         out = []
         for _ in range(max_messages):
@@ -159,6 +169,9 @@ class TelemetryLink:
             t = m.get_type()
             if t == "BAD_DATA":
                 self.counters.rx_bad_data += 1
+                continue
+            if t == "TIMESYNC":
+                self._answer_timesync(m)
                 continue
             if t not in ("COMMAND_LONG", "COMMAND_INT") or m.target_system not in (0, self.sysid):
                 continue
@@ -175,6 +188,17 @@ class TelemetryLink:
                 continue
             out.append(cmd)
         return out
+
+    def _answer_timesync(self, m) -> None:
+        """Answer a TIMESYNC request (module docstring); a reply (``tc1 != 0``), or a request
+        addressed to another system or component, is left alone."""
+        if m.tc1 != 0:
+            return
+        if getattr(m, "target_system", 0) not in (0, self.sysid) \
+                or getattr(m, "target_component", 0) not in (0, 1):
+            return
+        self.send(codec.timesync_reply_message(self.mav, m, self.clock_ns()))
+        self.counters.timesync_answered += 1
 
     def close(self) -> None:
         try:
