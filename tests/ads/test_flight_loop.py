@@ -429,3 +429,164 @@ def test_a_stuck_gyro_axis_is_told_counted_and_flagged_in_the_telemetry(samples,
     assert not last.flags & mavlink.ADS_STATUS_FLAGS_GYRO_LOST
     before = [s for s in status if s.t_s < 20.0]
     assert before and all(s.gyro_faults == 0 for s in before)
+
+
+# ------------------------------------------------------------------ standard status (common)
+def _wire(msgs):
+    """``msgs`` packed and parsed again by pymavlink (what a GCS gets)."""
+    tx, rx = codec.new_mav(None), codec.new_mav(None)
+    return [p for m in msgs for p in rx.parse_buffer(m.pack(tx)) or []]
+
+
+class Journal(Capture):
+    """A stand-in link that also keeps, in the order they happened, the magnetometer tests of
+    the filter (each sample's outcome and the NIS the step left), between the messages sent."""
+
+    def __init__(self):
+        super().__init__()
+        self.log = []
+
+    def send(self, msg):
+        super().send(msg)
+        self.log.append(("sent", msg))
+
+    def watch(self, f):
+        step = f.step
+
+        def recorded(t, **kw):
+            out = step(t, **kw)
+            if "mag_B" in kw:
+                self.log.append(("mag", out.mag, f.last_nis("mag")))
+            return out
+
+        f.step = recorded
+        return f
+
+
+def test_estimator_status_carries_the_magnetometer_test_ratio_of_the_step_before_it(samples, scn):
+    """ESTIMATOR_STATUS goes with every status; its mag_ratio is the NIS of the last magnetometer
+    test before it over the 2-dof chi-square gate (-2 ln(1 - p): computed here, not by the
+    filter), and above 1 for an outlier the filter gated out."""
+    import dataclasses
+
+    from ads.filters import Outcome
+
+    # the magnetometer sample just before the status of t = 21 s: turned by 90 degrees (an
+    # outlier of the same magnitude)
+    t_bad = max(s.t_s for s in samples if isinstance(s, Sample) and s.kind is SensorKind.MAG
+                and s.t_s <= 21.0 + 1e-9)
+
+    def outlier(s):
+        if isinstance(s, Sample) and s.kind is SensorKind.MAG and s.t_s == t_bad:
+            x, y, z = s.value
+            return dataclasses.replace(s, value=np.array([y, -x, z]))
+        return s
+
+    link = Journal()
+    reader = StreamReader([outlier(s) for s in samples])
+    cfg_gate = -2.0 * math.log(1.0 - 0.999)           # flight.toml gate_prob, 2 dof
+    loop = make_loop(reader, scn, link=link)
+    loop.make_filter = (lambda mk: lambda: link.watch(mk()))(loop.make_filter)
+    loop.filter = link.watch(loop.filter)
+    assert loop.filter.tuning.gate_prob == 0.999
+    loop.run(idle_exit_s=None, duration_s=DURATION_S - 1.0)
+    n_status = len(link.of("ADS_LOOP_STATUS"))
+    assert len(link.of("ESTIMATOR_STATUS")) == len(link.of("SYS_STATUS")) == n_status
+    last_mag = None
+    checked = gated = 0
+    for entry in link.log:
+        if entry[0] == "mag":
+            last_mag = entry
+            continue
+        m = entry[1]
+        if m.get_type() != "ESTIMATOR_STATUS":
+            continue
+        (w,) = _wire([m])
+        d = codec.decode(w)
+        if last_mag is None or last_mag[2] != last_mag[2]:
+            assert w.mag_ratio == 0.0       # no test yet: 0, as for a source not in use
+            continue
+        _, out, nis = last_mag
+        assert w.mag_ratio == pytest.approx(nis / cfg_gate, rel=1e-6), (d.t_s, out)
+        assert (w.mag_ratio > 1.0) == (out is Outcome.GATED)
+        checked += 1
+        if out is Outcome.GATED:
+            gated += 1
+            assert abs(d.t_s - 21.0) < 1e-6 and w.mag_ratio > 10.0
+        if d.t_s > 5.0:
+            assert d.attitude_good and w.flags == codec.mavlink.ESTIMATOR_ATTITUDE
+        # nothing claimed of a position: no ratio, no accuracy
+        assert w.pos_horiz_ratio == w.pos_vert_ratio == w.hagl_ratio == w.tas_ratio == 0.0
+        assert math.isnan(w.pos_horiz_accuracy) and math.isnan(w.pos_vert_accuracy)
+    assert checked >= n_status - 2 and gated == 1
+    # the sun's ratio rides in vel_ratio, and is a ratio too (in sunlight, some > 0)
+    sun = [w.vel_ratio for w in _wire(link.of("ESTIMATOR_STATUS"))]
+    assert max(sun) > 0.0 and all(0.0 <= r < 1e3 for r in sun)
+
+
+def _sys(link):
+    return [(codec.decode(e), codec.decode(s)) for e, s in
+            zip(_wire(link.of("ESTIMATOR_STATUS")), _wire(link.of("SYS_STATUS")), strict=True)]
+
+
+def test_sys_status_bits_follow_the_gyro_watchdog(samples, scn):
+    """SYS_STATUS: gyro, magnetometer, sun (OPTICAL_FLOW) and AHRS present and enabled; the gyro's
+    health bit (and the AHRS's, and ESTIMATOR_ATTITUDE) cleared while the gyro is silent, set
+    again once it is back."""
+    R = codec.mavlink
+    bits = codec.SYS_SENSOR_BITS
+    link = Capture()
+    _run(samples, scn, link=link, speed=10.0,
+         drop=lambda s: s.kind is SensorKind.GYRO and 15.0 <= s.t_s < 20.0)
+    status = _sys(link)
+    want = (R.MAV_SYS_STATUS_SENSOR_3D_GYRO | R.MAV_SYS_STATUS_SENSOR_3D_MAG
+            | R.MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW | R.MAV_SYS_STATUS_AHRS)
+    assert want == bits["gyro"] | bits["mag"] | bits["sun"] | bits["ahrs"]
+    assert all(s.present == s.enabled == want for _, s in status)
+    assert all(s.health & ~s.present == 0 for _, s in status)
+    silent = [(e, s) for e, s in status if not s.healthy("gyro")]
+    assert silent, "the status sent when the watchdog fired says so"
+    assert all(15.0 < e.t_s < 20.5 for e, _ in silent)
+    assert all(not s.healthy("ahrs") and not e.attitude_good for e, s in silent)
+    assert all(s.healthy("mag") and s.healthy("sun") for _, s in silent)
+    after = [(e, s) for e, s in status if e.t_s > 25.0]
+    assert after and all(s.healthy("gyro") and s.healthy("ahrs") and e.attitude_good
+                         for e, s in after)
+    before = [s for e, s in status if 5.0 < e.t_s < 15.0]
+    assert before and all(s.health == want for s in before)
+    # battery not sent; load in permille; no receive errors on a stand-in link
+    w = _wire(link.of("SYS_STATUS"))[-1]
+    assert (w.voltage_battery, w.current_battery, w.battery_remaining) == (65535, -1, -1)
+    assert 0 <= w.load <= 1000 and w.drop_rate_comm == 0 and w.errors_comm == 0
+
+
+def test_sys_status_sun_bit_clears_when_a_sun_head_falls_silent(samples, scn):
+    link = Capture()
+    _run(samples, scn, link=link, speed=10.0,
+         drop=lambda s: s.kind is SensorKind.SUN and s.sensor_id == 2 and s.t_s >= 20.0)
+    status = _sys(link)
+    assert all(s.healthy("sun") for e, s in status if e.t_s < 20.0)
+    late = [s for e, s in status if e.t_s > 22.0]
+    assert late and all(s.healthy("sun") is False and s.healthy("gyro") for s in late)
+
+
+def test_sys_status_has_no_sun_bit_without_sun_heads(samples, scn):
+    import dataclasses
+
+    link = Capture()
+    reader = StreamReader([s for s in samples if not (isinstance(s, Sample)
+                                                      and s.kind is SensorKind.SUN)])
+    cfg = fc.load(overrides=[f'mission.epoch_utc="{scn.epoch.isoformat()}"', "log.enabled=false"])
+    cfg = dataclasses.replace(cfg, sensors=dataclasses.replace(cfg.sensors, sun=None))
+    tuning = filter_tuning(cfg)
+    truth0 = next(s for s in samples if isinstance(s, TruthSample))
+
+    def started():      # no sun, no TRIAD: started from the truth
+        f = make_filter(cfg.filter.name, tuning)
+        f.initialize(truth0.t_s, truth0.q_ib)
+        return f
+
+    loop = FlightLoop(cfg, reader, link, started, onboard_reference(cfg))
+    loop.run(idle_exit_s=None, duration_s=5.0)
+    status = [s for _, s in _sys(link)]
+    assert status and all(s.healthy("sun") is None and s.healthy("gyro") for s in status)
