@@ -277,3 +277,39 @@ def test_a_stock_gcs_gets_the_common_dialects_results_over_udp(pair):
         (codec.COMMAND_IDS["reset"], R.MAV_RESULT_COMMAND_LONG_ONLY, 255, 190),
         (codec.COMMAND_IDS["set_q_dy"], R.MAV_RESULT_ACCEPTED, 255, 190)]
     assert results == [a.result for a in acks]
+
+
+def _no(conn, type_, within_s=0.3):
+    """Nothing of ``type_`` arrives at ``conn`` within ``within_s``."""
+    m = conn.recv_match(type=type_, blocking=True, timeout=within_s)
+    assert m is None, m
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed-link"])
+def test_timesync_request_is_answered_and_a_reply_is_not(pair, key):
+    """A ground's TIMESYNC(tc1=0, ts1=X) gets TIMESYNC(tc1 = the flight side's monotonic ns,
+    ts1 = X) back, from the spacecraft; one with tc1 != 0 is a reply and gets nothing. TIMESYNC
+    is not a command: with signing on, an unsigned request is answered too (the answer signed)."""
+    ground, make = pair
+    link, _ = make(key=key)
+    _no(ground, "TIMESYNC", 0.05)
+    x = 1_234_567_890_123
+    before = time.monotonic_ns()
+    ground.mav.timesync_send(0, x)
+    _poll(link, timeout=0.3)
+    r = _recv(ground, "TIMESYNC")
+    after = time.monotonic_ns()
+    assert r.ts1 == x and r.tc1 != 0 and before <= r.tc1 <= after
+    assert r.get_srcSystem() == 42 and r.get_srcComponent() == 1
+    assert bool(r.get_header().incompat_flags & 1) == (key is not None)
+    assert link.counters.timesync_answered == 1
+    # a reply (tc1 != 0), e.g. another system answering the ground: ignored
+    ground.mav.timesync_send(555, x + 1)
+    _poll(link, timeout=0.3)
+    _no(ground, "TIMESYNC")
+    assert link.counters.timesync_answered == 1
+    assert link.counters.rejected_unsigned == 0 and link.counters.rejected_badsig == 0
+    # and again: every request is answered, each with its own ts1
+    ground.mav.timesync_send(0, x + 2)
+    _poll(link, timeout=0.3)
+    assert _recv(ground, "TIMESYNC").ts1 == x + 2 and link.counters.timesync_answered == 2
