@@ -30,6 +30,11 @@ Signals (units in the names):
 * ``filter.sun_valid`` (0/1), ``filter.resets``, ``filter.cmd_rejected``
 * ``sensor.<kind><id>.age_s``, ``sensor.<kind><id>.silent`` (0/1)
 * ``loop.time_slip_s``, ``loop.cpu_load``, ``loop.latency_max_s``, ``loop.missed_samples``
+* ``estimator.mag_ratio``, ``estimator.sun_ratio``: ESTIMATOR_STATUS innovation test ratios
+  (above 1: that sensor's last sample was gated out); ``estimator.attitude_good`` (0/1). No
+  rule in the shipped table: ``nis_bound`` and ``sensor.*.silent`` cover the same faults.
+  SYS_STATUS gives no signal: it has no time of its own, and its health bits repeat what
+  ``sensor.*.silent`` says with the sensor's time
 * ``link.loss_pct``, ``link.rate_hz``, ``link.crc_errors``, ``link.forged``, ``link.unsigned``,
   ``link.refused`` (messages refused by the range checks, cumulative)
 * ``record.failed`` (0/1): the ``.tlog`` could not be written and recording has stopped
@@ -158,6 +163,9 @@ def signals_from(msg_type: str, d) -> dict[str, float]:
     if msg_type == "ADS_SENSOR_STATUS":
         s = sensor_name(d)
         return {f"sensor.{s}.age_s": d.age_s, f"sensor.{s}.silent": float(d.health == "silent")}
+    if msg_type == "ESTIMATOR_STATUS":
+        return {"estimator.mag_ratio": d.mag_ratio, "estimator.sun_ratio": d.sun_ratio,
+                "estimator.attitude_good": float(d.attitude_good)}
     if msg_type == "ADS_LOOP_STATUS":
         return {"loop.time_slip_s": d.time_slip_s, "loop.cpu_load": d.cpu_load,
                 "loop.latency_max_s": d.latency_max_s, "loop.missed_samples": float(d.missed_samples)}

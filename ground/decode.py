@@ -1,7 +1,8 @@
 """Telemetry messages into named SI quantities for the view, the alarms and the export.
 
-The dialect's own messages are decoded by the project's codec (:func:`ads.telemetry.codec.decode`:
-one schema for flight, ground and replay); this module adds the standard messages the ground
+The dialect's own messages, and the common SYS_STATUS and ESTIMATOR_STATUS the flight side
+fills, are decoded by the project's codec (:func:`ads.telemetry.codec.decode`: one schema for
+flight, ground and replay); this module adds the standard messages the ground
 shows (ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV, HIGHRES_IMU, STATUSTEXT), the onboard time of
 any message, and the chi-square bounds the NIS is plotted against. Works on pymavlink message
 objects from any source (live link or ``.tlog``).
@@ -182,6 +183,7 @@ class Limits:
     sigma_att_max_rad: float = 2.0 * math.pi
     cov_abs_max: float = 1.0e6    # any covariance entry (rad^2, (rad/s)^2)
     nis_max: float = 1.0e12
+    test_ratio_max: float = 1.0e12   # ESTIMATOR_STATUS innovation test ratios (NIS / gate)
     q_dy_max: float = 1.0e6       # rad^2/s^3
     age_max_s: float = 10 * 365.25 * 86400.0
     time_slip_max_s: float = 10 * 365.25 * 86400.0
@@ -268,6 +270,9 @@ def check(name: str, d, onboard_s: float | None, lim: Limits = LIMITS) -> None:
         _scalar(f"{name}.q_dy", d.q_dy, 0.0, lim.q_dy_max)
     elif isinstance(d, codec.SensorStatus):
         _scalar(f"{name}.age", d.age_s, 0.0, lim.age_max_s)
+    elif isinstance(d, codec.EstimatorStatus):
+        _scalar(f"{name}.mag_ratio", d.mag_ratio, 0.0, lim.test_ratio_max)
+        _scalar(f"{name}.{codec.SUN_RATIO_FIELD}", d.sun_ratio, 0.0, lim.test_ratio_max)
     elif isinstance(d, codec.LoopStatus):
         _scalar(f"{name}.time_slip", d.time_slip_s, -lim.time_slip_max_s, lim.time_slip_max_s)
         _scalar(f"{name}.speed", d.speed, 0.0, lim.speed_max)

@@ -4,8 +4,9 @@ Not a simulator (that is :mod:`ads.sim`): a smooth, known stream encoded with th
 exactly as the flight link sends it (docs/telemetry.md), so ground code can be tested without
 the flight side. Per estimate step (10 Hz): ATTITUDE_QUATERNION, ATTITUDE_QUATERNION_COV,
 ADS_ESTIMATE, ADS_COVARIANCE, ADS_VECTORS; per second: HEARTBEAT, ADS_FILTER_STATUS, one
-ADS_SENSOR_STATUS per head (gyro, magnetometer, five sun heads), ADS_LOOP_STATUS and a HIGHRES_IMU
-with the measured magnetic field; STATUSTEXT at each mode change. That is 60 + 1 messages per
+ADS_SENSOR_STATUS per head (gyro, magnetometer, five sun heads), ADS_LOOP_STATUS, the common
+SYS_STATUS and ESTIMATOR_STATUS (all healthy; the sun's test ratio 0 in eclipse) and a HIGHRES_IMU
+with the measured magnetic field; STATUSTEXT at each mode change. That is 62 + 1 messages per
 second. The vectors are exact (the sun and field of ``SUN_I``/``MAG_I_T`` turned into the body by
 the pass's attitude), so the angle the ground computes between them and the estimate is ~0; the
 sun vector is NaN in eclipse.
@@ -33,7 +34,8 @@ from ads.telemetry.signing import signing_timestamp
 ESTIMATE_HZ = 10.0
 STATUS_HZ = 1.0
 HEADS = [(SensorKind.GYRO, 0), (SensorKind.MAG, 0)] + [(SensorKind.SUN, i) for i in range(5)]
-NOMINAL_MSG_PER_S = 5 * ESTIMATE_HZ + STATUS_HZ * (1 + 1 + len(HEADS) + 1 + 1)
+NOMINAL_MSG_PER_S = 5 * ESTIMATE_HZ + STATUS_HZ * (1 + 1 + len(HEADS) + 1 + 2 + 1)
+_ALL_PARTS = sum(codec.SYS_SENSOR_BITS.values())
 MAG_I_T = np.array([2.0e-5, -1.0e-5, 3.0e-5])   # a plausible LEO field, ECI, T
 SUN_I = np.array([0.9, 0.4, 0.17]) / np.linalg.norm([0.9, 0.4, 0.17])   # unit, ECI
 
@@ -103,6 +105,11 @@ def synth_stream(duration_s: float, *, seed: int = 1, key: bytes | None = None, 
                     age_s=0.05 + 0.01 * sid, samples=int(t * 10))))
             out.append(codec.loop_status_message(mav, codec.LoopStatus(
                 t_s=t, speed=1.0, cpu_load=0.05, latency_max_s=0.002, steps=k)))
+            out.append(codec.sys_status_message(mav, codec.SysStatus(
+                present=_ALL_PARTS, enabled=_ALL_PARTS, health=_ALL_PARTS, load=0.05)))
+            out.append(codec.estimator_status_message(mav, codec.EstimatorStatus(
+                t_s=t, flags=codec.mavlink.ESTIMATOR_ATTITUDE, mag_ratio=0.1 + 0.01 * (k % 7),
+                sun_ratio=0.0 if eclipse else 0.2)))
             if imu:
                 mag_B = rotate_inverse(q, MAG_I_T) / 1.0e-4   # gauss
                 out.append(mav.highres_imu_encode(codec.time_usec(t), 0, 0, 0, *est.omega_B,

@@ -50,6 +50,12 @@ vectors/angle_deg/sun, /mag    Scalars    angle between the measurement and the 
                                           into the body by the estimate of the same step (deg)
 vectors/age_s/sun, /mag        Scalars    age of the measurement at the estimate's time (s)
 loop/time_slip_s, loop/cpu_load, loop/latency_ms   Scalars   flight-loop health
+status/healthy/<part>          Scalars    SYS_STATUS health bit (1 healthy, 0 error) of each part
+                                          present: gyro, mag, sun, ahrs (codec.SYS_SENSOR_BITS);
+                                          SYS_STATUS has no time: at the latest onboard time
+status/test_ratio/mag, /sun    Scalars    ESTIMATOR_STATUS innovation test ratios (NIS / gate;
+                                          above 1: the sample was gated out)
+status/attitude_good           Scalars    ESTIMATOR_STATUS flag ESTIMATOR_ATTITUDE (0/1)
 link/rate_hz                   Scalars    decoded packets per second (recv_time; onboard_time
                                           at the latest onboard time received)
 link/loss_pct                  Scalars    packet loss from sequence numbers, last window, %
@@ -96,6 +102,7 @@ import numpy as np
 
 from ads.config import SNUSAT1, SpacecraftSpec
 from ads.rotations import euler_zyx_from_quat, rotate_inverse, to_xyzw
+from ads.telemetry.codec import SYS_SENSOR_BITS
 from ground.decode import (BIAS, DOMEGA, SEVERITY_LEVEL, DecodeError, RangeError, check, decode,
                            nis_bounds, onboard_time_s, sensor_name, sigma)
 
@@ -124,6 +131,10 @@ SERIES = {
     "loop/time_slip_s": ["time slip"],
     "loop/cpu_load": ["cpu load"],
     "loop/latency_ms": ["latency max"],
+    "status/test_ratio/mag": ["mag"],
+    "status/test_ratio/sun": ["sun"],
+    "status/attitude_good": ["attitude good"],
+    **{f"status/healthy/{name}": [name] for name in ("gyro", "mag", "sun", "ahrs")},
     "link/rate_hz": ["rate"],
     "link/loss_pct": ["loss"],
     "link/errors": ["crc", "forged", "unsigned", "unknown", "refused"],
@@ -292,6 +303,8 @@ class TelemetryView:
             "ADS_SENSOR_STATUS": self._on_sensor_status,
             "ADS_LOOP_STATUS": self._on_loop_status,
             "ADS_VECTORS": self._on_vectors,
+            "SYS_STATUS": self._on_sys_status,
+            "ESTIMATOR_STATUS": self._on_estimator_status,
             "ATTITUDE_QUATERNION": self._on_attitude,
             "ATTITUDE_QUATERNION_COV": self._on_attitude,
             "HIGHRES_IMU": self._on_imu,
@@ -552,6 +565,18 @@ class TelemetryView:
         self._scalars("loop/time_slip_s", t_on, t_rx, [s.time_slip_s])
         self._scalars("loop/cpu_load", t_on, t_rx, [s.cpu_load])
         self._scalars("loop/latency_ms", t_on, t_rx, [s.latency_max_s * 1e3])
+
+    def _on_sys_status(self, s, t_on, t_rx) -> None:      # SYS_STATUS (codec.SysStatus)
+        t_on = t_on if t_on is not None else self.last_onboard_s
+        for name in SYS_SENSOR_BITS:
+            ok = s.healthy(name)
+            if ok is not None:
+                self._scalars(f"status/healthy/{name}", t_on, t_rx, [float(ok)])
+
+    def _on_estimator_status(self, e, t_on, t_rx) -> None:  # ESTIMATOR_STATUS
+        self._scalars("status/test_ratio/mag", t_on, t_rx, [e.mag_ratio])
+        self._scalars("status/test_ratio/sun", t_on, t_rx, [e.sun_ratio])
+        self._scalars("status/attitude_good", t_on, t_rx, [float(e.attitude_good)])
 
     def _on_attitude(self, a, t_on, t_rx) -> None:        # ATTITUDE_QUATERNION(_COV)
         # The standard messages mirror ADS_ESTIMATE for standard tools and are sent just before

@@ -101,8 +101,13 @@ def test_entity_paths_and_sample_counts(live_pass):
         assert rows[path] == N_SUNLIT, path
     per_status = ["/filter/rejected", "/loop/time_slip_s", "/loop/cpu_load",
                   "/loop/latency_ms"] + [f"/sensors/{k.value}{i}/age_s" for k, i in HEADS]
+    # the common SYS_STATUS and ESTIMATOR_STATUS: health bits and test ratios as scalars
+    per_status += [f"/status/healthy/{p}" for p in ("gyro", "mag", "sun", "ahrs")]
+    per_status += ["/status/test_ratio/mag", "/status/test_ratio/sun", "/status/attitude_good"]
     for path in per_status:
         assert rows[path] == N_STATUS, path
+    # SYS_STATUS has no time of its own: its rows are on the onboard timeline nonetheless
+    assert {"onboard_time", "recv_time"} <= timelines["/status/healthy/gyro"]
     assert rows["/filter/mode"] == N_EST + N_STATUS
     # Modes: sun at start, eclipse at 4 s, sun again at 8 s; STATUSTEXT at both changes.
     assert rows["/events/mode"] == 3
@@ -113,7 +118,7 @@ def test_entity_paths_and_sample_counts(live_pass):
     assert rows["/events/link"] == 3
     assert set(rows) <= {p for p in rows if p.startswith(("/world", "/attitude", "/rates", "/gyro_bias",
                          "/domega_dy", "/sigma3", "/nis", "/filter", "/sensors", "/loop", "/link",
-                         "/events", "/alarms", "/vectors"))}
+                         "/events", "/alarms", "/vectors", "/status"))}
 
 
 def test_values_and_timelines(live_pass):
