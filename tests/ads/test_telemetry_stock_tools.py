@@ -6,6 +6,10 @@ docs/telemetry.md shows them, on the recorded demo pass ``tests/data/pass_small/
 own decoding of the same file, and each also runs without the dialect, to show what the test would
 see if the tree were not there (UNKNOWN_470xx, two thirds of the packets "lost").
 
+The common dialect's status the flight loop sends (SYS_STATUS, ESTIMATOR_STATUS) needs no tree at
+all: a short flight-loop run's telemetry, written as a ``.tlog``, is read by the stock tools as
+they come (``flown_tlog``).
+
 pymavlink generates a dialect's Python into its own package on first use and imports that copy
 afterwards; the fixture ``fresh_pymavlink_cache`` moves any such copy aside for the test and puts
 it back after, so every run generates from the exported tree again.
@@ -118,8 +122,9 @@ def test_mavloss_counts_no_loss_on_a_lossless_pass_with_the_exported_tree(mdef, 
     assert received < n and lost > n // 2
 
 
-def _mavproxy_status(mdef: Path | None, tmp_path: Path, want: dict) -> collections.Counter:
-    """Replay the pass over UDP loopback into ``mavproxy.py --master=udpin:...`` and read its
+def _mavproxy_status(mdef: Path | None, tmp_path: Path, want: dict,
+                     tlog: Path = PASS) -> collections.Counter:
+    """Replay the pass (or ``tlog``) over UDP loopback into ``mavproxy.py --master=udpin:...`` and read its
     ``status`` (one line per message type it decoded: ``COUNT: NAME {fields}``), asked again
     each second, up to 20 times, until it shows the counts ``want`` (it may lag on a busy
     machine)."""
@@ -139,7 +144,7 @@ def _mavproxy_status(mdef: Path | None, tmp_path: Path, want: dict) -> collectio
             while "Waiting for heartbeat" not in out_path.read_text():
                 assert proc.poll() is None and time.monotonic() < deadline, out_path.read_text()
                 time.sleep(0.1)
-            conn = mavutil.mavlogfile(str(PASS))
+            conn = mavutil.mavlogfile(str(tlog))
             codec.attach(conn)
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
                 while (m := conn.recv_msg()) is not None:
@@ -199,3 +204,56 @@ def test_export_refuses_when_pymavlink_holds_another_version_of_the_dialect(
     r = subprocess.run([str(BIN / "ads"), "dialect", "export", str(tmp_path / "mdef")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+# ----------------------------------------------------------------- the common dialect's status
+STANDARD_STATUS = ("SYS_STATUS", "ESTIMATOR_STATUS")
+
+
+@pytest.fixture(scope="module")
+def flown_tlog(tmp_path_factory):
+    """15 s of the flight loop on the simulator's samples (the stand-in reader and link of
+    tests/ads/test_flight_loop.py), its telemetry packed by pymavlink in send order, as the
+    link sends it, into a ``.tlog`` (8-byte big-endian UNIX microseconds, then the packet).
+    Returns the path and the loop's own count of each message it sent."""
+    import struct
+
+    from ads.sim.scenarios import get_scenario
+    from ads.sim.truth import sample_stream
+    from tests.ads.test_flight_loop import Capture, StreamReader, make_loop
+
+    scn = get_scenario("orbit", duration_s=20.0)
+    link = Capture()
+    loop = make_loop(StreamReader(list(sample_stream(scn, seed=3))), scn, link=link)
+    loop.run(idle_exit_s=None, duration_s=15.0)
+    path = tmp_path_factory.mktemp("flown") / "flown.tlog"
+    mav = codec.new_mav(None, sysid=1, compid=1)
+    t0_us = int(time.time() * 1e6)
+    with open(path, "wb") as f:
+        for i, m in enumerate(link.sent):
+            f.write(struct.pack(">Q", t0_us + 1000 * i) + bytes(m.pack(mav)))
+            mav.seq = (mav.seq + 1) % 256
+    return path, collections.Counter(m.get_type() for m in link.sent)
+
+
+def test_stock_mavlogdump_decodes_the_standard_status_without_the_tree(flown_tlog, tmp_path):
+    path, sent = flown_tlog
+    assert all(sent[n] >= 14 for n in STANDARD_STATUS), sent
+    out = _tool("mavlogdump.py", [str(path)], None, tmp_path)
+    counts = _mavlogdump_counts(out)
+    assert {n: counts[n] for n in STANDARD_STATUS} == {n: sent[n] for n in STANDARD_STATUS}
+    est = [m.group(1) for m in re.finditer(r"ESTIMATOR_STATUS \{(.*)\}", out)]
+    assert all("mag_ratio" in e and "vel_ratio" in e for e in est)
+    assert re.search(r"ESTIMATOR_STATUS \{[^}]*flags : 1,", out), "attitude good once running"
+    sysst = re.findall(r"SYS_STATUS \{[^}]*onboard_control_sensors_present : (\d+)", out)
+    bits = codec.SYS_SENSOR_BITS
+    assert set(map(int, sysst)) == {bits["gyro"] | bits["mag"] | bits["sun"] | bits["ahrs"]}
+
+
+@pytest.mark.skipif(not (BIN / "mavproxy.py").exists(),
+                    reason="MAVProxy not installed (pip install -e '.[interop]')")
+def test_stock_mavproxy_status_shows_the_standard_status(flown_tlog, tmp_path):
+    path, sent = flown_tlog
+    want = {n: sent[n] for n in STANDARD_STATUS}
+    seen = _mavproxy_status(None, tmp_path, want, tlog=path)
+    assert {n: seen.get(n, 0) for n in STANDARD_STATUS} == want
