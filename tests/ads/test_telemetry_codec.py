@@ -198,3 +198,42 @@ def test_default_vectors_record_is_all_nan_and_encodes():
     for a in (back.sun_B, back.mag_B, back.sun_I, back.mag_I):
         assert np.all(np.isnan(a))
     assert math.isnan(back.sun_age_s) and math.isnan(back.mag_age_s)
+
+
+def test_standard_status_round_trips_in_the_common_fields():
+    """SYS_STATUS and ESTIMATOR_STATUS: the fields as common.xml names them, the sun's ratio in
+    the field the codec names, "not sent"/"not available" values per the standard."""
+    R = codec.mavlink
+    bits = codec.SYS_SENSOR_BITS
+    parts = bits["gyro"] | bits["mag"] | bits["sun"] | bits["ahrs"]
+    ss = codec.SysStatus(present=parts, enabled=parts, health=parts & ~bits["gyro"], load=0.2346,
+                         drop_rate=0.0123, errors_comm=70000)
+    es = codec.EstimatorStatus(t_s=12.5, flags=R.ESTIMATOR_ATTITUDE, mag_ratio=0.25, sun_ratio=3.5)
+    mav = codec.new_mav(None)
+    ws, we = _wire([codec.sys_status_message(mav, ss), codec.estimator_status_message(mav, es)])
+    assert ws.onboard_control_sensors_health == parts & ~R.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    assert (ws.load, ws.drop_rate_comm, ws.errors_comm) == (235, 123, 0xFFFF)
+    assert (ws.voltage_battery, ws.current_battery, ws.battery_remaining) == (0xFFFF, -1, -1)
+    s2 = codec.decode(ws)
+    assert s2.healthy("gyro") is False and s2.healthy("sun") is True
+    assert s2.load == pytest.approx(0.235) and s2.drop_rate == pytest.approx(0.0123)
+    assert we.time_usec == 12_500_000 and we.flags == R.ESTIMATOR_ATTITUDE
+    assert we.mag_ratio == 0.25 and getattr(we, codec.SUN_RATIO_FIELD) == 3.5 == we.vel_ratio
+    assert we.pos_horiz_ratio == we.pos_vert_ratio == we.hagl_ratio == we.tas_ratio == 0.0
+    assert math.isnan(we.pos_horiz_accuracy) and math.isnan(we.pos_vert_accuracy)
+    assert codec.decode(we) == es
+    # not measured, out of range: 0 and the full scale, never an exception
+    (w,) = _wire([codec.sys_status_message(mav, codec.SysStatus(load=math.nan, drop_rate=math.inf))])
+    assert (w.load, w.drop_rate_comm) == (0, 0)
+    (w,) = _wire([codec.sys_status_message(mav, codec.SysStatus(load=3.0))])
+    assert w.load == 1000
+    assert codec.SysStatus().healthy("sun") is None
+
+
+def test_timesync_reply_mirrors_ts1_and_never_sends_tc1_zero():
+    rx = codec.new_mav(None, sysid=255, compid=190)
+    (req,) = _wire([rx.timesync_encode(0, 987654321)])
+    (rep,) = _wire([codec.timesync_reply_message(codec.new_mav(None), req, 5_000)])
+    assert (rep.tc1, rep.ts1) == (5_000, 987654321)
+    (rep,) = _wire([codec.timesync_reply_message(codec.new_mav(None), req, 0)])
+    assert rep.tc1 != 0      # tc1 = 0 would read as a request
