@@ -709,6 +709,8 @@ class FlightLoop:
             ls.speed = d_t / d_wall
         if d_t == d_t and d_t > 0:
             ls.cpu_load = (cpu - self._rep_cpu) / d_t
+        if d_wall > 0:
+            self.sys_status.load = (cpu - self._rep_cpu) / d_wall   # per wall s: SYS_STATUS.load
         self._rep_wall, self._rep_cpu, self._rep_t = now, cpu, t
         ls.latency_max_s = self._lat_max
         self._lat_max = 0.0
@@ -724,7 +726,8 @@ class FlightLoop:
         re-initialise after a divergence, and it is being propagated (the gyro is not silent,
         sensor data flows). ESTIMATOR_ATTITUDE and the AHRS health bit of SYS_STATUS."""
         f = self.filter
-        return f.initialized and not f.reinit_pending and not self._gyro.silent and not self._stalled
+        return (f.initialized and not f.reinit_pending and not self._gyro.silent
+                and not self._stalled)
 
     def _fill_standard_status(self, t: float) -> None:
         """SYS_STATUS and ESTIMATOR_STATUS, the common dialect's status (docs/telemetry.md,
@@ -743,8 +746,6 @@ class FlightLoop:
         if good:
             health |= bits["ahrs"]
         ss.health = health
-        ls = self.lstatus
-        ss.load = ls.cpu_load * ls.speed      # CPU s per sensor s times sensor s per wall s
         if self.link is not None:
             lc = self.link.counters
             ss.errors_comm = lc.rx_bad_data

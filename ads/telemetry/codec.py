@@ -520,7 +520,8 @@ def timesync_reply_message(mav, request, tc1_ns: int):
     2.4.50's has not got them)."""
     kw = {}
     if "target_system" in mavlink.MAVLink_timesync_message.fieldnames:
-        kw = dict(target_system=request.get_srcSystem(), target_component=request.get_srcComponent())
+        kw = dict(target_system=request.get_srcSystem(),
+                  target_component=request.get_srcComponent())
     return mav.timesync_encode(max(int(tc1_ns), 1), int(request.ts1), **kw)
 
 

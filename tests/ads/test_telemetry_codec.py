@@ -223,7 +223,8 @@ def test_standard_status_round_trips_in_the_common_fields():
     assert math.isnan(we.pos_horiz_accuracy) and math.isnan(we.pos_vert_accuracy)
     assert codec.decode(we) == es
     # not measured, out of range: 0 and the full scale, never an exception
-    (w,) = _wire([codec.sys_status_message(mav, codec.SysStatus(load=math.nan, drop_rate=math.inf))])
+    unknown = codec.SysStatus(load=math.nan, drop_rate=math.inf)
+    (w,) = _wire([codec.sys_status_message(mav, unknown)])
     assert (w.load, w.drop_rate_comm) == (0, 0)
     (w,) = _wire([codec.sys_status_message(mav, codec.SysStatus(load=3.0))])
     assert w.load == 1000

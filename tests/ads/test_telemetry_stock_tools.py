@@ -124,10 +124,10 @@ def test_mavloss_counts_no_loss_on_a_lossless_pass_with_the_exported_tree(mdef, 
 
 def _mavproxy_status(mdef: Path | None, tmp_path: Path, want: dict,
                      tlog: Path = PASS) -> collections.Counter:
-    """Replay the pass (or ``tlog``) over UDP loopback into ``mavproxy.py --master=udpin:...`` and read its
-    ``status`` (one line per message type it decoded: ``COUNT: NAME {fields}``), asked again
-    each second, up to 20 times, until it shows the counts ``want`` (it may lag on a busy
-    machine)."""
+    """Replay the pass (or ``tlog``) over UDP loopback into ``mavproxy.py --master=udpin:...``
+    and read its ``status`` (one line per message type it decoded: ``COUNT: NAME {fields}``),
+    asked again each second, up to 20 times, until it shows the counts ``want`` (it may lag on
+    a busy machine)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
