@@ -18,6 +18,7 @@ COMMAND_INT, SETUP_SIGNING) is acted on only if correctly signed. pymavlink call
 incremented just before the callback for a bad signature), counts them, rejects every badly signed
 packet and every unsigned command, and lets other unsigned traffic (a GCS's HEARTBEAT) through.
 A rejected packet never reaches :meth:`poll`: pymavlink turns it into BAD_DATA, counted here too.
+TIMESYNC is not a command: unsigned, it is let through and answered like any other.
 The signature check is :func:`ads.telemetry.signing.check_signature` (the ground's too), not
 pymavlink 2.4.50's, which keeps a forged packet's timestamp: one badly signed command stamped a
 year ahead would otherwise make every later genuine command of that stream look replayed.
@@ -26,6 +27,12 @@ Binding: ``udpout:HOST:PORT`` sockets are bound, before anything is sent, to the
 address that routes to HOST (127.0.0.1 for a loopback ground), not to every interface as the
 operating system would on the first send; ``udpin:``/``tcpin:`` bind the address the URL names.
 A URL that cannot be opened raises :class:`LinkError` (a ``ValueError``) with one line naming it.
+
+Time synchronisation (https://mavlink.io/en/services/timesync.html): a TIMESYNC with ``tc1 == 0``
+addressed to us (or to everyone) is a request, answered at once with ``tc1`` = this process's
+monotonic clock in ns and the request's ``ts1`` mirrored, addressed to the requester where the
+dialect has the target fields; counted in ``timesync_answered``. One with ``tc1 != 0`` is a reply
+(to someone's request; the flight side asks nothing) and is ignored.
 
 Errors writing to the port (serial unplugged, TCP peer gone) are counted in ``tx_dropped`` and
 never raised into the flight loop. UDP sends are fire-and-forget (mavutil swallows ``sendto``
@@ -65,6 +72,7 @@ class LinkCounters:
     rejected_badsig: int = 0      # badly signed packets of any kind
     rejected_badsig_cmd: int = 0  # ... of which commands
     tx_dropped: int = 0
+    timesync_answered: int = 0    # TIMESYNC requests answered
 
 
 class TelemetryLink:
@@ -89,6 +97,7 @@ class TelemetryLink:
         self.url = url
         self.sysid = sysid
         self.counters = LinkCounters()
+        self.clock_ns = time.monotonic_ns    # the clock TIMESYNC answers with
         try:
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=sysid,
                                                    source_component=1, autoreconnect=True)
@@ -147,8 +156,9 @@ class TelemetryLink:
         """Drain what has arrived (non-blocking); return the ground requests addressed to us.
 
         Returns a list of :class:`ads.telemetry.codec.Command` (COMMAND_LONG, COMMAND_INT) and
-        :class:`ads.telemetry.codec.ParamRequest` (the parameter protocol), in arrival order.
-        Other messages are read and dropped (the flight side listens only for requests).
+        :class:`ads.telemetry.codec.ParamRequest` (the parameter protocol), in arrival order. A
+        TIMESYNC request is answered here (:meth:`_answer_timesync`); other messages are read
+        and dropped (the flight side listens only for requests).
         """
         out = []
         for _ in range(max_messages):
@@ -167,6 +177,9 @@ class TelemetryLink:
                 req = self._param_request(m)
                 if req is not None:
                     out.append(req)
+                continue
+            if t == "TIMESYNC":
+                self._answer_timesync(m)
                 continue
             if t not in ("COMMAND_LONG", "COMMAND_INT") or m.target_system not in (0, self.sysid):
                 continue
@@ -194,6 +207,17 @@ class TelemetryLink:
             self.counters.rejected_unsigned += 1   # (with a key pymavlink dropped it already)
             return None
         return req
+
+    def _answer_timesync(self, m) -> None:
+        """Answer a TIMESYNC request (module docstring); a reply (``tc1 != 0``), or a request
+        addressed to another system or component, is left alone."""
+        if m.tc1 != 0:
+            return
+        if getattr(m, "target_system", 0) not in (0, self.sysid) \
+                or getattr(m, "target_component", 0) not in (0, 1):
+            return
+        self.send(codec.timesync_reply_message(self.mav, m, self.clock_ns()))
+        self.counters.timesync_answered += 1
 
     def close(self) -> None:
         try:
