@@ -15,9 +15,9 @@ import numpy as np
 
 from ads.config import SNUSAT1, SpacecraftSpec
 from ads.filters import backend as _backend
-from ads.filters.layout import I_CNT, I_INIT, COUNTERS, PARAMS, ROW, STATE
+from ads.filters.layout import I_ACTIVE, I_CNT, I_INIT, COUNTERS, M_P, PARAMS, ROW, STATE
 from ads.filters.params import pack_params
-from ads.filters.state import new_state, prepare_inputs
+from ads.filters.state import canonical_covariance, new_state, prepare_inputs
 from ads.filters.tuning import FilterTuning
 
 __all__ = ["BatchedFilter", "prepare_inputs"]
@@ -88,6 +88,14 @@ class BatchedFilter:
     @property
     def initialized(self) -> np.ndarray:
         return np.array([bool(xi[I_INIT]) for xi in self._XI])
+
+    def covariance(self, runs: Sequence[int] | None = None) -> np.ndarray:
+        """The covariance of runs ``runs`` (default all) in the canonical block layout
+        :data:`ads.filters.layout.ERR`, (len(runs), NP, NP): as
+        :meth:`ads.filters.AttitudeFilter.covariance`, per run."""
+        runs = range(self.N) if runs is None else runs
+        return np.array([canonical_covariance(self._M[r][M_P], int(self._XI[r][I_ACTIVE]))
+                         for r in runs])
 
     def counter(self, name: str) -> np.ndarray:
         """A cumulative counter of every run, (N,) int."""

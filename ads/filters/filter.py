@@ -31,12 +31,12 @@ from ads.config import SNUSAT1, SpacecraftSpec
 from ads.filters import backend as _backend
 from ads.filters import core
 from ads.filters.layout import (
-    COUNTERS, ERR, ISTATE, MATS, MODE_NAMES, N_BLOCKS, NP, NX, NXI, PARAMS, ROW, STATE, B_DOMEGA,
+    COUNTERS, ERR, ISTATE, MATS, MODE_NAMES, NX, NXI, PARAMS, ROW, STATE, B_DOMEGA,
     B_MAGB, I_ACTIVE, I_CNT, I_FORCED, I_INIT, I_MODE, I_N, I_OUT_G, I_OUT_M, I_OUT_S, I_STEPDOF,
-    I_STEPFUSED, I_STEPREJ, M_P, Outcome, X_STEPNIS, block_position,
+    I_STEPFUSED, I_STEPREJ, M_P, Outcome, X_STEPNIS,
 )
 from ads.filters.params import check_kind, pack_params
-from ads.filters.state import new_state, prepare_inputs
+from ads.filters.state import canonical_covariance, new_state, prepare_inputs
 from ads.filters.tuning import FilterTuning
 from ads.samples import Estimate
 
@@ -307,18 +307,7 @@ class AttitudeFilter:
         """The whole covariance in the canonical block layout :data:`ERR` (NP, NP): every block
         at its ERR offset, inactive blocks zero, the consider block and its cross-covariance
         included (a copy)."""
-        mask = int(self._XI[I_ACTIVE])
-        P = self._M[M_P]
-        out = np.zeros((NP, NP))
-        for a in range(N_BLOCKS):
-            pa = block_position(mask, a)
-            if pa < 0:
-                continue
-            for b in range(N_BLOCKS):
-                pb = block_position(mask, b)
-                if pb >= 0:
-                    out[3 * a:3 * a + 3, 3 * b:3 * b + 3] = P[pa:pa + 3, pb:pb + 3]
-        return out
+        return canonical_covariance(self._M[M_P], int(self._XI[I_ACTIVE]))
 
     @property
     def active_blocks(self) -> tuple[str, ...]:

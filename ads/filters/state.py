@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ads.filters.layout import MATS, NP, NX, NXI
+from ads.filters.layout import MATS, N_BLOCKS, NP, NX, NXI, block_position
 
-__all__ = ["new_state", "prepare_inputs"]
+__all__ = ["new_state", "prepare_inputs", "canonical_covariance"]
 
 
 def new_state(be, n_runs: int | None = None):
@@ -42,3 +42,21 @@ def prepare_inputs(be, T, HAS, G, TAU, MB, MI, SB, SI, SV):
     has = np.ascontiguousarray(HAS, dtype=np.int64)
     return (f(T), has if be.compiled else has.tolist(), f(G), f(TAU), f(MB), f(MI), f(SB), f(SI),
             f(SV))
+
+
+def canonical_covariance(P, mask: int) -> np.ndarray:
+    """The packed covariance ``P`` (the core's ``M[M_P]``, active blocks first) in the canonical
+    block layout :data:`ads.filters.layout.ERR` (NP, NP): every block at its ERR offset, inactive
+    blocks zero, the consider block and its cross-covariance included (a new array). ``mask``:
+    the run's active set (``XI[I_ACTIVE]``)."""
+    P = np.asarray(P, dtype=float)
+    out = np.zeros((NP, NP))
+    for a in range(N_BLOCKS):
+        pa = block_position(mask, a)
+        if pa < 0:
+            continue
+        for b in range(N_BLOCKS):
+            pb = block_position(mask, b)
+            if pb >= 0:
+                out[3 * a:3 * a + 3, 3 * b:3 * b + 3] = P[pa:pa + 3, pb:pb + 3]
+    return out

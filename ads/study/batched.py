@@ -27,7 +27,8 @@ from ads.filters.tuning import Q_DY_DEFAULT, Q_DY_DIPOLE_DEFAULT
 from ads.filters import uses_q_dy as _uses_q_dy
 from ads.filters.state import prepare_inputs
 from ads.filters.core import HAS_GYRO, HAS_MAG, HAS_SUN
-from ads.rotations import attitude_error_angle
+from ads.filters.layout import ERR
+from ads.rotations import attitude_error_angle, small_angle_error
 
 __all__ = ["FILTER_NAMES", "uses_q_dy", "check_filter_name", "evaluate", "run_single",
            "scenario_params", "steps_of", "make_scenario", "tuning_for", "with_gyro",
@@ -48,6 +49,10 @@ FILTER_NAMES = tuple(FILTER_KINDS) + tuple(VARIANTS)
 _Q = ROW.slice("q_ib")
 _W = ROW.slice("omega_B")
 _MODE = ROW.offset("mode")
+_B = ROW.slice("bias_B")
+#: the NEES's error entries in the canonical covariance: [dtheta, dbias], and dtheta alone
+_NEES6 = np.r_[ERR.slice("att"), ERR.slice("bias")]
+_NEES3 = np.r_[ERR.slice("att")]
 BLOCK_ROWS = 400     # time rows per compiled call (bounds the estimate buffer: N x 400 x 19)
 
 
@@ -167,11 +172,34 @@ def run_single(name: str, tuning: FilterTuning, sim, run: int, backend: str | No
     return q, w, b, s, f
 
 
+def _nees(f, rows, q_true, bias_true):
+    """NEES of every run of ``f`` after the row ``rows`` (N, ROW.size) against the truth
+    ``q_true`` (N, 4), ``bias_true`` (N, 3): ``(dx P^-1 dx for [dtheta, dbias] (6 dof),
+    for dtheta alone (3 dof))``, each (N,), NaN where the filter is not initialised."""
+    init = rows[:, _MODE] != 0
+    q_est = np.where(init[:, None], rows[:, _Q], [1.0, 0.0, 0.0, 0.0])
+    dx = np.zeros((rows.shape[0], ERR.size))          # the error in the canonical layout
+    dx[:, ERR.slice("att")] = small_angle_error(q_true, q_est)
+    dx[:, ERR.slice("bias")] = bias_true - rows[:, _B]
+    P = f.covariance()
+    out = []
+    for idx in (_NEES6, _NEES3):
+        Pi = P[:, idx[:, None], idx[None, :]]
+        e = dx[:, idx]
+        ok = init & np.all(np.isfinite(Pi), axis=(1, 2)) & np.all(np.isfinite(e), axis=1)
+        Pi = np.where(ok[:, None, None], Pi, np.eye(idx.size))
+        e = np.where(ok[:, None], e, 0.0)
+        v = np.einsum("ni,ni->n", e, np.linalg.solve(Pi, e[..., None])[..., 0])
+        out.append(np.where(ok, v, np.nan))
+    return tuple(out)
+
+
 def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record,
-               spacecraft=None) -> dict:
+               spacecraft=None, nees_rows=()) -> dict:
     """Run the configurations ``[(filter, q_dy or None), ...]`` over every run of ``sim`` in one
     batch (run ``c * n + r`` is configuration ``c`` on simulated run ``r``); metrics per config
-    and per window (``windows``: name -> (n, K) bool mask of the rows the metric covers)."""
+    and per window (``windows``: name -> (n, K) bool mask of the rows the metric covers), and
+    the NEES of every run after each row of ``nees_rows``."""
     n, K = sim.gyro_B.shape[:2]
     reps = len(configs)
     N = n * reps
@@ -196,10 +224,23 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
         w_ts = np.full((N, K, 3), np.nan)
     q_true_all = np.asarray(sim.q_ib)
     w_true_all = np.asarray(sim.omega_B)
+    nees_rows = np.unique(np.asarray(nees_rows, dtype=np.int64))
+    if nees_rows.size and (nees_rows[0] < 0 or nees_rows[-1] >= K):
+        raise ValueError(f"NEES rows outside 0..{K - 1}")
+    nees6 = np.full((N, nees_rows.size), np.nan)
+    nees3 = np.full((N, nees_rows.size), np.nan)
+    bias_true_all = np.asarray(sim.bias_B)
+    # blocks of at most BLOCK_ROWS rows, each NEES row the last of its block
+    stops = np.union1d(np.r_[BLOCK_ROWS:K:BLOCK_ROWS, K], nees_rows + 1)
+    starts = np.r_[0, stops[:-1]]
     out = np.empty((N, BLOCK_ROWS, ROW.size))
-    for k0 in range(0, K, BLOCK_ROWS):
-        kb = min(BLOCK_ROWS, K - k0)
+    for k0, k1 in zip(starts.tolist(), stops.tolist()):
+        kb = k1 - k0
         rows = f.run(sim_of, inputs, k0, kb, out=out)[:, :kb]
+        j = np.searchsorted(nees_rows, k1 - 1)
+        if j < nees_rows.size and nees_rows[j] == k1 - 1:
+            nees6[:, j], nees3[:, j] = _nees(f, rows[:, -1], q_true_all[sim_of, k1 - 1],
+                                            bias_true_all[sim_of, k1 - 1])
         q_est = rows[..., _Q]
         init = rows[..., _MODE] != 0
         q_true = q_true_all[sim_of, k0:k0 + kb]
@@ -227,6 +268,9 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
         tag = "" if w == "eclipse" else f"@{w}"
         res["max_deg" + tag] = mx[w].reshape(reps, n)
         res["rms_deg" + tag] = np.sqrt(ss[w] / np.maximum(win.sum(axis=1), 1)).reshape(reps, n)
+    if nees_rows.size:
+        res["nees"] = nees6.reshape(reps, n, -1)
+        res["nees_att"] = nees3.reshape(reps, n, -1)
     if record:
         res["err_deg"] = err_ts.reshape(reps, n, K)
         res["werr_deg_s"] = werr_ts.reshape(reps, n, K)
@@ -238,7 +282,7 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
 def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: Sequence,
              progress: Callable[[int], None] | None = None, record: bool = False,
              tuning_overrides: dict | None = None, sim=None, windows: dict | None = None,
-             consider_mag_bias: bool = False, spacecraft=None) -> dict:
+             consider_mag_bias: bool = False, spacecraft=None, nees_rows=()) -> dict:
     """Simulate runs ``run_indices`` of the campaign ``seed_root`` once and run every filter spec.
 
     Parameters
@@ -255,12 +299,15 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
     consider_mag_bias : the magnetometer-bias consider block (the flight configuration) or not
         (the paper's form).
     spacecraft : the body of the filters' dynamics model (None: the simulated one).
+    nees_rows : rows after which to take each run's NEES against the truth: ``"nees"``
+        ``[dtheta, dbias]`` (6 dof) and ``"nees_att"`` ``dtheta`` (3 dof), (n_q, n, len(rows))
+        in the order of the sorted unique rows, NaN where a run is not initialised.
 
     Returns
     -------
     ``{filter: {"max_deg": (n_q, n), "rms_deg": (n_q, n), "rejected": (n_q, n), "resets":
     (n_q, n), ...[, "err_deg": (n_q, n, K), "werr_deg_s": (n_q, n, K), "q_ib": (n_q, n, K, 4),
-    "omega_B": (n_q, n, K, 3)]}}`` plus ``"_t"`` and ``"_eclipse"`` (K,)/(n, K) when ``record``.
+    "omega_B": (n_q, n, K, 3)][, "nees": (n_q, n, R), "nees_att": (n_q, n, R)]}}`` plus ``"_t"`` and ``"_eclipse"`` (K,)/(n, K) when ``record``.
     Errors are over the rows where the sun is lost (``SimResult.eclipse``: geometric eclipse or
     the scenario's sun loss).
     """
@@ -279,7 +326,7 @@ def evaluate(scenario: dict, seed_root: int, run_indices: Sequence[int], specs: 
     out: dict = {}
     configs = [(name, q) for name, q_values in specs for q in tuple(q_values)]
     res = _run_group(configs, base, sim, masks, progress, record,
-                     spacecraft=spacecraft or sim.scenario.spacecraft)
+                     spacecraft=spacecraft or sim.scenario.spacecraft, nees_rows=nees_rows)
     for name, q_values in specs:
         rows = [configs.index((name, q)) for q in tuple(q_values)]
         out[name] = {key: val[rows] for key, val in res.items()}

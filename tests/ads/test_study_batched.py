@@ -99,3 +99,38 @@ def test_a_stuck_gyro_axis_in_a_batch_is_handled_as_in_flight(sim):
     s2.gyro_B = g
     res = B.evaluate(SCN, ROOT, RUNS, (("hybrid", (None,)),), sim=s2)
     assert res["hybrid"]["stuck_events"][0].tolist() == [0, 1, 0]
+
+
+def test_batched_nees_is_the_single_run_filters_nees(sim):
+    """The batch's NEES (``nees_rows``) against the single-run filter's own covariance, run by
+    run; the extra block boundaries at those rows leave the estimates unchanged."""
+    from ads import rotations as rot
+    from ads.filters import make_filter
+
+    rows = (0, 150, 399, 400, 2345, 3999)
+    spec = (("hybrid", (None,)),)
+    plain = B.evaluate(SCN, ROOT, RUNS, spec, sim=sim, consider_mag_bias=True)["hybrid"]
+    res = B.evaluate(SCN, ROOT, RUNS, spec, sim=sim, consider_mag_bias=True,
+                     nees_rows=rows)["hybrid"]
+    np.testing.assert_array_equal(res["max_deg"], plain["max_deg"])
+    tu = B.tuning_for(SCN, consider_mag_bias=True)
+    for r in range(len(RUNS)):
+        f = make_filter("hybrid", tu)
+        for k in range(rows[-1] + 1):
+            sun = bool(sim.sun_row[k]) and bool(np.all(np.isfinite(sim.sun_B[r, k])))
+            mag = bool(sim.mag_row[k])
+            f.step(float(sim.t[k]), gyro_B=sim.gyro_B[r, k],
+                   mag_B=sim.mag_B[r, k] if mag else None, mag_I=sim.mag_I[r, k] if mag else None,
+                   sun_B=sim.sun_B[r, k] if sun else None, sun_I=sim.sun_I[r, k] if sun else None,
+                   sun_valid=sun or not sim.sun_row[k])
+            if k not in rows:
+                continue
+            j = rows.index(k)
+            if not f.initialized:
+                assert np.isnan(res["nees"][0, r, j]) and np.isnan(res["nees_att"][0, r, j])
+                continue
+            dx = np.r_[rot.small_angle_error(sim.q_ib[r, k], f.q_ib), sim.bias_B[r, k] - f.bias_B]
+            P = f.covariance()[:6, :6]
+            assert res["nees"][0, r, j] == pytest.approx(dx @ np.linalg.solve(P, dx), rel=1e-9)
+            assert res["nees_att"][0, r, j] == pytest.approx(
+                dx[:3] @ np.linalg.solve(P[:3, :3], dx[:3]), rel=1e-9)
