@@ -229,7 +229,8 @@ def _run_group(configs, base: FilterTuning, sim, windows: dict, progress, record
         raise ValueError(f"NEES rows outside 0..{K - 1}")
     nees6 = np.full((N, nees_rows.size), np.nan)
     nees3 = np.full((N, nees_rows.size), np.nan)
-    bias_true_all = np.asarray(sim.bias_B)
+    # (the truth's gyro bias only where a NEES is asked for: a stacked regime batch has none)
+    bias_true_all = np.asarray(sim.bias_B) if nees_rows.size else None
     # blocks of at most BLOCK_ROWS rows, each NEES row the last of its block
     stops = np.union1d(np.r_[BLOCK_ROWS:K:BLOCK_ROWS, K], nees_rows + 1)
     starts = np.r_[0, stops[:-1]]
