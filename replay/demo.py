@@ -65,6 +65,9 @@ HEARTBEAT_GAP_MAX_S = 2.0
 #: the onboard estimates: every estimate matched, to float32 rounding of the telemetry
 RERUN_DIFF_MAX_RAD = 1e-6
 
+#: the ground's alarm table, the shipped one: live, and again on the tlog replay
+ALARMS = Path(__file__).resolve().parents[1] / "ground" / "alarms.toml"
+
 _OWN = ("pass.tlog", "pass.rrd", "truth.csv", "flight.toml", "rawlog", "replay",
         "replay_tlog.rrd", "logs", "summary.json", "params-overlay.toml")
 
@@ -155,6 +158,8 @@ def run_demo(out="out/demo", duration_s: float = 360.0, speed: float = 12.0, see
         ground = sup.start(Child("ground", ads_argv(
             "ground", "--link", f"udpin:127.0.0.1:{port}", "--tlog", str(files["tlog"]),
             "--rrd", str(files["rrd"]), "--link-timeout", f"{GROUND_LINK_TIMEOUT_S:g}",
+            # the shipped alarm table, as an operator runs it: the alarms go into the view
+            "--alarms", str(ALARMS),
             *signing), logs / "ground.log"))
         can_spec = f"can:slcan:{can_link.paths[1]}?sleep_after_open=0"
         overrides = flight_overrides(scn, can_spec, ser_link.paths[1], port, out / "rawlog")
@@ -268,8 +273,11 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
                            out=out / "replay", label="replay")
     for k, v in other.files.items():
         files[k] = v
+    from ground.alarms import AlarmTable
+
+    alarm_table = AlarmTable.from_file(ALARMS)
     tl = replay_tlog(files["tlog"], rrd=out / "replay_tlog.rrd",
-                     link_timeout_s=GROUND_LINK_TIMEOUT_S)
+                     link_timeout_s=GROUND_LINK_TIMEOUT_S, alarms=alarm_table)
     files["replay_tlog_rrd"] = out / "replay_tlog.rrd"
     live = readers.rrd_entities(files["rrd"])
     again = readers.rrd_entities(files["replay_tlog_rrd"])
@@ -311,6 +319,10 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
                         "live_chunks": readers.rrd_chunks(files["rrd"]),
                         "only_live": sorted(set(live) - set(again)),
                         "only_replay": sorted(set(again) - set(live))},
+        # what the ground's shipped alarm table raised (evaluated again on the tlog, as live):
+        # told, not judged (a simulation's end silences every sensor; a tuning alarm says the
+        # noise specs do not fit the data, which the accuracy checks judge on their own)
+        "alarms_raised": dict(sorted(alarm_table.raised.items())),
         "files": {k: str(p) for k, p in files.items()},
     }
     summary["checks"] = checks(summary)
@@ -471,6 +483,9 @@ def format_summary(s: dict) -> str:
     lines.append(f"rerun rrd compare live vs replayed: "
                  + ("equal" if t["rrd_compare_equal"] else f"DIFFERENT ({t['rrd_compare']})")
                  + f"; the live .rrd in {t['live_chunks']} chunks")
+    ar = s.get("alarms_raised", {})
+    lines.append("ground alarms raised (the shipped table): "
+                 + (", ".join(f"{k} x{n}" for k, n in ar.items()) if ar else "none"))
     lines.append("")
     bad = [c for c in s.get("checks", []) if not c["ok"]]
     lines.append(f"checks: {len(s.get('checks', [])) - len(bad)} of {len(s.get('checks', []))} "

@@ -721,13 +721,17 @@ class FlightLoop:
         ls.t_s = t
         d_wall = now - self._rep_wall
         d_t = t - self._rep_t if self._rep_t == self._rep_t else math.nan
-        if d_wall > 0 and d_t == d_t:
-            ls.speed = d_t / d_wall
-        if d_t == d_t and d_t > 0:
-            ls.cpu_load = (cpu - self._rep_cpu) / d_t
-        if d_wall > 0:
-            self.sys_status.load = (cpu - self._rep_cpu) / d_wall   # per wall s: SYS_STATUS.load
-        self._rep_wall, self._rep_cpu, self._rep_t = now, cpu, t
+        # speed and load over at least half a status period of sensor time: a status sent at
+        # once (a mode change, a command) right after a regular one would divide by almost
+        # nothing (a CPU load of 2.8e11 went out once); until then the last values stand
+        if not d_t < 0.5 * self._status_period:       # (NaN: the first status)
+            if d_wall > 0 and d_t == d_t:
+                ls.speed = d_t / d_wall
+            if d_t == d_t and d_t > 0:
+                ls.cpu_load = (cpu - self._rep_cpu) / d_t
+            if d_wall > 0:
+                self.sys_status.load = (cpu - self._rep_cpu) / d_wall   # per wall s: SYS_STATUS.load
+            self._rep_wall, self._rep_cpu, self._rep_t = now, cpu, t
         ls.latency_max_s = self._lat_max
         self._lat_max = 0.0
         if self.rawlog is not None:

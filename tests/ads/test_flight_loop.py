@@ -604,3 +604,20 @@ def test_sys_status_has_no_sun_bit_without_sun_heads(samples, scn):
     loop.run(idle_exit_s=None, duration_s=5.0)
     status = [s for _, s in _sys(link)]
     assert status and all(s.healthy("sun") is None and s.healthy("gyro") for s in status)
+
+
+def test_a_status_sent_at_once_after_a_regular_one_does_not_divide_by_almost_nothing(samples, scn):
+    """A mode change or a command sends the status at once, maybe a microsecond of sensor time
+    after the regular one: the loop's speed and CPU load are over at least half a status period,
+    so they keep the last values (once, a CPU load of 2.8e11 went out and the ground refused it)."""
+    cap = Capture()
+    cpu = iter(range(0, 10**9, 1))        # 1 CPU-second per reading: any tiny d_t would show
+    loop = make_loop(StreamReader(samples), scn, link=cap)
+    loop.cpu = lambda: float(next(cpu))
+    loop.run(duration_s=10.0, idle_exit_s=0.5)
+    t = loop.t_done
+    loop._send_status(t)
+    loop._send_status(t + 1e-9)
+    loop._send_status(t + 2e-9)
+    loads = [m.cpu_load for m in cap.of("ADS_LOOP_STATUS")]
+    assert len(loads) > 10 and np.nanmax(loads) < 100.0, loads
