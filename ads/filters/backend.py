@@ -126,11 +126,15 @@ def _compiled_backend() -> Backend:
         cache = os.access(d, os.W_OK)
     except OSError:
         cache = False       # no writable cache: compile in memory (every process pays it)
-    jit = numba.njit(cache=cache, nogil=True, error_model="numpy")
+    # _nrt=False: no reference counting. The core allocates nothing and returns no array it was
+    # not given, so the runtime has nothing to manage; with it, every view (``M[M_P]``) and
+    # every call with an array costs an atomic increment and decrement (a fifth of a step).
+    # Anything that would need the runtime (an allocation, a returned view) fails to compile.
+    opts = dict(cache=cache, nogil=True, error_model="numpy", _nrt=False)
+    jit = numba.njit(**opts)
     # functions only called from compiled code need no Python or C wrapper (a sixth less to
     # compile)
-    jit_inner = numba.njit(cache=cache, nogil=True, error_model="numpy", no_cpython_wrapper=True,
-                           no_cfunc_wrapper=True)
+    jit_inner = numba.njit(**opts, no_cpython_wrapper=True, no_cfunc_wrapper=True)
     g_la = dict(vars(la_loops))
     for name in _core_function_names(la_loops):
         f = getattr(la_loops, name)

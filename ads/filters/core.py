@@ -937,7 +937,7 @@ def fuse_gyro(X, XI, M, PV, y0, y1, y2, with_domega):
         XI[I_CONSECG] += 1
         return O_GATED
     XI[I_CONSECG] = 0
-    dx = la_solve_dx(M, XI, k)
+    dx = la_solve_dx(M, XI, k, M[M_VEC][V_DX])
     la_joseph(M, XI, k)
     apply_correction(X, XI, M, dx)
     count_fused(X, XI, d2, k)
@@ -1005,11 +1005,12 @@ def fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz, sigma, is_sun, t, bnorm):
             declare_divergence(X, XI, M, PV)
         return O_GATED
     XI[I_CONSEC] = 0
-    dx = la_solve_dx(M, XI, 3)
+    dx = la_solve_dx(M, XI, 3, M[M_VEC][V_DX])
     thr = PV[P_IEKFTHR]
     if dx[E_ATT] * dx[E_ATT] + dx[E_ATT + 1] * dx[E_ATT + 1] + dx[E_ATT + 2] * dx[E_ATT + 2] \
             > thr * thr:
-        dx = iterate_vector(X, XI, M, PV, dx, bx, by, bz, rx, ry, rz, sigma, bnorm)
+        iterate_vector(X, XI, M, PV, dx, bx, by, bz, rx, ry, rz, sigma, bnorm)
+        dx = la_dx(M, dx)
         XI[C_ITER] += 1
     la_joseph(M, XI, 3)
     apply_correction(X, XI, M, dx)
@@ -1136,7 +1137,7 @@ def iterate_vector(X, XI, M, PV, dx, bx, by, bz, rx, ry, rz, sigma, bnorm):
             V[V_Y, r] += (H[r, E_ATT] * V[V_DELTA, E_ATT] + H[r, E_ATT + 1] * V[V_DELTA, E_ATT + 1]
                           + H[r, E_ATT + 2] * V[V_DELTA, E_ATT + 2])
         la_gain(M, XI, 3)
-        new = la_solve_dx(M, XI, 3)
+        new = la_solve_dx(M, XI, 3, M[M_VEC][V_DX])
         step = 0.0
         for i in range(XI[I_N]):
             s = abs(new[i] - V[V_DELTA, i])
@@ -1146,7 +1147,6 @@ def iterate_vector(X, XI, M, PV, dx, bx, by, bz, rx, ry, rz, sigma, bnorm):
         if step < 1e-7:
             break
     # the R, H and K of the last iteration are in place; its correction (= delta) is in V_DX
-    return la_dx(M)
 
 
 def unit_pair(bx, by, bz, rx, ry, rz):

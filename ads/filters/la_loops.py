@@ -57,22 +57,76 @@ def _mul_sparse_left(A, B, C, n):
 
 
 def la_sandwich(M, XI):
-    """``P <- Phi P Phi^T + Q``: T = Phi P, then P = Phi T^T (symmetric: the upper triangle is
-    computed and mirrored; Q symmetrised). The zeros of Phi are skipped."""
+    """``P <- Phi P Phi^T + Q`` in 3 x 3 blocks (the error state is made of 3-blocks, and most
+    blocks of Phi are zero): T = Phi P by block rows, then the upper blocks of Phi T^T (P is
+    symmetric, so T^T = P Phi^T), Q added symmetrised and the upper triangle mirrored (exactly
+    symmetric). A zero block of Phi is skipped; within a block every product is summed in the
+    order of the column index, as a plain loop would."""
     P = M[M_P]
     Phi = M[M_PHI]
     Q = M[M_Q]
     T = M[M_T]
     n = XI[I_N]
-    _mul_sparse_left(Phi, P, T, n)
+    nb = n // 3
+    nz = 0                              # bit I * 5 + K: block (I, K) of Phi is not zero
+    for bi in range(nb):
+        r = 3 * bi
+        for i in range(3):
+            for j in range(n):
+                T[r + i, j] = 0.0
+        for bk in range(nb):
+            c = 3 * bk
+            a00, a01, a02 = Phi[r, c], Phi[r, c + 1], Phi[r, c + 2]
+            a10, a11, a12 = Phi[r + 1, c], Phi[r + 1, c + 1], Phi[r + 1, c + 2]
+            a20, a21, a22 = Phi[r + 2, c], Phi[r + 2, c + 1], Phi[r + 2, c + 2]
+            if a00 == 0.0 and a01 == 0.0 and a02 == 0.0 and a10 == 0.0 and a11 == 0.0 \
+                    and a12 == 0.0 and a20 == 0.0 and a21 == 0.0 and a22 == 0.0:
+                continue
+            nz |= 1 << (bi * 5 + bk)
+            for j in range(n):
+                b0, b1, b2 = P[c, j], P[c + 1, j], P[c + 2, j]
+                t = T[r, j]
+                t += a00 * b0
+                t += a01 * b1
+                t += a02 * b2
+                T[r, j] = t
+                t = T[r + 1, j]
+                t += a10 * b0
+                t += a11 * b1
+                t += a12 * b2
+                T[r + 1, j] = t
+                t = T[r + 2, j]
+                t += a20 * b0
+                t += a21 * b1
+                t += a22 * b2
+                T[r + 2, j] = t
+    for bi in range(nb):
+        r = 3 * bi
+        for bj in range(bi, nb):
+            c = 3 * bj
+            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
+            for bk in range(nb):
+                if not (nz >> (bi * 5 + bk)) & 1:
+                    continue
+                o = 3 * bk
+                for k in range(o, o + 3):
+                    a0, a1, a2 = Phi[r, k], Phi[r + 1, k], Phi[r + 2, k]
+                    t0, t1, t2 = T[c, k], T[c + 1, k], T[c + 2, k]
+                    s00 += a0 * t0
+                    s01 += a0 * t1
+                    s02 += a0 * t2
+                    s10 += a1 * t0
+                    s11 += a1 * t1
+                    s12 += a1 * t2
+                    s20 += a2 * t0
+                    s21 += a2 * t1
+                    s22 += a2 * t2
+            P[r, c], P[r, c + 1], P[r, c + 2] = s00, s01, s02
+            P[r + 1, c], P[r + 1, c + 1], P[r + 1, c + 2] = s10, s11, s12
+            P[r + 2, c], P[r + 2, c + 1], P[r + 2, c + 2] = s20, s21, s22
     for i in range(n):
         for j in range(i, n):
-            acc = 0.0
-            for k in range(n):
-                f = Phi[i, k]
-                if f != 0.0:
-                    acc += f * T[j, k]
-            v = acc + 0.5 * (Q[i, j] + Q[j, i])
+            v = P[i, j] + 0.5 * (Q[i, j] + Q[j, i])
             P[i, j] = v
             P[j, i] = v
 
@@ -170,7 +224,8 @@ def la_nis(M, k):
     return acc
 
 
-def la_solve_dx(M, XI, k):
+def la_solve_dx(M, XI, k, D):
+    """``dx = K y`` into ``D`` (the V_DX row of ``vec``), returned."""
     V = M[M_VEC]
     K = M[M_K]
     n = XI[I_N]
@@ -181,11 +236,11 @@ def la_solve_dx(M, XI, k):
         V[V_DX, i] = acc
     for i in range(n, NP):
         V[V_DX, i] = 0.0
-    return V[V_DX]
+    return D
 
 
-def la_dx(M):
-    return M[M_VEC][V_DX]
+def la_dx(M, D):
+    return D        # D is the V_DX row already (la_numpy.la_dx)
 
 
 def la_joseph(M, XI, k):

@@ -138,15 +138,18 @@ def la_nis(M, k):
     return acc
 
 
-def la_solve_dx(M, XI, k):
-    """``dx = K y`` into ``vec[V_DX]``; returns it indexable (a list here)."""
+def la_solve_dx(M, XI, k, D):
+    """``dx = K y`` into ``vec[V_DX]``; returns it indexable (a list here). ``D`` is that row
+    of ``vec``, which the compiled path returns (compiled without the reference-counting
+    runtime, a function can only return an array it was given)."""
     v = _views(M, XI[I_N])
     v["dx_tail"][...] = 0.0
     _matmul(v["K"][k], v["y"][k], out=v["dx"])
     return M[M_VEC][V_DX].tolist()
 
 
-def la_dx(M):
+def la_dx(M, D):
+    """The correction in ``vec[V_DX]`` (``D``, that row), indexable."""
     return M[M_VEC][V_DX].tolist()
 
 
