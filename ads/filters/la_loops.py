@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, NP, V_DX,
+from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, M_W, NP, V_DX,
                                 V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
 
 __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_nis",
@@ -139,16 +139,19 @@ def la_gain(M, XI, k):
     S = M[M_S]
     V = M[M_VEC]
     n = XI[I_N]
-    # P H^T into K[:, 3:3+k] (kept for the Joseph update): sum_j P[i, j] H[r, j], zeros skipped
-    for i in range(n):
-        for r in range(k):
-            K[i, 3 + r] = 0.0
+    # H P (= (P H^T)^T, P symmetric) by rows into the scratch W, zeros of H skipped, then P H^T
+    # into K[:, 3:3+k] (kept for the Joseph update)
+    W = M[M_W]
     for r in range(k):
+        for i in range(n):
+            W[r, i] = 0.0
         for j in range(n):
             h = H[r, j]
             if h != 0.0:
                 for i in range(n):
-                    K[i, 3 + r] += P[i, j] * h
+                    W[r, i] += h * P[j, i]
+        for i in range(n):
+            K[i, 3 + r] = W[r, i]
     # S = H P H^T + R, symmetrised
     for r in range(k):
         for s in range(k):
@@ -156,7 +159,7 @@ def la_gain(M, XI, k):
             for j in range(n):
                 h = H[r, j]
                 if h != 0.0:
-                    acc += h * K[j, 3 + s]
+                    acc += h * W[s, j]
             S[r, s] = acc
         S[r, r] += V[V_R, r]
     for r in range(k):
@@ -254,6 +257,31 @@ def la_joseph(M, XI, k):
     S = M[M_S]
     G = M[M_T]
     n = XI[I_N]
+    if k == 3:
+        # the usual case (every vector update, eq. (7) with no axis left out), unrolled with the
+        # same order of operations as the general loops below
+        s00, s01, s02 = S[0, 0], S[0, 1], S[0, 2]
+        s10, s11, s12 = S[1, 0], S[1, 1], S[1, 2]
+        s20, s21, s22 = S[2, 0], S[2, 1], S[2, 2]
+        for i in range(n):
+            a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
+            G[i, 0] = a0 * s00 + a1 * s10 + a2 * s20
+            G[i, 1] = a0 * s01 + a1 * s11 + a2 * s21
+            G[i, 2] = a0 * s02 + a1 * s12 + a2 * s22
+        for i in range(n):
+            g0, g1, g2 = G[i, 0], G[i, 1], G[i, 2]
+            a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
+            p0, p1, p2 = K[i, 3], K[i, 4], K[i, 5]
+            for j in range(i, n):
+                b0, b1, b2 = K[j, 0], K[j, 1], K[j, 2]
+                acc = 0.0
+                acc += g0 * b0 - a0 * K[j, 3] - p0 * b0
+                acc += g1 * b1 - a1 * K[j, 4] - p1 * b1
+                acc += g2 * b2 - a2 * K[j, 5] - p2 * b2
+                v = P[i, j] + acc
+                P[i, j] = v
+                P[j, i] = v
+        return
     for i in range(n):
         for s in range(k):
             acc = 0.0

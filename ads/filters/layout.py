@@ -14,7 +14,7 @@ Arrays of one run (a batch adds a leading run axis to each):
 ``PV`` (:data:`PARAMS`) floats: the tuning record, packed from :class:`ads.filters.FilterTuning`
        (:func:`ads.filters.core_params`) and re-packed whenever the tuning changes.
 ``M``  (:data:`MATS`, ``(n_mats, NP, NP)``) floats: the error-state covariance and the work
-       matrices of one step (transition, process noise, Jacobian, gain, prior, backup).
+       matrices of one step (transition, process noise, Jacobian, gain, scratch, backup).
 
 Error state (:data:`ERR`): the blocks in their canonical order. Only the *active* blocks (bits
 of ``XI[I_ACTIVE]``) are stored, packed in that order into the leading ``n x n`` of every
@@ -296,10 +296,10 @@ PARAMS = Layout("params", [
 
 # --- matrices ----------------------------------------------------------------------------------
 MATS = Layout("mats", [
-    ("P", 1), ("Pprior", 1), ("Pbak", 1), ("Phi", 1), ("Q", 1), ("T", 1), ("H", 1), ("K", 1),
+    ("P", 1), ("W", 1), ("Pbak", 1), ("Phi", 1), ("Q", 1), ("T", 1), ("H", 1), ("K", 1),
     ("S", 1), ("vec", 1),
 ])
-(M_P, M_PPRIOR, M_PBAK, M_PHI, M_Q, M_T, M_H, M_K, M_S, M_VEC) = (MATS.offset(f)
+(M_P, M_W, M_PBAK, M_PHI, M_Q, M_T, M_H, M_K, M_S, M_VEC) = (MATS.offset(f)
                                                                    for f in MATS.fields)
 # rows of M[M_VEC]
 V_Y, V_R, V_DX, V_KMASK, V_DELTA, V_XBAK = 0, 1, 2, 3, 4, 5
