@@ -131,6 +131,62 @@ def la_sandwich(M, XI):
             P[j, i] = v
 
 
+def _gain3(H, W, K, S, V, n):
+    """The rest of la_gain for three rows (every vector update, eq. (7) with no axis left out):
+    the same sums in the same order as the general loops, S in one pass over the columns and
+    every value kept in a local (all the matrices are views of one array: the compiler cannot
+    keep what it loaded across a store to it)."""
+    a_ = b_ = c_ = d_ = e_ = f_ = g_ = h_ = i_ = 0.0
+    for j in range(n):
+        w0, w1, w2 = W[0, j], W[1, j], W[2, j]
+        h = H[0, j]
+        if h != 0.0:
+            a_ += h * w0
+            b_ += h * w1
+            c_ += h * w2
+        h = H[1, j]
+        if h != 0.0:
+            d_ += h * w0
+            e_ += h * w1
+            f_ += h * w2
+        h = H[2, j]
+        if h != 0.0:
+            g_ += h * w0
+            h_ += h * w1
+            i_ += h * w2
+    a_ += V[V_R, 0]
+    e_ += V[V_R, 1]
+    i_ += V[V_R, 2]
+    b_ = d_ = 0.5 * (b_ + d_)
+    c_ = g_ = 0.5 * (c_ + g_)
+    f_ = h_ = 0.5 * (f_ + h_)
+    S[0, 0], S[0, 1], S[0, 2] = a_, b_, c_
+    S[1, 0], S[1, 1], S[1, 2] = d_, e_, f_
+    S[2, 0], S[2, 1], S[2, 2] = g_, h_, i_
+    A = e_ * i_ - f_ * h_
+    B = c_ * h_ - b_ * i_
+    C = b_ * f_ - c_ * e_
+    D = f_ * g_ - d_ * i_
+    E = a_ * i_ - c_ * g_
+    F = c_ * d_ - a_ * f_
+    G = d_ * h_ - e_ * g_
+    Hh = b_ * g_ - a_ * h_
+    I_ = a_ * e_ - b_ * d_
+    det = a_ * A + b_ * D + c_ * G
+    u00, u01, u02 = A / det, B / det, C / det
+    u10, u11, u12 = D / det, E / det, F / det
+    u20, u21, u22 = G / det, Hh / det, I_ / det
+    S[0, 3], S[0, 4], S[0, 5] = u00, u01, u02
+    S[1, 3], S[1, 4], S[1, 5] = u10, u11, u12
+    S[2, 3], S[2, 4], S[2, 5] = u20, u21, u22
+    for i in range(n):
+        km = V[V_KMASK, i]
+        p0, p1, p2 = K[i, 3], K[i, 4], K[i, 5]
+        K[i, 0] = (p0 * u00 + p1 * u10 + p2 * u20) * km
+        K[i, 1] = (p0 * u01 + p1 * u11 + p2 * u21) * km
+        K[i, 2] = (p0 * u02 + p1 * u12 + p2 * u22) * km
+
+
 def la_gain(M, XI, k):
     """Gain of the ``k`` rows of H (see la_numpy.la_gain); K, S and S^-1 kept in M."""
     P = M[M_P]
@@ -152,6 +208,9 @@ def la_gain(M, XI, k):
                     W[r, i] += h * P[j, i]
         for i in range(n):
             K[i, 3 + r] = W[r, i]
+    if k == 3:
+        _gain3(H, W, K, S, V, n)
+        return
     # S = H P H^T + R, symmetrised
     for r in range(k):
         for s in range(k):
@@ -299,13 +358,15 @@ def la_joseph(M, XI, k):
 
 
 def la_cov_finite(M, XI):
+    """Whether the leading n x n of P is finite (``x - x`` is 0 exactly when x is finite; an
+    and over the entries, which the compiler can vectorise, unlike a sum in order)."""
     P = M[M_P]
     n = XI[I_N]
-    acc = 0.0
+    ok = True
     for i in range(n):
         for j in range(n):
-            acc += P[i, j] * 0.0
-    return acc == 0.0      # 0 * x is NaN exactly when x is NaN or infinite
+            ok &= P[i, j] - P[i, j] == 0.0
+    return ok
 
 
 def la_copy_cov(M, dst, src, n):
