@@ -2,8 +2,12 @@
 
 Same contracts as :mod:`ads.filters.la_numpy`: every primitive works on the leading ``n x n``
 (``n = XI[I_N]``) of the ``NP x NP`` work matrices of ``M`` (:data:`ads.filters.layout.MATS`),
-in place; nothing allocates. The loops run over contiguous rows (``i, k, j`` order) so that the
-compiler can vectorise them, and skip the structural zeros of the transition and of H. Compiled together with :mod:`ads.filters.core` by
+in place; nothing allocates. They skip the structural zeros of the transition (whole 3 x 3
+blocks: the error state is made of 3-blocks) and of H, and keep in local variables what they
+reuse: every work matrix is a view of the one array ``M``, so the compiler must assume that a
+store to one may change another and cannot keep a loaded value across it. Every sum is taken in
+the order a plain loop over the column index takes it (the results do not depend on these
+choices). Compiled together with :mod:`ads.filters.core` by
 :mod:`ads.filters.backend`; as plain Python they are correct but slow (tests only).
 """
 
@@ -226,51 +230,25 @@ def la_gain(M, XI, k):
             v = 0.5 * (S[r, s] + S[s, r])
             S[r, s] = v
             S[s, r] = v
-    # S^-1 by the adjugate into S[:k, 3:3+k]
+    # S^-1 by the adjugate into S[:k, 3:3+k] (k = 3 is _gain3's)
     if k == 1:
         S[0, 3] = 1.0 / S[0, 0]
-    elif k == 2:
+    else:
         a_, b_, c_, d_ = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
         det = a_ * d_ - b_ * c_
         S[0, 3] = d_ / det
         S[0, 4] = -b_ / det
         S[1, 3] = -c_ / det
         S[1, 4] = a_ / det
-    else:
-        a_, b_, c_ = S[0, 0], S[0, 1], S[0, 2]
-        d_, e_, f_ = S[1, 0], S[1, 1], S[1, 2]
-        g_, h_, i_ = S[2, 0], S[2, 1], S[2, 2]
-        A = e_ * i_ - f_ * h_
-        B = c_ * h_ - b_ * i_
-        C = b_ * f_ - c_ * e_
-        D = f_ * g_ - d_ * i_
-        E = a_ * i_ - c_ * g_
-        F = c_ * d_ - a_ * f_
-        G = d_ * h_ - e_ * g_
-        Hh = b_ * g_ - a_ * h_
-        I_ = a_ * e_ - b_ * d_
-        det = a_ * A + b_ * D + c_ * G
-        S[0, 3] = A / det
-        S[0, 4] = B / det
-        S[0, 5] = C / det
-        S[1, 3] = D / det
-        S[1, 4] = E / det
-        S[1, 5] = F / det
-        S[2, 3] = G / det
-        S[2, 4] = Hh / det
-        S[2, 5] = I_ / det
     # K = P H^T S^-1 with the consider rows zeroed
     for i in range(n):
         km = V[V_KMASK, i]
         p0 = K[i, 3]
         p1 = K[i, 4] if k > 1 else 0.0
-        p2 = K[i, 5] if k > 2 else 0.0
         for s in range(k):
             v = p0 * S[0, 3 + s]
             if k > 1:
                 v += p1 * S[1, 3 + s]
-            if k > 2:
-                v += p2 * S[2, 3 + s]
             K[i, s] = v * km
 
 
