@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
-from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, MATS, V_DX,
-                                V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
+from ads.filters.layout import (I_N, I_POSMAGB, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC,
+                                MATS, V_DX, V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
 
 __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_nis",
            "la_solve_dx", "la_dx", "la_joseph", "la_cov_finite", "la_copy_cov", "la_save",
@@ -43,8 +43,22 @@ def _views(M, n):
             "PHt": [M[M_K][:n, 3:3 + k] for k in range(4)],
             "S": [M[M_S][:k, :k] for k in range(4)], "Si": [M[M_S][:k, 3:3 + k] for k in range(4)],
             "y": [V[V_Y, :k] for k in range(4)], "r": [V[V_R, :k] for k in range(4)],
-            "eye": np.eye(n),
+            "eye": np.eye(n), "Ht": [M[M_H][:k, :n].T for k in range(4)],
         }
+        # stacked scratch for the sandwich, [Phi P | Q] @ [Phi | I]^T (one product adds Q),
+        # and for the Joseph update, [G | P] @ [K | I / 2]^T (a product and the halving)
+        ws = np.zeros((n, 2 * n))
+        bs = np.zeros((2 * n, n))
+        bs[n:] = np.eye(n)
+        v["ws"], v["ws_T"], v["ws_Q"] = ws, ws[:, :n], ws[:, n:]
+        v["bs"], v["bs_PhiT"] = bs, bs[:n]
+        for k in range(1, 4):
+            wj = np.zeros((n, k + n))
+            bj = np.zeros((k + n, n))
+            bj[k:] = 0.5 * np.eye(n)
+            v[("wj", k)], v[("wj_G", k)], v[("wj_P", k)] = wj, wj[:, :k], wj[:, k:]
+            v[("bj", k)], v[("bj_Kt", k)] = bj, bj[:k]
+            v[("y2", k)] = np.zeros((n, n))
         for i in range(len(MATS.fields)):
             v[i] = M[i][:n, :n]
     return v
@@ -66,29 +80,32 @@ def la_zero_rows(M, which, k, XI):
 
 
 def la_sandwich(M, XI):
-    """``P <- Phi P Phi^T + Q`` (consider rows: Phi = I, Q = 0, so C <- Phi C). Symmetric to
-    rounding; the measurement update that follows symmetrises (the compiled path mirrors the
-    upper triangle instead: the two agree to 1e-16 relative)."""
+    """``P <- Phi P Phi^T + Q`` as ``[Phi P | Q] [Phi | I]^T`` (two products; consider rows:
+    Phi = I, Q = 0). Symmetric to rounding; the measurement update that follows symmetrises
+    exactly (the compiled path mirrors the upper triangle instead: the two agree to 1e-16
+    relative)."""
     v = _views(M, XI[I_N])
-    P, Phi, T = v["P"], v["Phi"], v["T"]
-    _matmul(Phi, P, out=T)
-    _matmul(T, Phi.T, out=P)
-    P += v["Q"]
+    Phi = v["Phi"]
+    _matmul(Phi, v["P"], out=v["ws_T"])
+    v["ws_Q"][...] = v["Q"]
+    v["bs_PhiT"][...] = Phi.T
+    _matmul(v["ws"], v["bs"], out=v["P"])
 
 
-def _inv(S, k):
-    """Inverse of a small SPD matrix by its adjugate (k <= 3; equations.spd_inverse); NaNs when
-    singular (the NIS is then NaN and the sample is gated out)."""
+def _adjugate(S, k):
+    """Inverse of a small SPD matrix (nested lists, k <= 3) by its adjugate, as nested lists;
+    NaNs when singular (the NIS is then NaN and the sample is gated out)."""
+    nan = math.nan
     if k == 1:
-        v = float(S[0, 0])
-        return np.array(((1.0 / v if v != 0.0 else math.nan,),))
+        a = S[0][0]
+        return [[1.0 / a if a != 0.0 else nan]]
     if k == 2:
-        (a, b), (c, d) = S.tolist()
+        (a, b), (c, d) = S
         det = a * d - b * c
         if det == 0.0:
-            return np.full((2, 2), math.nan)
-        return np.array(((d / det, -b / det), (-c / det, a / det)))
-    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+            return [[nan, nan], [nan, nan]]
+        return [[d / det, -b / det], [-c / det, a / det]]
+    (a, b, c), (d, e, f), (g, h, i) = S
     A = e * i - f * h
     B = c * h - b * i
     C = b * f - c * e
@@ -100,35 +117,40 @@ def _inv(S, k):
     I_ = a * e - b * d
     det = a * A + b * D + c * G
     if det == 0.0:
-        return np.full((3, 3), math.nan)
-    return np.array(((A / det, B / det, C / det), (D / det, E / det, F / det),
-                     (G / det, Hh / det, I_ / det)))
+        return [[nan] * 3 for _ in range(3)]
+    return [[A / det, B / det, C / det], [D / det, E / det, F / det],
+            [G / det, Hh / det, I_ / det]]
 
 
 def la_gain(M, XI, k):
     """Gain of the ``k`` rows in ``M[M_H]`` with ``R = diag(vec[V_R, :k])`` from P:
-    ``S = H P H^T + R``, ``K = P H^T S^-1`` with the consider rows (kmask 0) set to zero.
-    Keeps K in ``M[M_K][:, :k]`` and P H^T in ``M[M_K][:, 3:3+k]``, S and S^-1 in
-    ``M[M_S][:k, :k]`` / ``[:k, 3:3+k]``."""
+    ``S = H P H^T + R`` (symmetrised), ``K = P H^T S^-1`` with the consider rows (kmask 0) set
+    to zero. Keeps K in ``M[M_K][:, :k]`` and P H^T in ``M[M_K][:, 3:3+k]``; S and S^-1 (as
+    lists) and ``S / 2`` (an array) in the view cache (la_nis, la_joseph)."""
     v = _views(M, XI[I_N])
-    H = v["H"][k]
     PHt = v["PHt"][k]
-    _matmul(v["P"], H.T, out=PHt)
-    S = _matmul(H, PHt)
-    S.flat[::k + 1] += v["r"][k]
-    Si = _inv(S, k)
+    _matmul(v["P"], v["Ht"][k], out=PHt)
+    S = _matmul(v["H"][k], PHt).tolist()
+    r = v["r"][k].tolist()
+    for i in range(k):
+        S[i][i] += r[i]
+        for j in range(i):
+            S[i][j] = S[j][i] = 0.5 * (S[i][j] + S[j][i])
+    Si = _adjugate(S, k)
     c = M[_CACHE]
-    c["S"] = S          # the last gain's S and S^-1, by reference (la_nis, la_joseph)
     c["Si"] = Si
+    both = np.array([Si[i] + [0.5 * x for x in S[i]] for i in range(k)])   # [S^-1 | S / 2]
+    c["Sh"] = both[:, k:]
     K = v["K"][k]
-    _matmul(PHt, Si, out=K)
-    K *= v["kmask"]
+    _matmul(PHt, both[:, :k], out=K)
+    if XI[I_POSMAGB] >= 0:
+        K *= v["kmask"]          # the consider rows (1.0 elsewhere: the rest unchanged)
 
 
 def la_nis(M, k):
     """``y^T S^-1 y`` of the rows of the last gain."""
-    y = M[M_VEC][V_Y, :k].tolist()
-    Si = M[_CACHE]["Si"].tolist()
+    y = M[M_VEC][V_Y].tolist()
+    Si = M[_CACHE]["Si"]
     acc = 0.0
     for r in range(k):
         row = 0.0
@@ -145,27 +167,30 @@ def la_solve_dx(M, XI, k, D):
     v = _views(M, XI[I_N])
     v["dx_tail"][...] = 0.0
     _matmul(v["K"][k], v["y"][k], out=v["dx"])
-    return M[M_VEC][V_DX].tolist()
+    return D.tolist()
 
 
 def la_dx(M, D):
-    """The correction in ``vec[V_DX]`` (``D``, that row), indexable."""
+    """The correction in ``vec[V_DX]``, indexable (``D``: what la_solve_dx returned)."""
     return M[M_VEC][V_DX].tolist()
 
 
 def la_joseph(M, XI, k):
     """The Joseph update of the last gain, expanded (la_loops.la_joseph):
-    ``P <- P - K (P H^T)^T - (P H^T) K^T + (K S) K^T``, symmetrised."""
+    ``P <- P - K (P H^T)^T - (P H^T) K^T + (K S) K^T``, exactly symmetric: with
+    ``G = K S / 2 - P H^T`` and ``Y = P / 2 + G K^T`` (one product of stacked blocks), the
+    update is ``Y + Y^T``."""
     v = _views(M, XI[I_N])
     K = v["K"][k]
-    G = _matmul(K, M[_CACHE]["S"])
+    G = v[("wj_G", k)]
+    _matmul(K, M[_CACHE]["Sh"], out=G)
     G -= v["PHt"][k]
-    G -= v["PHt"][k]
-    A = _matmul(G, K.T)           # sym(A) = (K S) K^T - K (P H^T)^T - (P H^T) K^T
     P = v["P"]
-    P += A
-    P += P.T                      # 2 sym(P + A) (numpy buffers the overlapping transpose)
-    P *= 0.5
+    v[("wj_P", k)][...] = P
+    v[("bj_Kt", k)][...] = K.T
+    Y = v[("y2", k)]
+    _matmul(v[("wj", k)], v[("bj", k)], out=Y)
+    np.add(Y, Y.T, out=P)
 
 
 def la_cov_finite(M, XI):
