@@ -197,12 +197,11 @@ def attitude_error_angle(q_true: np.ndarray, q_est: np.ndarray) -> np.ndarray:
     """Rotation angle (rad, in ``[0, pi]``) of ``q_true* (x) q_est``: the error reported to people.
 
     The product is written out (the same arithmetic as ``quat_mul(quat_conj(q_true), q_est)``
-    and ``np.linalg.norm``, bit for bit) without stacking it into a new array: the study calls
-    this on every row of every run."""
-    q_true = np.asarray(q_true, dtype=float)
-    q_est = np.asarray(q_est, dtype=float)
-    pw, px, py, pz = q_true[..., 0], -q_true[..., 1], -q_true[..., 2], -q_true[..., 3]
-    qw, qx, qy, qz = q_est[..., 0], q_est[..., 1], q_est[..., 2], q_est[..., 3]
+    and ``np.linalg.norm``, bit for bit) on contiguous components, without stacking it into a
+    new array: the study calls this on every row of every run, with ``q_est`` a strided view."""
+    pw, px, py, pz = np.ascontiguousarray(np.moveaxis(np.asarray(q_true, dtype=float), -1, 0))
+    qw, qx, qy, qz = np.ascontiguousarray(np.moveaxis(np.asarray(q_est, dtype=float), -1, 0))
+    px, py, pz = -px, -py, -pz
     w = np.abs(pw * qw - px * qx - py * qy - pz * qz)
     x = pw * qx + px * qw + py * qz - pz * qy
     y = pw * qy - px * qz + py * qw + pz * qx

@@ -16,6 +16,7 @@ the study's results; the sweep of docs/filters.md shows the sensitivity.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -221,10 +222,12 @@ class FilterTuning:
         return replace(t, **overrides) if overrides else t
 
 
+@functools.lru_cache(maxsize=256)
 def chi2_quantile(p: float, dof: int) -> float:
     """Quantile of the chi-square distribution (integer ``dof``), by bisection on its CDF.
 
-    Pure Python (the flight side has no SciPy); accurate to 1e-10 in x.
+    Pure Python (the flight side has no SciPy); accurate to 1e-10 in x. Cached: every tuning
+    packed asks for the same three gates (a millisecond each).
     """
     def cdf(x: float) -> float:
         # Regularised lower incomplete gamma P(dof/2, x/2) by its series (converges for all x).
