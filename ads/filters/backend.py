@@ -135,11 +135,16 @@ def _compiled_backend() -> Backend:
     # functions only called from compiled code need no Python or C wrapper (a sixth less to
     # compile)
     jit_inner = numba.njit(**opts, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+    # la_loops.INLINE: helpers inlined into their callers before typing, so that a call with a
+    # constant dimension compiles to loops with fixed bounds
+    jit_inline = numba.njit(**opts, inline="always", no_cpython_wrapper=True,
+                            no_cfunc_wrapper=True)
     g_la = dict(vars(la_loops))
     for name in _core_function_names(la_loops):
         f = getattr(la_loops, name)
-        g_la[name] = _unliteral_calls(jit_inner(types.FunctionType(f.__code__, g_la, name,
-                                                                   f.__defaults__)))
+        j = jit_inline if name in la_loops.INLINE else jit_inner
+        g_la[name] = _unliteral_calls(j(types.FunctionType(f.__code__, g_la, name,
+                                                           f.__defaults__)))
     g = dict(vars(core))
     for name in la_loops.__all__:
         g[name] = g_la[name]

@@ -22,6 +22,10 @@ __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "
            "la_solve_dx", "la_dx", "la_joseph", "la_cov_finite", "la_copy_cov", "la_save",
            "la_restore"]
 
+#: helpers compiled with ``inline="always"`` (ads.filters.backend): each call with a constant n
+#: becomes its own copy with fixed loop bounds
+INLINE = ("_sandwich_n", "_joseph3")
+
 
 def la_zero(M, which, m):
     A = M[which]
@@ -66,11 +70,27 @@ def la_sandwich(M, XI):
     symmetric, so T^T = P Phi^T), Q added symmetrised and the upper triangle mirrored (exactly
     symmetric). A zero block of Phi is skipped; within a block every product is summed in the
     order of the column index, as a plain loop would."""
+    n = XI[I_N]
+    # one copy of the loops per dimension that occurs: fixed trip counts let the compiler
+    # unroll them (a third faster at n = 9)
+    if n == 9:
+        _sandwich_n(M, 9)
+    elif n == 6:
+        _sandwich_n(M, 6)
+    elif n == 12:
+        _sandwich_n(M, 12)
+    elif n == 15:
+        _sandwich_n(M, 15)
+    else:
+        _sandwich_n(M, n)
+
+
+def _sandwich_n(M, n):
+    """la_sandwich on the leading n x n (compiled inline: see INLINE)."""
     P = M[M_P]
     Phi = M[M_PHI]
     Q = M[M_Q]
     T = M[M_T]
-    n = XI[I_N]
     nb = n // 3
     nz = 0                              # bit I * 5 + K: block (I, K) of Phi is not zero
     for bi in range(nb):
@@ -283,6 +303,33 @@ def la_dx(M, D):
     return D        # D is the V_DX row already (la_numpy.la_dx)
 
 
+def _joseph3(P, K, S, G, n):
+    """la_joseph's three-row case on the leading n x n (compiled inline: see INLINE)."""
+    # the usual case (every vector update, eq. (7) with no axis left out), unrolled with the
+    # same order of operations as la_joseph's general loops
+    s00, s01, s02 = S[0, 0], S[0, 1], S[0, 2]
+    s10, s11, s12 = S[1, 0], S[1, 1], S[1, 2]
+    s20, s21, s22 = S[2, 0], S[2, 1], S[2, 2]
+    for i in range(n):
+        a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
+        G[i, 0] = a0 * s00 + a1 * s10 + a2 * s20
+        G[i, 1] = a0 * s01 + a1 * s11 + a2 * s21
+        G[i, 2] = a0 * s02 + a1 * s12 + a2 * s22
+    for i in range(n):
+        g0, g1, g2 = G[i, 0], G[i, 1], G[i, 2]
+        a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
+        p0, p1, p2 = K[i, 3], K[i, 4], K[i, 5]
+        for j in range(i, n):
+            b0, b1, b2 = K[j, 0], K[j, 1], K[j, 2]
+            acc = 0.0
+            acc += g0 * b0 - a0 * K[j, 3] - p0 * b0
+            acc += g1 * b1 - a1 * K[j, 4] - p1 * b1
+            acc += g2 * b2 - a2 * K[j, 5] - p2 * b2
+            v = P[i, j] + acc
+            P[i, j] = v
+            P[j, i] = v
+
+
 def la_joseph(M, XI, k):
     """The Joseph update ``(I - K H) P (I - K H)^T + K R K^T`` of the last gain, expanded:
     ``P - K (P H^T)^T - (P H^T) K^T + (K S) K^T`` with ``S = H P H^T + R`` (the same matrix for
@@ -295,29 +342,16 @@ def la_joseph(M, XI, k):
     G = M[M_T]
     n = XI[I_N]
     if k == 3:
-        # the usual case (every vector update, eq. (7) with no axis left out), unrolled with the
-        # same order of operations as the general loops below
-        s00, s01, s02 = S[0, 0], S[0, 1], S[0, 2]
-        s10, s11, s12 = S[1, 0], S[1, 1], S[1, 2]
-        s20, s21, s22 = S[2, 0], S[2, 1], S[2, 2]
-        for i in range(n):
-            a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
-            G[i, 0] = a0 * s00 + a1 * s10 + a2 * s20
-            G[i, 1] = a0 * s01 + a1 * s11 + a2 * s21
-            G[i, 2] = a0 * s02 + a1 * s12 + a2 * s22
-        for i in range(n):
-            g0, g1, g2 = G[i, 0], G[i, 1], G[i, 2]
-            a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
-            p0, p1, p2 = K[i, 3], K[i, 4], K[i, 5]
-            for j in range(i, n):
-                b0, b1, b2 = K[j, 0], K[j, 1], K[j, 2]
-                acc = 0.0
-                acc += g0 * b0 - a0 * K[j, 3] - p0 * b0
-                acc += g1 * b1 - a1 * K[j, 4] - p1 * b1
-                acc += g2 * b2 - a2 * K[j, 5] - p2 * b2
-                v = P[i, j] + acc
-                P[i, j] = v
-                P[j, i] = v
+        if n == 9:
+            _joseph3(P, K, S, G, 9)
+        elif n == 6:
+            _joseph3(P, K, S, G, 6)
+        elif n == 12:
+            _joseph3(P, K, S, G, 12)
+        elif n == 15:
+            _joseph3(P, K, S, G, 15)
+        else:
+            _joseph3(P, K, S, G, n)
         return
     for i in range(n):
         for s in range(k):
