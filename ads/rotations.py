@@ -194,11 +194,19 @@ def quat_from_small_angle(dtheta: np.ndarray) -> np.ndarray:
 
 
 def attitude_error_angle(q_true: np.ndarray, q_est: np.ndarray) -> np.ndarray:
-    """Rotation angle (rad, in ``[0, pi]``) of ``q_true* (x) q_est``: the error reported to people."""
-    dq = quat_mul(quat_conj(q_true), q_est)
-    w = np.abs(dq[..., 0])
-    v = np.linalg.norm(dq[..., 1:], axis=-1)
-    return 2.0 * np.arctan2(v, w)
+    """Rotation angle (rad, in ``[0, pi]``) of ``q_true* (x) q_est``: the error reported to people.
+
+    The product is written out (the same arithmetic as ``quat_mul(quat_conj(q_true), q_est)``
+    and ``np.linalg.norm``, bit for bit) on contiguous components, without stacking it into a
+    new array: the study calls this on every row of every run, with ``q_est`` a strided view."""
+    pw, px, py, pz = np.ascontiguousarray(np.moveaxis(np.asarray(q_true, dtype=float), -1, 0))
+    qw, qx, qy, qz = np.ascontiguousarray(np.moveaxis(np.asarray(q_est, dtype=float), -1, 0))
+    px, py, pz = -px, -py, -pz
+    w = np.abs(pw * qw - px * qx - py * qy - pz * qz)
+    x = pw * qx + px * qw + py * qz - pz * qy
+    y = pw * qy - px * qz + py * qw + pz * qx
+    z = pw * qz + px * qy - py * qx + pz * qw
+    return 2.0 * np.arctan2(np.sqrt(x * x + y * y + z * z), w)
 
 
 def small_angle_error(q_true: np.ndarray, q_est: np.ndarray) -> np.ndarray:

@@ -2,8 +2,12 @@
 
 Same contracts as :mod:`ads.filters.la_numpy`: every primitive works on the leading ``n x n``
 (``n = XI[I_N]``) of the ``NP x NP`` work matrices of ``M`` (:data:`ads.filters.layout.MATS`),
-in place; nothing allocates. The loops run over contiguous rows (``i, k, j`` order) so that the
-compiler can vectorise them, and skip the structural zeros of the transition and of H. Compiled together with :mod:`ads.filters.core` by
+in place; nothing allocates. They skip the structural zeros of the transition (whole 3 x 3
+blocks: the error state is made of 3-blocks) and of H, and keep in local variables what they
+reuse: every work matrix is a view of the one array ``M``, so the compiler must assume that a
+store to one may change another and cannot keep a loaded value across it. Every sum is taken in
+the order a plain loop over the column index takes it (the results do not depend on these
+choices). Compiled together with :mod:`ads.filters.core` by
 :mod:`ads.filters.backend`; as plain Python they are correct but slow (tests only).
 """
 
@@ -11,12 +15,16 @@ from __future__ import annotations
 
 import math
 
-from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, NP, V_DX,
+from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, M_W, NP, V_DX,
                                 V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
 
 __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_nis",
            "la_solve_dx", "la_dx", "la_joseph", "la_cov_finite", "la_copy_cov", "la_save",
            "la_restore"]
+
+#: helpers compiled with ``inline="always"`` (ads.filters.backend): each call with a constant n
+#: becomes its own copy with fixed loop bounds
+INLINE = ("_sandwich_n", "_joseph3")
 
 
 def la_zero(M, which, m):
@@ -57,24 +65,150 @@ def _mul_sparse_left(A, B, C, n):
 
 
 def la_sandwich(M, XI):
-    """``P <- Phi P Phi^T + Q``: T = Phi P, then P = Phi T^T (symmetric: the upper triangle is
-    computed and mirrored; Q symmetrised). The zeros of Phi are skipped."""
+    """``P <- Phi P Phi^T + Q`` in 3 x 3 blocks (the error state is made of 3-blocks, and most
+    blocks of Phi are zero): T = Phi P by block rows, then the upper blocks of Phi T^T (P is
+    symmetric, so T^T = P Phi^T), Q added symmetrised and the upper triangle mirrored (exactly
+    symmetric). A zero block of Phi is skipped; within a block every product is summed in the
+    order of the column index, as a plain loop would."""
+    n = XI[I_N]
+    # one copy of the loops per dimension that occurs: fixed trip counts let the compiler
+    # unroll them (a third faster at n = 9)
+    if n == 9:
+        _sandwich_n(M, 9)
+    elif n == 6:
+        _sandwich_n(M, 6)
+    elif n == 12:
+        _sandwich_n(M, 12)
+    elif n == 15:
+        _sandwich_n(M, 15)
+    else:
+        _sandwich_n(M, n)
+
+
+def _sandwich_n(M, n):
+    """la_sandwich on the leading n x n (compiled inline: see INLINE)."""
     P = M[M_P]
     Phi = M[M_PHI]
     Q = M[M_Q]
     T = M[M_T]
-    n = XI[I_N]
-    _mul_sparse_left(Phi, P, T, n)
+    nb = n // 3
+    nz = 0                              # bit I * 5 + K: block (I, K) of Phi is not zero
+    for bi in range(nb):
+        r = 3 * bi
+        for i in range(3):
+            for j in range(n):
+                T[r + i, j] = 0.0
+        for bk in range(nb):
+            c = 3 * bk
+            a00, a01, a02 = Phi[r, c], Phi[r, c + 1], Phi[r, c + 2]
+            a10, a11, a12 = Phi[r + 1, c], Phi[r + 1, c + 1], Phi[r + 1, c + 2]
+            a20, a21, a22 = Phi[r + 2, c], Phi[r + 2, c + 1], Phi[r + 2, c + 2]
+            if a00 == 0.0 and a01 == 0.0 and a02 == 0.0 and a10 == 0.0 and a11 == 0.0 \
+                    and a12 == 0.0 and a20 == 0.0 and a21 == 0.0 and a22 == 0.0:
+                continue
+            nz |= 1 << (bi * 5 + bk)
+            for j in range(n):
+                b0, b1, b2 = P[c, j], P[c + 1, j], P[c + 2, j]
+                t = T[r, j]
+                t += a00 * b0
+                t += a01 * b1
+                t += a02 * b2
+                T[r, j] = t
+                t = T[r + 1, j]
+                t += a10 * b0
+                t += a11 * b1
+                t += a12 * b2
+                T[r + 1, j] = t
+                t = T[r + 2, j]
+                t += a20 * b0
+                t += a21 * b1
+                t += a22 * b2
+                T[r + 2, j] = t
+    for bi in range(nb):
+        r = 3 * bi
+        for bj in range(bi, nb):
+            c = 3 * bj
+            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
+            for bk in range(nb):
+                if not (nz >> (bi * 5 + bk)) & 1:
+                    continue
+                o = 3 * bk
+                for k in range(o, o + 3):
+                    a0, a1, a2 = Phi[r, k], Phi[r + 1, k], Phi[r + 2, k]
+                    t0, t1, t2 = T[c, k], T[c + 1, k], T[c + 2, k]
+                    s00 += a0 * t0
+                    s01 += a0 * t1
+                    s02 += a0 * t2
+                    s10 += a1 * t0
+                    s11 += a1 * t1
+                    s12 += a1 * t2
+                    s20 += a2 * t0
+                    s21 += a2 * t1
+                    s22 += a2 * t2
+            P[r, c], P[r, c + 1], P[r, c + 2] = s00, s01, s02
+            P[r + 1, c], P[r + 1, c + 1], P[r + 1, c + 2] = s10, s11, s12
+            P[r + 2, c], P[r + 2, c + 1], P[r + 2, c + 2] = s20, s21, s22
     for i in range(n):
         for j in range(i, n):
-            acc = 0.0
-            for k in range(n):
-                f = Phi[i, k]
-                if f != 0.0:
-                    acc += f * T[j, k]
-            v = acc + 0.5 * (Q[i, j] + Q[j, i])
+            v = P[i, j] + 0.5 * (Q[i, j] + Q[j, i])
             P[i, j] = v
             P[j, i] = v
+
+
+def _gain3(H, W, K, S, V, n):
+    """The rest of la_gain for three rows (every vector update, eq. (7) with no axis left out):
+    the same sums in the same order as the general loops, S in one pass over the columns and
+    every value kept in a local (all the matrices are views of one array: the compiler cannot
+    keep what it loaded across a store to it)."""
+    a_ = b_ = c_ = d_ = e_ = f_ = g_ = h_ = i_ = 0.0
+    for j in range(n):
+        w0, w1, w2 = W[0, j], W[1, j], W[2, j]
+        h = H[0, j]
+        if h != 0.0:
+            a_ += h * w0
+            b_ += h * w1
+            c_ += h * w2
+        h = H[1, j]
+        if h != 0.0:
+            d_ += h * w0
+            e_ += h * w1
+            f_ += h * w2
+        h = H[2, j]
+        if h != 0.0:
+            g_ += h * w0
+            h_ += h * w1
+            i_ += h * w2
+    a_ += V[V_R, 0]
+    e_ += V[V_R, 1]
+    i_ += V[V_R, 2]
+    b_ = d_ = 0.5 * (b_ + d_)
+    c_ = g_ = 0.5 * (c_ + g_)
+    f_ = h_ = 0.5 * (f_ + h_)
+    S[0, 0], S[0, 1], S[0, 2] = a_, b_, c_
+    S[1, 0], S[1, 1], S[1, 2] = d_, e_, f_
+    S[2, 0], S[2, 1], S[2, 2] = g_, h_, i_
+    A = e_ * i_ - f_ * h_
+    B = c_ * h_ - b_ * i_
+    C = b_ * f_ - c_ * e_
+    D = f_ * g_ - d_ * i_
+    E = a_ * i_ - c_ * g_
+    F = c_ * d_ - a_ * f_
+    G = d_ * h_ - e_ * g_
+    Hh = b_ * g_ - a_ * h_
+    I_ = a_ * e_ - b_ * d_
+    det = a_ * A + b_ * D + c_ * G
+    u00, u01, u02 = A / det, B / det, C / det
+    u10, u11, u12 = D / det, E / det, F / det
+    u20, u21, u22 = G / det, Hh / det, I_ / det
+    S[0, 3], S[0, 4], S[0, 5] = u00, u01, u02
+    S[1, 3], S[1, 4], S[1, 5] = u10, u11, u12
+    S[2, 3], S[2, 4], S[2, 5] = u20, u21, u22
+    for i in range(n):
+        km = V[V_KMASK, i]
+        p0, p1, p2 = K[i, 3], K[i, 4], K[i, 5]
+        K[i, 0] = (p0 * u00 + p1 * u10 + p2 * u20) * km
+        K[i, 1] = (p0 * u01 + p1 * u11 + p2 * u21) * km
+        K[i, 2] = (p0 * u02 + p1 * u12 + p2 * u22) * km
 
 
 def la_gain(M, XI, k):
@@ -85,16 +219,22 @@ def la_gain(M, XI, k):
     S = M[M_S]
     V = M[M_VEC]
     n = XI[I_N]
-    # P H^T into K[:, 3:3+k] (kept for the Joseph update): sum_j P[i, j] H[r, j], zeros skipped
-    for i in range(n):
-        for r in range(k):
-            K[i, 3 + r] = 0.0
+    # H P (= (P H^T)^T, P symmetric) by rows into the scratch W, zeros of H skipped, then P H^T
+    # into K[:, 3:3+k] (kept for the Joseph update)
+    W = M[M_W]
     for r in range(k):
+        for i in range(n):
+            W[r, i] = 0.0
         for j in range(n):
             h = H[r, j]
             if h != 0.0:
                 for i in range(n):
-                    K[i, 3 + r] += P[i, j] * h
+                    W[r, i] += h * P[j, i]
+        for i in range(n):
+            K[i, 3 + r] = W[r, i]
+    if k == 3:
+        _gain3(H, W, K, S, V, n)
+        return
     # S = H P H^T + R, symmetrised
     for r in range(k):
         for s in range(k):
@@ -102,7 +242,7 @@ def la_gain(M, XI, k):
             for j in range(n):
                 h = H[r, j]
                 if h != 0.0:
-                    acc += h * K[j, 3 + s]
+                    acc += h * W[s, j]
             S[r, s] = acc
         S[r, r] += V[V_R, r]
     for r in range(k):
@@ -110,51 +250,25 @@ def la_gain(M, XI, k):
             v = 0.5 * (S[r, s] + S[s, r])
             S[r, s] = v
             S[s, r] = v
-    # S^-1 by the adjugate into S[:k, 3:3+k]
+    # S^-1 by the adjugate into S[:k, 3:3+k] (k = 3 is _gain3's)
     if k == 1:
         S[0, 3] = 1.0 / S[0, 0]
-    elif k == 2:
+    else:
         a_, b_, c_, d_ = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
         det = a_ * d_ - b_ * c_
         S[0, 3] = d_ / det
         S[0, 4] = -b_ / det
         S[1, 3] = -c_ / det
         S[1, 4] = a_ / det
-    else:
-        a_, b_, c_ = S[0, 0], S[0, 1], S[0, 2]
-        d_, e_, f_ = S[1, 0], S[1, 1], S[1, 2]
-        g_, h_, i_ = S[2, 0], S[2, 1], S[2, 2]
-        A = e_ * i_ - f_ * h_
-        B = c_ * h_ - b_ * i_
-        C = b_ * f_ - c_ * e_
-        D = f_ * g_ - d_ * i_
-        E = a_ * i_ - c_ * g_
-        F = c_ * d_ - a_ * f_
-        G = d_ * h_ - e_ * g_
-        Hh = b_ * g_ - a_ * h_
-        I_ = a_ * e_ - b_ * d_
-        det = a_ * A + b_ * D + c_ * G
-        S[0, 3] = A / det
-        S[0, 4] = B / det
-        S[0, 5] = C / det
-        S[1, 3] = D / det
-        S[1, 4] = E / det
-        S[1, 5] = F / det
-        S[2, 3] = G / det
-        S[2, 4] = Hh / det
-        S[2, 5] = I_ / det
     # K = P H^T S^-1 with the consider rows zeroed
     for i in range(n):
         km = V[V_KMASK, i]
         p0 = K[i, 3]
         p1 = K[i, 4] if k > 1 else 0.0
-        p2 = K[i, 5] if k > 2 else 0.0
         for s in range(k):
             v = p0 * S[0, 3 + s]
             if k > 1:
                 v += p1 * S[1, 3 + s]
-            if k > 2:
-                v += p2 * S[2, 3 + s]
             K[i, s] = v * km
 
 
@@ -170,7 +284,8 @@ def la_nis(M, k):
     return acc
 
 
-def la_solve_dx(M, XI, k):
+def la_solve_dx(M, XI, k, D):
+    """``dx = K y`` into ``D`` (the V_DX row of ``vec``), returned."""
     V = M[M_VEC]
     K = M[M_K]
     n = XI[I_N]
@@ -181,11 +296,38 @@ def la_solve_dx(M, XI, k):
         V[V_DX, i] = acc
     for i in range(n, NP):
         V[V_DX, i] = 0.0
-    return V[V_DX]
+    return D
 
 
-def la_dx(M):
-    return M[M_VEC][V_DX]
+def la_dx(M, D):
+    return D        # D is the V_DX row already (la_numpy.la_dx)
+
+
+def _joseph3(P, K, S, G, n):
+    """la_joseph's three-row case on the leading n x n (compiled inline: see INLINE)."""
+    # the usual case (every vector update, eq. (7) with no axis left out), unrolled with the
+    # same order of operations as la_joseph's general loops
+    s00, s01, s02 = S[0, 0], S[0, 1], S[0, 2]
+    s10, s11, s12 = S[1, 0], S[1, 1], S[1, 2]
+    s20, s21, s22 = S[2, 0], S[2, 1], S[2, 2]
+    for i in range(n):
+        a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
+        G[i, 0] = a0 * s00 + a1 * s10 + a2 * s20
+        G[i, 1] = a0 * s01 + a1 * s11 + a2 * s21
+        G[i, 2] = a0 * s02 + a1 * s12 + a2 * s22
+    for i in range(n):
+        g0, g1, g2 = G[i, 0], G[i, 1], G[i, 2]
+        a0, a1, a2 = K[i, 0], K[i, 1], K[i, 2]
+        p0, p1, p2 = K[i, 3], K[i, 4], K[i, 5]
+        for j in range(i, n):
+            b0, b1, b2 = K[j, 0], K[j, 1], K[j, 2]
+            acc = 0.0
+            acc += g0 * b0 - a0 * K[j, 3] - p0 * b0
+            acc += g1 * b1 - a1 * K[j, 4] - p1 * b1
+            acc += g2 * b2 - a2 * K[j, 5] - p2 * b2
+            v = P[i, j] + acc
+            P[i, j] = v
+            P[j, i] = v
 
 
 def la_joseph(M, XI, k):
@@ -199,6 +341,18 @@ def la_joseph(M, XI, k):
     S = M[M_S]
     G = M[M_T]
     n = XI[I_N]
+    if k == 3:
+        if n == 9:
+            _joseph3(P, K, S, G, 9)
+        elif n == 6:
+            _joseph3(P, K, S, G, 6)
+        elif n == 12:
+            _joseph3(P, K, S, G, 12)
+        elif n == 15:
+            _joseph3(P, K, S, G, 15)
+        else:
+            _joseph3(P, K, S, G, n)
+        return
     for i in range(n):
         for s in range(k):
             acc = 0.0
@@ -216,13 +370,15 @@ def la_joseph(M, XI, k):
 
 
 def la_cov_finite(M, XI):
+    """Whether the leading n x n of P is finite (``x - x`` is 0 exactly when x is finite; an
+    and over the entries, which the compiler can vectorise, unlike a sum in order)."""
     P = M[M_P]
     n = XI[I_N]
-    acc = 0.0
+    ok = True
     for i in range(n):
         for j in range(n):
-            acc += P[i, j] * 0.0
-    return acc == 0.0      # 0 * x is NaN exactly when x is NaN or infinite
+            ok &= P[i, j] - P[i, j] == 0.0
+    return ok
 
 
 def la_copy_cov(M, dst, src, n):
