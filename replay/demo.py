@@ -19,6 +19,7 @@ Each run replaces the previous demo's files in its directory (``pass.tlog``, ``p
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 import shutil
@@ -276,8 +277,16 @@ def analyse(out: Path, files: dict, fly: Child, *, seed: int, replay_q_dy, scena
     from ground.alarms import AlarmTable
 
     alarm_table = AlarmTable.from_file(ALARMS)
-    tl = replay_tlog(files["tlog"], rrd=out / "replay_tlog.rrd",
-                     link_timeout_s=GROUND_LINK_TIMEOUT_S, alarms=alarm_table)
+    # the live ground told its alarms in logs/ground.log; the replay's, the same ones, are
+    # counted in the summary, not printed again line by line
+    glog = logging.getLogger("ground")
+    level = glog.level
+    glog.setLevel(logging.ERROR)
+    try:
+        tl = replay_tlog(files["tlog"], rrd=out / "replay_tlog.rrd",
+                         link_timeout_s=GROUND_LINK_TIMEOUT_S, alarms=alarm_table)
+    finally:
+        glog.setLevel(level)
     files["replay_tlog_rrd"] = out / "replay_tlog.rrd"
     live = readers.rrd_entities(files["rrd"])
     again = readers.rrd_entities(files["replay_tlog_rrd"])

@@ -58,11 +58,13 @@ def events(pipe):
             if e.rule.startswith("tuning")]
 
 
-def test_overconfident_window_raises_with_the_suggestion_and_clears_when_it_fits(tmp_path):
+def test_overconfident_windows_raise_with_the_suggestion_and_clear_when_it_fits(tmp_path):
+    """Two windows in a row above the band raise (the shipped rule's for_s: one window alone is
+    not enough, a healthy pass has those); the first that fits again clears."""
     rng = np.random.default_rng(12)
     n = WINDOW
     fits = rng.chisquare(2, 3 * n)                 # 3 windows that fit
-    high = 3.0 * rng.chisquare(2, n)               # one window with NIS 3x too high
+    high = 3.0 * rng.chisquare(2, 2 * n)           # two windows with NIS 3x too high
     back = rng.chisquare(2, 2 * n)                 # and fitting again
     rec = rr.RecordingStream("cubesat-ads-test")
     rrd = tmp_path / "tuning.rrd"
@@ -74,26 +76,37 @@ def test_overconfident_window_raises_with_the_suggestion_and_clears_when_it_fits
     rec.flush()
     rec.disconnect()
 
-    t_end_high = (4 * n - 1) / HZ          # the window's last value completes it
-    t_end_next = (5 * n - 1) / HZ
+    t_end_high = (5 * n - 1) / HZ          # the second high window's last value completes it
+    t_end_next = (6 * n - 1) / HZ
     assert events(pipe) == [
         ("tuning_overconfident", "tuning.sun.nis_over_band", "raise", round(t_end_high, 1)),
         ("tuning_overconfident", "tuning.sun.nis_over_band", "clear", round(t_end_next, 1))]
     raised = pipe.alarm_events[0]
     assert "overconfident" in raised.text
     assert "ads estimate --adaptive" in raised.text and "ads tune allan" in raised.text
-    assert raised.value == pytest.approx(high.mean() / window_band(n, 2)[1], rel=1e-6)
+    assert raised.value == pytest.approx(high[n:].mean() / window_band(n, 2)[1], rel=1e-6)
     assert pipe.alarms.active == 0
     fits_seen = pipe.tuning.last["sun"]
     assert fits_seen.verdict == "fits" and fits_seen.n == n
-    # Rerun: one row per complete window (6), the mean of the high window among them
+    # Rerun: one row per complete window (7), the means of the high windows among them
     rows, _, batches = read_rrd(rrd)
-    assert rows["/tuning/sun"] == 6
+    assert rows["/tuning/sun"] == 7
     vals = np.concatenate([np.asarray(b.column("Scalars:scalars").to_pylist())
                            for b in batches["/tuning/sun"]])
-    assert vals.shape == (6, 3)
-    np.testing.assert_allclose(vals[3, 0], high.mean(), rtol=1e-6)      # float32 on the wire
-    np.testing.assert_allclose(vals[:, 1:], [window_band(n, 2)] * 6)
+    assert vals.shape == (7, 3)
+    np.testing.assert_allclose(vals[3, 0], high[:n].mean(), rtol=1e-6)  # float32 on the wire
+    np.testing.assert_allclose(vals[4, 0], high[n:].mean(), rtol=1e-6)
+    np.testing.assert_allclose(vals[:, 1:], [window_band(n, 2)] * 7)
+
+
+def test_one_window_outside_alone_raises_nothing():
+    rng = np.random.default_rng(13)
+    n = WINDOW
+    pipe = Pipeline(alarms=AlarmTable.from_file(ALARMS))
+    feed(pipe, estimate_datagrams(np.concatenate([rng.chisquare(2, n), 3.0 * rng.chisquare(2, n),
+                                                  rng.chisquare(2, 2 * n)])))
+    assert events(pipe) == []
+    assert pipe.tuning.last["sun"].verdict == "fits"
 
 
 def test_underconfident_window_in_eclipse_is_the_magnetometer():
@@ -104,7 +117,7 @@ def test_underconfident_window_in_eclipse_is_the_magnetometer():
     assert [e[:3] for e in events(pipe)] == [
         ("tuning_underconfident", "tuning.mag.nis_under_band", "raise")]
     assert "underconfident" in pipe.alarm_events[0].text
-    assert pipe.alarms.active == 1         # the second window is as low: still raised, once
+    assert pipe.alarms.active == 1         # raised by the second window as low, once
 
 
 def test_consistent_stream_and_gated_steps_raise_nothing():
@@ -126,7 +139,7 @@ def test_consistent_stream_and_gated_steps_raise_nothing():
     tx = codec.new_mav(None, sysid=1, compid=1)
     feed(gated, estimate_datagrams(np.full(2 * n, 500.0), rejected=1, mav=tx))
     assert events(gated) == [] and gated.tuning.last == {}
-    feed(gated, estimate_datagrams(np.full(n, 500.0), t0_s=2 * n / HZ, mav=tx))  # the same, fused
+    feed(gated, estimate_datagrams(np.full(2 * n, 500.0), t0_s=2 * n / HZ, mav=tx))  # fused
     assert [e[:3] for e in events(gated)] == [
         ("tuning_overconfident", "tuning.sun.nis_over_band", "raise")]
 
