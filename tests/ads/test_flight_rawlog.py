@@ -79,6 +79,7 @@ CHILD = textwrap.dedent("""
         log.sample(Sample(SensorKind.GYRO, t, np.zeros(3), True, 0, i))
         log.serial_bytes(b"x" * 10)
         log.tick(t)
+        print(repr(t), flush=True)   # handed to the log (what a kill may lose from here on)
         i += 1
         time.sleep(0.005)
 """)
@@ -86,6 +87,10 @@ CHILD = textwrap.dedent("""
 
 @pytest.mark.parametrize("fmt", ["asc", "blf"])
 def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
+    """A writer killed with SIGKILL loses at most what it was handed since its last flush:
+    under half a second (flush_interval_s) of its own sample times. Measured against the last
+    sample the writer says it handed to the log, not against the wall clock of this process,
+    so a machine busy enough to starve the writer does not count as loss."""
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path), fmt],
                              stdout=subprocess.PIPE, text=True)
     session = child.stdout.readline().strip()
@@ -93,16 +98,23 @@ def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
     t_kill = time.time()
     os.kill(child.pid, signal.SIGKILL)
     child.wait()
+    handed = [float(x) for x in child.stdout.read().split()]
     from pathlib import Path
 
+    assert handed, "the writer never ran"
+    t_handed = handed[-1]
+    assert t_handed <= t_kill
     s = Path(session)
     sl = read_log(s / "samples_0000.csv")
-    assert t_kill - sl.t[-1] <= 1.0, f"CSV lost {t_kill - sl.t[-1]:.2f} s"
+    assert 0.0 <= t_handed - sl.t[-1] < 0.6, f"CSV lost {t_handed - sl.t[-1]:.2f} s"
     # python-can's readers, as a CAN tool reads the file: absolute UNIX times (ASC from its
     # header's date, BLF from its file header, which a killed writer never finished before)
     kw = {"relative_timestamp": False} if fmt == "asc" else {}
     frames = list(can.LogReader(str(s / f"can_0000.{fmt}"), **kw))
     assert frames, "no CAN frame survived"
     assert abs(frames[0].timestamp - sl.t[0]) < 2e-3, (fmt, frames[0].timestamp, sl.t[0])
-    assert 0.0 <= t_kill - frames[-1].timestamp <= 1.0, f"{fmt} lost {t_kill - frames[-1].timestamp:.2f} s"
-    assert (s / "serial_0000.bin").stat().st_size > 10 * 200
+    assert 0.0 <= t_handed - frames[-1].timestamp < 0.6, \
+        f"{fmt} lost {t_handed - frames[-1].timestamp:.2f} s"
+    assert abs(frames[-1].timestamp - t_kill) < 60.0      # absolute time, not from zero
+    # the serial bytes too, up to a flush (10 bytes a sample, at most 0.6 s at 200 Hz behind)
+    assert (s / "serial_0000.bin").stat().st_size >= 10 * (len(sl) - 120) > 0
