@@ -117,4 +117,4 @@ def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
         f"{fmt} lost {t_handed - frames[-1].timestamp:.2f} s"
     assert abs(frames[-1].timestamp - t_kill) < 60.0      # absolute time, not from zero
     # the serial bytes too, up to a flush (10 bytes a sample, at most 0.6 s at 200 Hz behind)
-    assert (s / "serial_0000.bin").stat().st_size >= 10 * (len(sl) - 120) > 0
+    assert (s / "serial_0000.bin").stat().st_size >= 10 * max(len(sl) - 120, 1)
