@@ -157,11 +157,27 @@ class _CsvStream(_Rotating):
         self._put(line, len(line))
 
 
+def _asc_writer(path: str):
+    """python-can's ASCWriter with its header date's milliseconds written as three digits.
+
+    python-can 4.6.1 formats them unpadded (``_format_header_datetime``: 86 ms becomes
+    ``:24.86``), and its own ASCReader, like CANoe, reads that as 860 ms: in one start out of
+    ten (milliseconds below 100) every frame's absolute time came back up to 0.9 s late
+    (``tests/ads/test_flight_rawlog.py`` caught it). Three digits are what CANoe writes."""
+    import can
+
+    class _ASCWriter(can.ASCWriter):
+        def _format_header_datetime(self, dt):
+            return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
+
+    return _ASCWriter(path)
+
+
 class _CanStream(_Rotating):
     def _open(self, path):
         import can
 
-        self.f = can.BLFWriter(str(path)) if self.suffix == ".blf" else can.ASCWriter(str(path))
+        self.f = can.BLFWriter(str(path)) if self.suffix == ".blf" else _asc_writer(str(path))
 
     def write_frame(self, msg) -> None:
         if not self.ensure():

@@ -118,3 +118,20 @@ def test_kill_9_loses_at_most_a_second(tmp_path, fmt):
     assert abs(frames[-1].timestamp - t_kill) < 60.0      # absolute time, not from zero
     # the serial bytes too, up to a flush (10 bytes a sample, at most 0.6 s at 200 Hz behind)
     assert (s / "serial_0000.bin").stat().st_size >= 10 * max(len(sl) - 120, 1)
+
+
+@pytest.mark.parametrize("ms", [5, 86, 123])
+def test_asc_frames_keep_their_absolute_time_whatever_the_milliseconds(tmp_path, ms):
+    """python-can 4.6.1's ASCWriter writes the header's milliseconds unpadded (86 ms as ".86"),
+    which its own reader takes for 860 ms; the raw log writes three digits, so a frame at
+    hh:mm:ss.086 reads back at .086 (the stock writer: 0.774 s late)."""
+    import datetime as dt
+
+    t = dt.datetime(2026, 12, 18, 14, 0, 24, ms * 1000, tzinfo=dt.timezone.utc).timestamp()
+    log = RawLog(tmp_path, "", can_format="asc", csv=False)
+    for k in range(3):
+        log.can_frame(can.Message(arbitration_id=0x100, data=bytes(8), timestamp=t + 0.01 * k))
+    log.close()
+    (path,) = log.files_of("can")
+    frames = list(can.LogReader(str(path), relative_timestamp=False))
+    assert [round(f.timestamp - t, 6) for f in frames] == [0.0, 0.01, 0.02]
