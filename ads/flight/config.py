@@ -17,6 +17,7 @@ Each field carries its unit in its name (``_s``, ``_hz``, ``_T``, ``_rad``) or i
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import types
@@ -473,7 +474,8 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None, *,
     protocol sets (:data:`ads.flight.params.PARAMS`), anything else is an error naming it.
     """
     p = Path(path) if path is not None else example_path()
-    table = read_toml(p)
+    base = read_toml(p)
+    table = copy.deepcopy(base)
     for ov in overrides or ():
         apply_override(table, ov)
     if not overlay:
@@ -486,7 +488,7 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None, *,
 
     extra = read_toml(Path(where))
     keys = overlay_keys(extra, where)       # raises ConfigError naming a key it may not hold
-    table = read_toml(p)
+    table = base                            # the file, then the overlay, then the overrides
     for dotted in keys:
         *parents, leaf = dotted.split(".")
         node, src = table, extra

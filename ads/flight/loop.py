@@ -168,8 +168,6 @@ class FlightLoop:
         self.cpu = cpu
         self.filter = make_filter()
         self.on_step = on_step
-        self._q_dy = cfg.filter.q_dy_rad2_s3
-        self._forced: str | None = None
         s = cfg.sensors
         self.tracks: dict[tuple[SensorKind, int], SensorTrack] = {}
         self.tracks[(SensorKind.GYRO, 0)] = SensorTrack(SensorKind.GYRO, 0, s.gyro.rate_hz, s.gyro.watchdog_s)
@@ -187,7 +185,7 @@ class FlightLoop:
         self._gyro_period = 1.0 / s.gyro.rate_hz
         self._tau_B = np.asarray(cfg.mission.tau_B, dtype=float) if any(cfg.mission.tau_B) else None
         # status records (telemetry schema objects, updated in place)
-        self.fstatus = codec.FilterStatus(q_dy=self._q_dy)
+        self.fstatus = codec.FilterStatus(q_dy=cfg.filter.q_dy_rad2_s3)
         self.lstatus = codec.LoopStatus()
         self.sys_status = codec.SysStatus()
         self.est_status = codec.EstimatorStatus()
@@ -691,7 +689,7 @@ class FlightLoop:
         fs = self.fstatus
         fs.t_s = t
         fs.mode = f.mode
-        fs.mode_request = self._forced or "auto"
+        fs.mode_request = self.params.forced or "auto"
         fs.nis, fs.nis_dof = self._last_nis
         fs.q_dy = f.tuning.q_dy_rad2_s3   # what the running filter computes with
         fs.fused_total = b["fused"] + c["fused"]
@@ -705,7 +703,7 @@ class FlightLoop:
                           | mavlink.ADS_STATUS_FLAGS_DYNAMICS)
         if t - self._last_valid_sun_t <= self._sun_window:
             fl |= mavlink.ADS_STATUS_FLAGS_SUN_VALID
-        if self._forced:
+        if self.params.forced:
             fl |= mavlink.ADS_STATUS_FLAGS_MODE_FORCED
         if f.dynamics_active:
             fl |= mavlink.ADS_STATUS_FLAGS_DYNAMICS
@@ -953,8 +951,7 @@ class FlightLoop:
         if spec is None:
             return True
         if spec.effect == "mode":
-            self._forced = p.forced
-            self.filter.force_mode(self._forced)
+            self.filter.force_mode(p.forced)
         elif spec.effect == "tuning":
             self._retune(old_cfg, p.cfg)
         elif spec.effect == "rates":
@@ -982,8 +979,6 @@ class FlightLoop:
         for fld in a.__dataclass_fields__:
             if getattr(a, fld) != getattr(b, fld):
                 self._tuning_delta[fld] = getattr(b, fld)
-        self._q_dy = new_cfg.filter.q_dy_rad2_s3
-        self.fstatus.q_dy = self._q_dy
         if new_cfg.sensors.sun is not None:
             self._sun_window = new_cfg.sensors.sun.valid_window_s
         self._apply_tuning()
@@ -1030,7 +1025,7 @@ class FlightLoop:
         self._faults = ((0, 0, 0, 0), (False, False, False), False)
         self.filter = self.make_filter()
         self._apply_tuning()
-        self.filter.force_mode(self._forced)
+        self.filter.force_mode(self.params.forced)
         self._last_gyro_t = math.nan
         self.step = 0
 

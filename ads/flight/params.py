@@ -134,9 +134,13 @@ def overlay_keys(table: dict, where: str) -> list[str]:
 
 
 def _get(cfg, dotted: str):
+    """The value at a dotted key of the configuration; None where a table is absent (no sun
+    sensor: no sun parameters)."""
     obj = cfg
     for part in dotted.split("."):
-        obj = getattr(obj, part)
+        obj = getattr(obj, part, None)
+        if obj is None:
+            return None
     return obj
 
 
@@ -158,14 +162,15 @@ class FlightParams:
     """The parameter table of one flight: the current configuration, the values as sent, the set
     with its checks, and the overlay file.
 
-    ``cfg``: the configuration the flight started with (overlay included). ``forced``: a callable
-    returning the current forced mode (``None`` for automatic), which ADS_MODE reports.
+    ``cfg``: the configuration the flight started with (overlay included), replaced by each
+    accepted set. :attr:`forced`: the forced mode (``None`` for automatic), which ADS_MODE
+    reports and the flight loop applies.
     """
 
     def __init__(self, cfg, overlay_path: str | Path | None = None):
         self.cfg = cfg
         self.overlay_path = Path(overlay_path) if overlay_path else None
-        self.specs = tuple(p for p in PARAMS if not p.key or _present(cfg, p.key))
+        self.specs = tuple(p for p in PARAMS if not p.key or _get(cfg, p.key) is not None)
         self._index = {p.name: i for i, p in enumerate(self.specs)}
         self.forced: str | None = None
         self.sets = 0
@@ -279,15 +284,6 @@ class FlightParams:
             os.replace(tmp, p)
         except OSError:
             self.overlay_errors += 1
-
-
-def _present(cfg, dotted: str) -> bool:
-    obj = cfg
-    for part in dotted.split("."):
-        obj = getattr(obj, part, None)
-        if obj is None:
-            return False
-    return True
 
 
 def _choices(cfg, dotted: str) -> tuple:
