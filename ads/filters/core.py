@@ -402,7 +402,8 @@ def reset_state(X, XI, M, PV):
     X[X_NIS_S] = NAN
     X[X_STEPNIS] = NAN
     for i in range(3):
-        X[X_NVAR + i] = 1.0
+        # adaptive: pessimistic (the bound) until a sensor's first difference is measured
+        X[X_NVAR + i] = PV[P_ADAPTB] if PV[P_ADAPT] != 0.0 else 1.0
         X[X_GPREV2 + i] = NAN
     X[X_QVAR] = 1.0
     for i in range(8):
@@ -1036,6 +1037,26 @@ def adapt_running_mean(X, PV, j, c, h):
     return n
 
 
+def adapt_upper(k):
+    """``k / chi2_0.05(k)``: the factor from the mean of ``k`` chi-square degrees of freedom to
+    the upper end of its one-sided 95 % confidence interval (Wilson-Hilferty; above the exact
+    factor for k < 6, 1e300 for k <= 1: the bound then applies)."""
+    a = 2.0 / (9.0 * k)
+    c = 1.0 - a - 1.6448536269514722 * math.sqrt(a)
+    if c <= 0.01:
+        return 1e300
+    return 1.0 / (c * c * c)
+
+
+def adapt_level(X, PV, j, n, dof):
+    """The variance scale of sensor ``j`` from its running mean of ``n`` samples of ``dof``
+    degrees of freedom each: the mean once 20 samples are in, before that its 95 % upper
+    confidence bound (a filter started on specs too small is not overconfident while the
+    level is measured)."""
+    m = X[X_IAEC + j]
+    adapt_set(X, PV, j, m if n >= 20.0 else m * adapt_upper(dof * n))
+
+
 def adapt_set(X, PV, j, v):
     """The variance scale of sensor ``j`` to ``v``, bounded to [1/adapt_bound, adapt_bound]."""
     b = PV[P_ADAPTB]
@@ -1062,8 +1083,7 @@ def adapt_diff(X, PV, j, o, t, vx, vy, vz, spec, k):
         dz = vz - 2.0 * X[o + 3] + X[o + 7]
         e = (dx * dx + dy * dy + dz * dz) / (k * spec)
         if e <= 100.0 * X[X_NVAR + j]:
-            if adapt_running_mean(X, PV, j, e, 0.0) >= 20.0:
-                adapt_set(X, PV, j, X[X_IAEC + j])
+            adapt_level(X, PV, j, adapt_running_mean(X, PV, j, e, 0.0), k / 6.0)
     for i in range(4):
         X[o + 4 + i] = X[o + i]
     X[o], X[o + 1], X[o + 2], X[o + 3] = t, vx, vy, vz
@@ -1105,8 +1125,7 @@ def adapt_gyro(X, XI, PV, gx, gy, gz):
         d = g - 2.0 * X[X_GPREV + i] + X[X_GPREV2 + i]
         if d * d > 100.0 * lvl:
             continue
-        if adapt_running_mean(X, PV, 2, d * d / (6.0 * spec), 0.0) >= 20.0:
-            adapt_set(X, PV, 2, X[X_IAEC + 2])
+        adapt_level(X, PV, 2, adapt_running_mean(X, PV, 2, d * d / (6.0 * spec), 0.0), 1.0)
 
 
 def iterate_vector(X, XI, M, PV, dx, bx, by, bz, rx, ry, rz, sigma, bnorm):

@@ -8,15 +8,16 @@ considered), all runs of a tuning in one batch (:func:`ads.study.batched.evaluat
 At each time the mean over the runs of ``dx P^-1 dx`` for ``[dtheta, dbias]`` (6 dof) and for
 ``dtheta`` alone (3 dof), against the two-sided 95 % band of chi2(N dof) / N.
 
-What holds: from the white-noise specs (gyro ARW, sun and magnetometer noise) 3x too large,
-the adaptive filter is inside its band in the sun and through the eclipse (the same filter
-without adaptation is below it: pessimistic). From them 3x too small it is inside by the end of
-the sunlit arc but not from the start: the first 20 samples of each sensor are fused at the
-configured R before the estimate takes over (``adapt_diff``: the level is applied from 20
-samples on), so the first 2 s at R / 9 collapse P on the gyro bias, and the filter carries
-that overconfidence through the eclipse (strict xfail below). What adaptation does not reach,
-by construction: the bias-type specs (gyro rate random walk, the magnetometer's residual-bias
-prior), whose errors leave the band either way (docs/filters.md, "Adaptive noise").
+What holds: from the white-noise specs (gyro ARW, sun and magnetometer noise) 3x too large or
+3x too small, the adaptive filter is inside its band at every time, from 5 s into the run through
+the eclipse. Before a sensor's level is measured its variance is the bound (100x), and until 20
+samples are in, the 95 % upper confidence bound of the mean (``adapt_level``): a filter started
+on specs too small is not overconfident while it learns. (With the configured level used for
+the first 20 samples, as first built, the 6-dof NEES from specs / 3 was 54 at 5 s and 20.7 at
+30 s, and the eclipse 3-dof NEES 4.41-4.68 against a top of 4.16.) Without adaptation the same
+specs leave the band both ways. What adaptation does not reach, by construction: the bias-type
+specs (gyro rate random walk, the magnetometer's residual-bias prior), whose errors leave the
+band either way (docs/filters.md, "Adaptive noise").
 """
 
 from dataclasses import replace
@@ -34,7 +35,8 @@ ROOT = 12
 N = 20
 T_SUN = (60.0, 110.0)
 T_ECLIPSE = (150.0, 200.0, 250.0, 295.0)
-T_ALL = (30.0,) + T_SUN + T_ECLIPSE
+T_START = (5.0, 30.0)
+T_ALL = T_START + T_SUN + T_ECLIPSE
 WHITE = ("gyro_arw_rad_sqrt_s", "gyro_dyn_sigma_rad_s", "sun_sigma_rad", "mag_sigma_T")
 BAND = {dof: stats.chi2.ppf([0.025, 0.975], dof * N) / N for dof in (6, 3)}
 
@@ -49,7 +51,8 @@ def nees(sim):
     """``nees(fields, factor, adaptive) -> {6: {t: mean}, 3: {t: mean}}``, cached."""
     base = B.tuning_for(SCN, consider_mag_bias=True)
     rows = np.searchsorted(sim.t, T_ALL)
-    assert not sim.eclipse[0][rows[:3]].any() and sim.eclipse[0][rows[3:]].all()
+    n_lit = len(T_START + T_SUN)
+    assert not sim.eclipse[0][rows[:n_lit]].any() and sim.eclipse[0][rows[n_lit:]].all()
     cache = {}
 
     def run(fields, factor, adaptive=True):
@@ -82,30 +85,20 @@ def test_right_specs_the_nees_is_inside_its_band_with_and_without_adaptation(nee
 
 
 def test_from_white_noise_specs_3x_too_large_the_adaptive_nees_is_inside_its_band(nees):
-    """Measured (6 dof / 3 dof): sun 6.87 / 2.99 at 60 s, 5.36 / 2.88 at 110 s; eclipse
-    6.10-6.67 / 3.13-3.82. Without adaptation the same specs are pessimistic (2.65-3.30 in the
+    """Measured (6 dof / 3 dof): 6.65 / 3.55 at 5 s, 6.73 / 2.85 at 60 s, 5.36 / 2.89 at
+    110 s; eclipse 5.64-6.66 / 3.11-3.83. Without adaptation the same specs are pessimistic (2.65-3.30 in the
     sun, below the band)."""
     assert inside(nees(WHITE, 3.0), T_ALL) == {}
     fixed = nees(WHITE, 3.0, adaptive=False)
     assert all(fixed[6][t] < BAND[6][0] for t in T_SUN), fixed
 
 
-def test_from_white_noise_specs_3x_too_small_the_adaptive_nees_comes_into_its_band_in_the_sun(
+def test_from_white_noise_specs_3x_too_small_the_adaptive_nees_is_inside_its_band_throughout(
         nees):
-    """Overconfident at first (6 dof 20.7 at 30 s: the first 20 samples fused at R / 9), inside
-    by the end of the sunlit arc (5.96 / 2.94 at 110 s). Without adaptation: 165 / 101."""
-    m = nees(WHITE, 1 / 3)
-    assert m[6][30.0] > 2 * BAND[6][1]
-    assert inside(m, (110.0,)) == {}
+    """Measured (6 dof / 3 dof): 6.63 / 3.54 at 5 s, 6.25 / 3.24 at 30 s, 5.37 / 2.90 at 110 s;
+    eclipse 5.64-6.67 / 3.12-3.83. Without adaptation: 165 / 101 at 110 s."""
+    assert inside(nees(WHITE, 1 / 3), T_ALL) == {}
     assert nees(WHITE, 1 / 3, adaptive=False)[6][110.0] > 10 * BAND[6][1]
-
-
-@pytest.mark.xfail(strict=True, reason="the warm-up's overconfidence carries into the eclipse: "
-                   "3 dof 4.48, 4.68, 4.41 at 150, 200, 295 s (top 4.16), 6 dof 7.90 at 200 s "
-                   "(top 7.61); inside at 250 s")
-def test_from_white_noise_specs_3x_too_small_the_adaptive_nees_is_inside_its_band_in_eclipse(
-        nees):
-    assert inside(nees(WHITE, 1 / 3), T_ECLIPSE) == {}
 
 
 @pytest.mark.parametrize("field, factor, side", [("gyro_rrw_rad_s_sqrt_s", 1 / 3, "above"),

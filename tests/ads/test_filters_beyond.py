@@ -377,6 +377,36 @@ def test_adaptive_noise_finds_the_sensors_noise_from_specs_3x_off(pass300, facto
     assert res["off+adaptive"][0] <= 1.15 * res["right"][0], res
 
 
+def test_adaptive_noise_is_pessimistic_until_measured_whatever_the_specs(pass300):
+    """Until a sensor's level is measured the adaptive filter fuses it at the bound (100x the
+    configured variance); until 20 second differences are in, at the 95 % upper confidence
+    bound of their mean, which depends on the data alone, not on the configured spec: the
+    sigma in use is the same from specs 3x too small, right and 3x too large, and above the
+    level the filter settles on; from 20 on it is the mean itself. (Fused at the configured
+    level while it learnt, a filter started on specs / 3 was overconfident for a minute:
+    tests/ads/test_adaptive_nees.py.)"""
+    sim = pass300
+    base = tuning_for({"name": "pass", "grade": "default"}, consider_mag_bias=True)
+    sigma, final = {}, {}
+    for factor in (1 / 3, 1.0, 3.0):
+        f = make_filter("hybrid", replace(_specs_times(base, factor), adaptive=True))
+        sigma[factor] = []
+        for k in range(sim.t.size):
+            step_all(f, sim, k)
+            if sim.sun_row[k] and len(sigma[factor]) < 30:
+                sigma[factor].append(f.noise_scale[0] * factor)   # over the right spec
+        final[factor] = f.noise_scale[0] * factor
+    s = np.array(sigma[1.0])
+    assert s[0] == s[1] == pytest.approx(10.0)        # no difference yet: sqrt(bound)
+    for factor in (1 / 3, 3.0):                        # the data's level, not the spec's
+        np.testing.assert_allclose(sigma[factor][3:], s[3:], rtol=1e-9)
+        assert final[factor] == pytest.approx(final[1.0], rel=0.05)
+    # samples 3-21 carry 1-19 differences: the upper bound, above the settled level; from the
+    # 22nd sample (20 differences) on, the mean
+    assert np.all(s[2:21] > final[1.0]), (s, final[1.0])
+    assert s[21] < s[20] and abs(s[21] / final[1.0] - 1.0) < 0.15
+
+
 def test_gyro_less_through_a_whole_eclipse_with_the_dipole_states_under_2_deg():
     """The issue's goal: the gyro lost at eclipse entry of the 900 s pass (780 s of eclipse,
     default grade, physical torques): with the dipole and magnetometer-bias states (learnt in
