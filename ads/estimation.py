@@ -31,7 +31,7 @@ ESTIMATE_COLUMNS = (("t",) + tuple(f"{_CSV_PREFIX[f]}_{e}" for f in _NUMERIC_FIE
                                    for e in (("w", "x", "y", "z") if ROW.width(f) == 4
                                              else ("x", "y", "z")))
                     + ("mode", "nis", "rejected")
-                    + tuple(f"noise_{e}" for e in ("sun", "mag", "gyro")) + ("qdy_scale",))
+                    + tuple(f"noise_{e}" for e in ("sun", "mag", "gyro")) + ("qdy_scale", "rrw_scale"))
 SUN_GAP_S = 2.0   # sun judged invalid after this long without a valid sun sample (no eclipse column)
 _MODE = ROW.offset("mode")
 # A truth quaternion whose norm is further than this from 1 is not a rotation: refused. Truth
@@ -136,11 +136,11 @@ def write_estimates(path: str, t, rows, header_meta: dict) -> None:
     Formatting is the cost here (a 24-hour 10 Hz log has 864,000 rows): one ``%`` format per row
     from ``tolist()`` and one ``str.replace`` per block to blank the NaNs, about 3 us a row.
     """
-    nnum = len(ESTIMATE_COLUMNS) - 8          # the vector fields, which lead the row
+    nnum = len(ESTIMATE_COLUMNS) - 9          # the vector fields, which lead the row
     assert ROW.offset(_NUMERIC_FIELDS[-1]) + ROW.width(_NUMERIC_FIELDS[-1]) == nnum
     nis, rej, mode = ROW.offset("nis"), ROW.offset("rejected"), _MODE
-    ns = slice(ROW.offset("noise_scale"), ROW.offset("qdy_scale") + 1)
-    fmt = "%.9f," + "%.10g," * nnum + "%s,%.6g,%d,%.4g,%.4g,%.4g,%.4g"
+    ns = slice(ROW.offset("noise_scale"), ROW.offset("rrw_scale") + 1)
+    fmt = "%.9f," + "%.10g," * nnum + "%s,%.6g,%d,%.4g,%.4g,%.4g,%.4g,%.4g"
     with open(path, "w", encoding="utf-8", newline="") as f:
         for k, v in header_meta.items():
             f.write(f"# {k}: {v}\n")

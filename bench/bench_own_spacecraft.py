@@ -2,7 +2,8 @@
 and with specs 3x off either way, over seeds of the one-orbit scenario.
 
     python bench/bench_own_spacecraft.py [--config docs/examples/cubesat-3u.toml] [--runs 16]
-                                         [--duration S] [--filter hybrid] [--json]
+                                         [--estimate-mag-bias] [--duration S] [--filter hybrid]
+                                         [--json]
                                          [--nees-every S] [--nees-from S] [--save FILE]
 
 The truth simulator flies the configuration's spacecraft (its inertia tensor, products of
@@ -54,6 +55,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=2016)
     p.add_argument("--duration", type=float, default=None, help="shorter than one orbit (s)")
     p.add_argument("--filter", default="hybrid")
+    p.add_argument("--estimate-mag-bias", action="store_true",
+                   help="estimate the magnetometer bias (every tuning)")
     p.add_argument("--nees-every", type=float, default=10.0, help="NEES time step (s)")
     p.add_argument("--nees-from", type=float, default=100.0, help="first NEES time (s)")
     p.add_argument("--json", action="store_true", help="the results as JSON on stdout")
@@ -79,6 +82,8 @@ def main(argv=None) -> int:
                          [RunSeed(args.seed, i).sequence() for i in range(args.runs)])
     t_sim = time.perf_counter() - t0
     right = filter_tuning(cfg)
+    if args.estimate_mag_bias:
+        right = dataclasses.replace(right, estimate_mag_bias=True)
     t = np.asarray(sim.t)
     nees_rows = np.unique(np.searchsorted(t, np.arange(args.nees_from, t[-1], args.nees_every)))
     nees_rows = nees_rows[nees_rows < t.size]
@@ -90,6 +95,7 @@ def main(argv=None) -> int:
                         / args.runs) for dof in (6, 3)}
     fields = {f.name for f in dataclasses.fields(right)} - {"consider_mag_bias"}
     out = {"config": args.config, "runs": args.runs, "filter": args.filter,
+           "estimate_mag_bias": right.estimate_mag_bias,
            "inertia_kg_m2": body.J.tolist(), "eclipse_s": float(sim.eclipse[0].sum() / sim.scenario.gyro_hz),
            "duration_s": float(sim.scenario.duration_s), "sim_s": round(t_sim, 1),
            "nees": {"every_s": args.nees_every, "from_s": args.nees_from,
@@ -125,7 +131,8 @@ def main(argv=None) -> int:
         json.dump(out, sys.stdout, indent=1)
         sys.stdout.write("\n")
         return 0
-    print(f"{args.config}: {args.filter}, {args.runs} runs of one orbit "
+    print(f"{args.config}: {args.filter}"
+          f"{' (magnetometer bias estimated)' if right.estimate_mag_bias else ''}, {args.runs} runs of one orbit "
           f"({out['duration_s']:.0f} s, eclipse {out['eclipse_s']:.0f} s), simulated in {t_sim:.0f} s")
     print(f"{'tuning':<21}{'eclipse max (deg)':>20}{'eclipse RMS (deg)':>20}{'resets':>8}{'rejected':>10}")
     print(f"{'':<21}{'mean / worst':>20}{'mean / worst':>20}")

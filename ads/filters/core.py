@@ -64,7 +64,7 @@ from ads.filters.layout import (  # the named offsets of every packed array
     P_RGYRO, P_RRW2, P_SIGLIM, P_STUCKDYN, P_STUCKSIG, P_STUCKW, P_SUNMAGTOL, P_SUNSIG, P_SUNTO,
     V_DELTA, V_DX, V_KMASK, V_R, V_Y, X_BIAS, X_CUSUMHI, X_CUSUMLO, X_DIP, X_DTNOM, X_DWSUM,
     X_FIELDI, X_GLAST, X_GPREV, X_MAGB, X_MAGBV, X_MAGQ, X_MAGR, X_MAGT, X_NIS_G, X_NIS_M,
-    X_NIS_S, X_NVAR, X_IAEC, X_IAEH, X_IAEN, X_GPREV2, X_QVAR, X_QNIS, X_QN, X_SHIST, X_MHIST, X_Q, X_STEPNIS, X_SUNB, X_SUNR, X_SUNT, X_T, X_TGYRO, X_TSUN, X_W, X_WAID, X_WDY,
+    X_NIS_S, X_NVAR, X_IAEC, X_IAEH, X_IAEN, X_GPREV2, X_QVAR, X_QNIS, X_QN, X_RRWB, X_RRWM, X_RRWN, X_RRWT, X_RRWVAR, X_SHIST, X_MHIST, X_Q, X_STEPNIS, X_SUNB, X_SUNR, X_SUNT, X_T, X_TGYRO, X_TSUN, X_W, X_WAID, X_WDY,
 )
 
 # The primitives. These module-level names are the numpy versions; ads.filters.backend rebinds
@@ -406,6 +406,8 @@ def reset_state(X, XI, M, PV):
         X[X_NVAR + i] = PV[P_ADAPTB] if PV[P_ADAPT] != 0.0 else 1.0
         X[X_GPREV2 + i] = NAN
     X[X_QVAR] = 1.0
+    X[X_RRWVAR] = 1.0
+    X[X_RRWT] = NAN
     for i in range(8):
         X[X_SHIST + i] = NAN
         X[X_MHIST + i] = NAN
@@ -425,6 +427,9 @@ def initialize(X, XI, M, PV, t, qw, qx, qy, qz, has_bias, bx, by, bz, has_omega,
         X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2] = bx, by, bz
     else:
         X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2] = 0.0, 0.0, 0.0
+    X[X_RRWT] = NAN                 # the bias random walk's intervals start again
+    X[X_RRWN] = -RRW_SETTLE
+    X[X_RRWM] = 0.0
     P = M[M_P]
     a2 = PV[P_P0ATT] * PV[P_P0ATT]
     b2 = PV[P_P0BIAS] * PV[P_P0BIAS]
@@ -702,7 +707,7 @@ def conv_noise(X, XI, M, PV, dt, stuck_var):
     gyro's white-noise scale applied; ``stuck_var`` added on the attitude of a stuck axis."""
     Q = M[M_Q]
     arw2 = PV[P_ARW2] * X[X_NVAR + 2]
-    rrw2 = PV[P_RRW2]
+    rrw2 = PV[P_RRW2] * X[X_RRWVAR]
     q11 = arw2 * dt + rrw2 * dt * dt * dt / 3.0
     q12 = -0.5 * rrw2 * dt * dt
     for i in range(3):
@@ -730,7 +735,7 @@ def prop_dyn(X, XI, M, PV, dt, tx, ty, tz):
     nsub = n_substeps(PV, dt)
     h = dt / nsub
     qdy = PV[P_QDY] * X[X_QVAR]
-    rrw2 = PV[P_RRW2]
+    rrw2 = PV[P_RRW2] * X[X_RRWVAR]
     for _ in range(nsub):
         w0x, w0y, w0z = X[X_WDY], X[X_WDY + 1], X[X_WDY + 2]
         ux, uy, uz = model_torque(X, XI, tx, ty, tz)
@@ -1109,6 +1114,52 @@ def adapt_qdy(X, PV, d2, dof):
     X[X_QVAR] = 1.0 / b if v < 1.0 / b else (b if v > b else v)
 
 
+#: adapt_rrw: interval length (s), intervals in the running mean, settling intervals left out
+#: after an initialisation, intervals in the mean before its level is used
+RRW_L = 300.0
+RRW_N = 8.0
+RRW_SETTLE = 1.0
+RRW_MIN = 2.0
+
+
+def adapt_rrw(X, PV, t):
+    """The gyro's bias random walk from the filter's own bias estimate: over an interval ``L``
+    long against the filter's bias time constant, the estimate follows the true bias, and
+    ``E |b(t + L) - b(t)|^2 = 3 q_b L`` (plus the estimation error at both ends, which biases
+    it high for a pessimistic filter and low for an overconfident one: read as a fixed point,
+    the estimate of a filter run on it is closer to the truth each interval). Intervals of
+    RRW_L seconds, the first RRW_SETTLE after an initialisation left out (the bias converging
+    from its prior), the mean over the last RRW_N in use from RRW_MIN on, bounded like the
+    noise scales; an interval beyond 100 times the current level (a bias jump the FDIR
+    re-learnt) left out. Used only when the magnetometer bias is estimated: with it merely
+    considered, the gyro-bias estimate carries part of the magnetometer's and its increments
+    are not the random walk's (docs/filters.md, "Adaptive noise")."""
+    if PV[P_RRW2] <= 0.0:
+        return
+    t0 = X[X_RRWT]
+    if t0 == t0:
+        L = t - t0
+        if L < RRW_L:
+            return
+        dx = X[X_BIAS] - X[X_RRWB]
+        dy = X[X_BIAS + 1] - X[X_RRWB + 1]
+        dz = X[X_BIAS + 2] - X[X_RRWB + 2]
+        e = (dx * dx + dy * dy + dz * dz) / (3.0 * L * PV[P_RRW2])
+        if X[X_RRWN] < 1.0 or e <= 100.0 * X[X_RRWVAR]:
+            n = X[X_RRWN] + 1.0
+            if n > RRW_N:
+                n = RRW_N
+            X[X_RRWN] = n
+            if n > 0.0:
+                X[X_RRWM] += (e - X[X_RRWM]) / n
+            if n >= RRW_MIN:
+                b = PV[P_ADAPTB]
+                v = X[X_RRWM]
+                X[X_RRWVAR] = 1.0 / b if v < 1.0 / b else (b if v > b else v)
+    X[X_RRWT] = t
+    X[X_RRWB], X[X_RRWB + 1], X[X_RRWB + 2] = X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2]
+
+
 def adapt_gyro(X, XI, PV, gx, gy, gz):
     """The gyro's white noise from the second differences of its raw samples,
     ``g_k - 2 g_(k-1) + g_(k-2)``: variance ``6 sigma^2`` (the true rate's change over two
@@ -1437,6 +1488,8 @@ def propagate(X, XI, M, PV, t, g, tau, has_tau):
         XI[I_SPIKE], XI[I_SPIKE + 1], XI[I_SPIKE + 2] = 0, 0, 0
     if PV[P_ADAPT] != 0.0 and not XI[I_GYROLOST]:
         adapt_gyro(X, XI, PV, gx, gy, gz)
+        if PV[P_MAGBEST] != 0.0:
+            adapt_rrw(X, PV, t)
     out = O_PROPAGATED
     bx, by, bz = X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2]
     if not (XI[I_ACTIVE] & B_DOMEGA):
@@ -1613,6 +1666,7 @@ def write_row(X, XI, M, out, o):
     for i in range(3):
         out[o + 19 + i] = math.sqrt(X[X_NVAR + i])
     out[o + 22] = X[X_QVAR]
+    out[o + 23] = math.sqrt(X[X_RRWVAR])
 
 
 def run_rows(X, XI, M, PV, runs, sim_of, T, HAS, G, TAU, MB, MI, SB, SI, SV, OUT, k0):

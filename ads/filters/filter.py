@@ -342,6 +342,12 @@ class AttitudeFilter:
         return np.sqrt(self._xs("noise_var"))
 
     @property
+    def rrw_scale(self) -> float:
+        """Gyro rate random walk (its sigma) in use over the configured one (1 unless
+        ``tuning.adaptive`` with the magnetometer bias estimated)."""
+        return float(np.sqrt(self._X[STATE.offset("rrw_var")]))
+
+    @property
     def qdy_scale(self) -> float:
         """Q_dy in use over the configured one (1 unless ``tuning.adaptive``)."""
         return float(self._X[STATE.offset("qdy_var")])

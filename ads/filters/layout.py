@@ -192,6 +192,10 @@ STATE = Layout("state", [
     ("qdy_var", 1), ("qdy_nis", 1), ("qdy_n", 1),
     ("g_prev2", 3, XYZ),        # the gyro sample before g_prev (NaN: none)
     ("sun_hist", 8), ("mag_hist", 8),  # the last two samples (t, x, y, z) of each, newest first
+    # adaptive bias random walk (ads.filters.core adapt_rrw): variance scale of the configured
+    # RRW, the running mean it comes from, the intervals in it (negative: settling intervals
+    # still to leave out), and the start (time, bias estimate) of the interval under way
+    ("rrw_var", 1), ("rrw_m", 1), ("rrw_n", 1), ("rrw_t", 1), ("rrw_b", 3, XYZ),
 ])
 # X arrays hold the state twice: [0, STATE.size) live, [X_BAK, NX) the checkpoint that a refused
 # sample rolls back to (:func:`ads.filters.core.step`)
@@ -200,7 +204,8 @@ NX = 2 * STATE.size
 (X_Q, X_BIAS, X_WDY, X_DWSUM, X_MAGB, X_DIP, X_W, X_WAID, X_GPREV, X_GLAST, X_T, X_TSUN, X_DTNOM,
  X_SUNT, X_SUNB, X_SUNR, X_MAGT, X_MAGBV, X_MAGR, X_MAGQ, X_NIS_G, X_NIS_M, X_NIS_S,
  X_STEPNIS, X_FIELDI, X_CUSUMHI, X_CUSUMLO, X_TGYRO, X_NVAR, X_IAEC, X_IAEH, X_IAEN,
- X_QVAR, X_QNIS, X_QN, X_GPREV2, X_SHIST, X_MHIST) = (STATE.offset(f) for f in STATE.fields)
+ X_QVAR, X_QNIS, X_QN, X_GPREV2, X_SHIST, X_MHIST, X_RRWVAR, X_RRWM, X_RRWN, X_RRWT,
+ X_RRWB) = (STATE.offset(f) for f in STATE.fields)
 
 # --- counters: cumulative, per run ----------------------------------------------------------
 COUNTERS = Layout("counters", [
@@ -314,4 +319,5 @@ ROW = Layout("estimate row", [
     ("mode", 1),                 # Mode code
     ("noise_scale", 3, SENSOR3),  # noise sigma in use / configured, per sensor (1 unless adaptive)
     ("qdy_scale", 1),            # Q_dy in use / configured (1 unless adaptive)
+    ("rrw_scale", 1),            # gyro rate random walk in use / configured (1 unless adapted)
 ])

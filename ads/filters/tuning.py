@@ -111,8 +111,11 @@ class FilterTuning:
         rate model then propagate on the dynamics alone at each vector sample (gyro-less mode).
         ``adaptive``: the white-noise levels of the sun sensor, the magnetometer and the gyro
         estimated online from the second differences of each sensor's samples (mean over the
-        last ``adapt_window`` samples), each variance kept within ``[1/adapt_bound,
-        adapt_bound]`` times the configured one. ``adapt_q_dy``: Q_dy too, driven by the
+        last ``adapt_window`` samples; until 20 are in, its 95 % upper confidence bound, and
+        the bound before the first), each variance kept within ``[1/adapt_bound,
+        adapt_bound]`` times the configured one; with ``estimate_mag_bias``, the gyro's rate
+        random walk too, from the bias estimate's increments over 300-s intervals (same
+        bounds). ``adapt_q_dy``: Q_dy too, driven by the
         eq.-(7) innovations to ``E[NIS] = dof`` (same bounds). docs/filters.md, "Adaptive
         noise", says what each does and measured.
     """

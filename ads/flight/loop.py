@@ -699,6 +699,7 @@ class FlightLoop:
         fs.resets = b["resets"] + c["resets"] + self._cmd_resets
         fs.noise_scale = tuple(f.noise_scale.tolist())
         fs.q_dy_scale = f.qdy_scale
+        fs.rrw_scale = f.rrw_scale
         fl = fs.flags & ~(mavlink.ADS_STATUS_FLAGS_SUN_VALID | mavlink.ADS_STATUS_FLAGS_MODE_FORCED
                           | mavlink.ADS_STATUS_FLAGS_DYNAMICS)
         if t - self._last_valid_sun_t <= self._sun_window:

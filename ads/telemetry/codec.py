@@ -319,6 +319,7 @@ class FilterStatus:
     gyro_lost: int = 0
     noise_scale: tuple = (1.0, 1.0, 1.0)
     q_dy_scale: float = 1.0
+    rrw_scale: float = 1.0
 
 
 @dataclass(slots=True)
@@ -488,7 +489,8 @@ def filter_status_message(mav, s: FilterStatus):
         min(s.cmd_rejected_badsig, _UINT16), min(s.nis_dof, _UINT8), _mode_code(s.mode),
         MODE_REQUESTS.get(s.mode_request, 0), min(s.cmd_invalid, _UINT16),
         min(s.gyro_faults, _UINT16), min(s.gyro_spikes, _UINT16), min(s.gyro_bias_jumps, _UINT16),
-        min(s.gyro_lost, _UINT16), [_f(x) for x in s.noise_scale], _f(s.q_dy_scale))
+        min(s.gyro_lost, _UINT16), [_f(x) for x in s.noise_scale], _f(s.q_dy_scale),
+        _f(s.rrw_scale))
 
 
 def sensor_status_message(mav, s: SensorStatus):
@@ -628,7 +630,8 @@ def _decode_filter_status(m) -> FilterStatus:
         gyro_spikes=getattr(m, "gyro_spikes", 0), gyro_bias_jumps=getattr(m, "gyro_bias_jumps", 0),
         gyro_lost=getattr(m, "gyro_lost", 0),
         noise_scale=tuple(float(x) for x in getattr(m, "noise_scale", (1.0, 1.0, 1.0))),
-        q_dy_scale=float(getattr(m, "q_dy_scale", 1.0)))
+        q_dy_scale=float(getattr(m, "q_dy_scale", 1.0)),
+        rrw_scale=float(getattr(m, "rrw_scale", 1.0)))
 
 
 def _decode_sensor_status(m) -> SensorStatus:

@@ -187,6 +187,7 @@
       <field type="uint16_t" name="gyro_lost">Times the whole gyro was lost (gyro-less mode on the dynamics) since start.</field>
       <field type="float[3]" name="noise_scale">Noise sigma in use over the configured one: sun, magnetometer, gyro (1 unless the filter adapts its noise).</field>
       <field type="float" name="q_dy_scale">Q_dy in use over the configured one (1 unless adapted).</field>
+      <field type="float" name="rrw_scale">Gyro rate random walk (sigma) in use over the configured one (1 unless adapted).</field>
     </message>
     <message id="47003" name="ADS_SENSOR_STATUS">
       <description>Health counters of one sensor head, one message per head (sensor_kind, sensor_id).</description>

@@ -55,7 +55,7 @@ def test_estimate_csv_has_the_design_columns(capsys, tmp_path, log_path):
     assert rows[0] == ["t", "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z", "bias_x", "bias_y",
                        "bias_z", "dw_x", "dw_y", "dw_z", "sigma_att_x", "sigma_att_y",
                        "sigma_att_z", "mode", "nis", "rejected", "noise_sun", "noise_mag",
-                       "noise_gyro", "qdy_scale"]
+                       "noise_gyro", "qdy_scale", "rrw_scale"]
     body = rows[1:]
     assert len(body) == 4000
     modes = {r[17] for r in body}

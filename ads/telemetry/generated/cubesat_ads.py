@@ -6756,22 +6756,22 @@ class MAVLink_ads_filter_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_ADS_FILTER_STATUS
     msgname = "ADS_FILTER_STATUS"
-    fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid", "gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost", "noise_scale", "q_dy_scale"]
-    ordered_fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid", "gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost", "noise_scale", "q_dy_scale"]
-    fieldtypes = ["uint64_t", "float", "float", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "float", "float"]
+    fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid", "gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost", "noise_scale", "q_dy_scale", "rrw_scale"]
+    ordered_fieldnames = ["time_usec", "nis", "q_dy", "fused_total", "rejected_sun", "rejected_mag", "rejected_dyn", "flags", "mode_changes", "resets", "cmd_accepted", "cmd_rejected_unsigned", "cmd_rejected_badsig", "nis_dof", "mode", "mode_request", "cmd_invalid", "gyro_faults", "gyro_spikes", "gyro_bias_jumps", "gyro_lost", "noise_scale", "q_dy_scale", "rrw_scale"]
+    fieldtypes = ["uint64_t", "float", "float", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t", "float", "float", "float"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
     fieldenums_by_name: Dict[str, str] = {"flags": "ADS_STATUS_FLAGS", "mode": "ADS_FILTER_MODE", "mode_request": "ADS_MODE_REQUEST"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
-    native_format = bytearray(b"<QffIIIIHHHHHHBBBHHHHHff")
-    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 3, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 3, 0]
+    native_format = bytearray(b"<QffIIIIHHHHHHBBBHHHHHfff")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 3, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 3, 0, 0]
     crc_extra = 191
-    unpacker = struct.Struct("<QffIIIIHHHHHHBBBHHHHH3ff")
+    unpacker = struct.Struct("<QffIIIIHHHHHHBBBHHHHH3fff")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, noise_scale: Sequence[float] = (0, 0, 0), q_dy_scale: float = 0):
+    def __init__(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, noise_scale: Sequence[float] = (0, 0, 0), q_dy_scale: float = 0, rrw_scale: float = 0):
         MAVLink_message.__init__(self, MAVLink_ads_filter_status_message.id, MAVLink_ads_filter_status_message.msgname)
         self._fieldnames = MAVLink_ads_filter_status_message.fieldnames
         self._instance_field = MAVLink_ads_filter_status_message.instance_field
@@ -6799,9 +6799,10 @@ class MAVLink_ads_filter_status_message(MAVLink_message):
         self.gyro_lost = gyro_lost
         self.noise_scale = noise_scale
         self.q_dy_scale = q_dy_scale
+        self.rrw_scale = rrw_scale
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.nis, self.q_dy, self.fused_total, self.rejected_sun, self.rejected_mag, self.rejected_dyn, self.flags, self.mode_changes, self.resets, self.cmd_accepted, self.cmd_rejected_unsigned, self.cmd_rejected_badsig, self.nis_dof, self.mode, self.mode_request, self.cmd_invalid, self.gyro_faults, self.gyro_spikes, self.gyro_bias_jumps, self.gyro_lost, self.noise_scale[0], self.noise_scale[1], self.noise_scale[2], self.q_dy_scale), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.nis, self.q_dy, self.fused_total, self.rejected_sun, self.rejected_mag, self.rejected_dyn, self.flags, self.mode_changes, self.resets, self.cmd_accepted, self.cmd_rejected_unsigned, self.cmd_rejected_badsig, self.nis_dof, self.mode, self.mode_request, self.cmd_invalid, self.gyro_faults, self.gyro_spikes, self.gyro_bias_jumps, self.gyro_lost, self.noise_scale[0], self.noise_scale[1], self.noise_scale[2], self.q_dy_scale, self.rrw_scale), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17725,7 +17726,7 @@ class MAVLink(object):
         """
         self.send(self.ads_covariance_encode(time_usec, p_upper, n_states, step), force_mavlink1=force_mavlink1)
 
-    def ads_filter_status_encode(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, noise_scale: Sequence[float] = (0, 0, 0), q_dy_scale: float = 0) -> MAVLink_ads_filter_status_message:
+    def ads_filter_status_encode(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, noise_scale: Sequence[float] = (0, 0, 0), q_dy_scale: float = 0, rrw_scale: float = 0) -> MAVLink_ads_filter_status_message:
         """
         Filter status: mode, innovation statistics, fused and rejected
         measurement counts per sensor, commands from the ground.
@@ -17753,11 +17754,12 @@ class MAVLink(object):
         gyro_lost                 : Times the whole gyro was lost (gyro-less mode on the dynamics) since start. (type:uint16_t)
         noise_scale               : Noise sigma in use over the configured one: sun, magnetometer, gyro (1 unless the filter adapts its noise). (type:float)
         q_dy_scale                : Q_dy in use over the configured one (1 unless adapted). (type:float)
+        rrw_scale                 : Gyro rate random walk (sigma) in use over the configured one (1 unless adapted). (type:float)
 
         """
-        return MAVLink_ads_filter_status_message(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid, gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost, noise_scale, q_dy_scale)
+        return MAVLink_ads_filter_status_message(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid, gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost, noise_scale, q_dy_scale, rrw_scale)
 
-    def ads_filter_status_send(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, noise_scale: Sequence[float] = (0, 0, 0), q_dy_scale: float = 0, force_mavlink1: bool = False) -> None:
+    def ads_filter_status_send(self, time_usec: int, nis: float, q_dy: float, fused_total: int, rejected_sun: int, rejected_mag: int, rejected_dyn: int, flags: int, mode_changes: int, resets: int, cmd_accepted: int, cmd_rejected_unsigned: int, cmd_rejected_badsig: int, nis_dof: int, mode: int, mode_request: int, cmd_invalid: int = 0, gyro_faults: int = 0, gyro_spikes: int = 0, gyro_bias_jumps: int = 0, gyro_lost: int = 0, noise_scale: Sequence[float] = (0, 0, 0), q_dy_scale: float = 0, rrw_scale: float = 0, force_mavlink1: bool = False) -> None:
         """
         Filter status: mode, innovation statistics, fused and rejected
         measurement counts per sensor, commands from the ground.
@@ -17785,9 +17787,10 @@ class MAVLink(object):
         gyro_lost                 : Times the whole gyro was lost (gyro-less mode on the dynamics) since start. (type:uint16_t)
         noise_scale               : Noise sigma in use over the configured one: sun, magnetometer, gyro (1 unless the filter adapts its noise). (type:float)
         q_dy_scale                : Q_dy in use over the configured one (1 unless adapted). (type:float)
+        rrw_scale                 : Gyro rate random walk (sigma) in use over the configured one (1 unless adapted). (type:float)
 
         """
-        self.send(self.ads_filter_status_encode(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid, gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost, noise_scale, q_dy_scale), force_mavlink1=force_mavlink1)
+        self.send(self.ads_filter_status_encode(time_usec, nis, q_dy, fused_total, rejected_sun, rejected_mag, rejected_dyn, flags, mode_changes, resets, cmd_accepted, cmd_rejected_unsigned, cmd_rejected_badsig, nis_dof, mode, mode_request, cmd_invalid, gyro_faults, gyro_spikes, gyro_bias_jumps, gyro_lost, noise_scale, q_dy_scale, rrw_scale), force_mavlink1=force_mavlink1)
 
     def ads_sensor_status_encode(self, time_usec: int, age: float, samples: int, invalid: int, rejected: int, late: int, out_of_order: int, seq_gaps: int, silent_events: int, sensor_kind: int, sensor_id: int, health: int, driver_errors: int = 0) -> MAVLink_ads_sensor_status_message:
         """
