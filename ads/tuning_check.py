@@ -55,7 +55,7 @@ RATIO = 2.0
 #: what to do about a tuning that does not fit (``ads estimate`` and the ground's alarm)
 SUGGEST_ALLAN = ("measure the gyro with `ads tune allan` on a static bench recording and put its "
                  "[sensors.gyro] lines in the configuration (docs/your-spacecraft.md)")
-SUGGEST_ADAPTIVE = "run `ads estimate --adaptive` (noise levels estimated online from the innovations)"
+SUGGEST_ADAPTIVE = "run `ads estimate --adaptive` (noise levels estimated online from the data)"
 _NIS = ROW.offset("nis")
 _REJ = ROW.offset("rejected")
 _MODE = ROW.offset("mode")

@@ -182,14 +182,24 @@ def run(args) -> int:
         "rows": len(log), "truth_rows_skipped": stats["truth_rows_skipped"] if stats else 0,
         "backend": filt.backend, "seconds": round(time.perf_counter() - t0, 3),
     })
+    if tuning.adaptive:         # the levels in use at the end, as the configuration's keys
+        ns = filt.noise_scale
+        result["adapted"] = {
+            "sensors.sun.noise_rad": tuning.sun_sigma_rad * ns[0],
+            "sensors.mag.noise_T": tuning.mag_sigma_T * ns[1],
+            "sensors.gyro.arw_rad_sqrt_s": tuning.gyro_arw_rad_sqrt_s * ns[2],
+            "sensors.gyro.rrw_rad_s_sqrt_s": tuning.gyro_rrw_rad_s_sqrt_s * filt.rrw_scale}
+        scale = dict(zip(result["adapted"], (*ns, filt.rrw_scale)))
     if args.json:
         print(json.dumps(result))
         return 0
     print(f"{args.log}: {len(log)} rows, filter {args.filter}, sensors and spacecraft: "
           f"{described}")
+    magb = ("estimated" if tuning.estimate_mag_bias
+            else "considered" if tuning.consider_mag_bias else "in R")
     print(f"  grade {grade}, "
-          f"Q_dy {tuning.q_dy_rad2_s3:.3g} rad^2/s^3, magnetometer bias "
-          f"{'considered' if tuning.consider_mag_bias else 'in R'}; "
+          f"Q_dy {tuning.q_dy_rad2_s3:.3g} rad^2/s^3, magnetometer bias {magb}"
+          f"{', noise adaptive' if tuning.adaptive else ''}; "
           f"read {t_read:.2f} s, filter {t_run:.2f} s ({filt.backend})")
     if stats is None:
         print("no truth columns: no error statistics")
@@ -209,6 +219,12 @@ def run(args) -> int:
     if fit is not None:
         for line in fit.lines():
             print(line)
+    if tuning.adaptive:
+        print("adapted noise at the end of the log (the value in use, its ratio to the configured):")
+        for k, v in result["adapted"].items():
+            print(f"  {k} = {v:.4g}   ({scale[k]:.3f}x)"
+                  + ("" if k != "sensors.gyro.rrw_rad_s_sqrt_s" or tuning.estimate_mag_bias
+                     else "   (not adapted: the magnetometer bias is not estimated)"))
     if args.out:
         print(f"wrote {args.out}")
     return 0

@@ -286,7 +286,7 @@ PARAMS = Layout("params", [
     ("gyro_att_sun", 1), ("gyro_att_eclipse", 1),   # rate states active: attitude by the gyro
     ("stuck_to_dynamics", 1), ("mode_by_dynamics", 1),
     ("consider_magb", 1),            # 1: MAGB block carried as consider states
-    ("adaptive", 1),                 # 1: noise levels estimated online from the innovations
+    ("adaptive", 1),                 # 1: noise levels estimated online (adapt_*)
     ("adapt_window", 1),             # samples per sensor in the running means
     ("adapt_bound", 1),              # the variance scales stay in [1/bound, bound]
     ("adapt_qdy", 1),                # 1: Q_dy too, from the eq.-(7) innovations

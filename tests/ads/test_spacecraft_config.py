@@ -161,6 +161,33 @@ def test_estimate_warns_when_the_tuning_does_not_fit(log_3u, tmp_path, capsys):
     assert "WARNING" not in capsys.readouterr().out
 
 
+def test_estimate_adaptive_reports_the_levels_to_put_in_the_configuration(log_3u, tmp_path,
+                                                                          capsys):
+    """The same specs 3x too small with ``--adaptive``: the tuning check fits, and the noise
+    levels in use at the end are the file's own (the sun's below it: two heads seeing the sun
+    at once are averaged), printed as the configuration's keys. On 420 s the rate random walk
+    is not measured yet (from 900 s on), so it stays as configured."""
+    text = EXAMPLE_3U.read_text()
+    small = (text.replace("arw_rad_sqrt_s = 7.2722e-05", "arw_rad_sqrt_s = 2.4241e-05")
+             .replace("noise_T = 1.5e-07", "noise_T = 5.0e-08")
+             .replace("noise_rad = 8.7266e-03", "noise_rad = 2.9089e-03"))
+    (tmp_path / "small.toml").write_text(small)
+    args = ["estimate", str(log_3u), "--config", str(tmp_path / "small.toml"), "--adaptive",
+            "--estimate-mag-bias"]
+    assert main(args + ["--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    got = res["adapted"]
+    assert got["sensors.mag.noise_T"] == pytest.approx(1.5e-07, rel=0.1)
+    assert got["sensors.gyro.arw_rad_sqrt_s"] == pytest.approx(7.2722e-05, rel=0.1)
+    assert 0.7 * 8.7266e-03 < got["sensors.sun.noise_rad"] < 1.05 * 8.7266e-03
+    assert got["sensors.gyro.rrw_rad_s_sqrt_s"] == pytest.approx(1.3295e-06, rel=1e-9)
+    assert res["tuning_check"] is not None
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "WARNING" not in out and "magnetometer bias estimated, noise adaptive" in out
+    assert "sensors.mag.noise_T = 1." in out
+
+
 def test_estimate_config_errors_name_the_key(log_3u, tmp_path, capsys):
     bad = EXAMPLE_3U.read_text().replace("rate_hz = 10.0", "rate_hz = 10.0\narw = 1e-4")
     (tmp_path / "bad.toml").write_text(bad)
