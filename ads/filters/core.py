@@ -70,8 +70,8 @@ from ads.filters.layout import (  # the named offsets of every packed array
 # The primitives. These module-level names are the numpy versions; ads.filters.backend rebinds
 # them (and every function of this module) for the compiled form.
 from ads.filters.la_numpy import (  # noqa: E402
-    la_copy_cov, la_cov_finite, la_dx, la_gain, la_identity, la_joseph, la_nis, la_restore,
-    la_sandwich, la_save, la_solve_dx, la_zero, la_zero_rows,
+    la_checkpoint, la_dx, la_gain, la_identity, la_joseph, la_rollback, la_sandwich,
+    la_solve_dx, la_state_finite, la_zero, la_zero_rows,
 )
 
 SMALL_ANGLE = 1e-2     # rad: below it the SO(3) coefficients use their series (equations too)
@@ -926,8 +926,7 @@ def fuse_gyro(X, XI, M, PV, y0, y1, y2, with_domega):
     if k == 0:
         return O_PROPAGATED
     gate = PV[P_GATE1] if k == 1 else (PV[P_GATE2] if k == 2 else PV[P_GATE3])
-    la_gain(M, XI, k)
-    d2 = la_nis(M, k)
+    d2 = la_gain(M, XI, k)
     X[X_NIS_G] = d2
     if with_domega and PV[P_ADAPTQ] != 0.0:
         adapt_qdy(X, PV, d2, k)
@@ -988,8 +987,7 @@ def fuse_vector(X, XI, M, PV, bx, by, bz, rx, ry, rz, sigma, is_sun, t, bnorm):
     vector_rows(X, XI, M, PV, X[X_Q], X[X_Q + 1], X[X_Q + 2], X[X_Q + 3], bx, by, bz, rx, ry, rz,
                 sigma, bnorm)
     gate = PV[P_GATE2]
-    la_gain(M, XI, 3)
-    d2 = la_nis(M, 3)
+    d2 = la_gain(M, XI, 3)
     if is_sun:
         X[X_NIS_S] = d2
     else:
@@ -1485,23 +1483,11 @@ def refresh_omega(X, XI, PV):
             X[X_W + i] = X[X_GLAST + i] - X[X_BIAS + i]
 
 
-def state_finite(X, XI, M):
-    for i in range(4):
-        if not math.isfinite(X[X_Q + i]):
-            return False
-    for i in range(3):
-        if not (math.isfinite(X[X_BIAS + i]) and math.isfinite(X[X_WDY + i])
-                and math.isfinite(X[X_W + i])):
-            return False
-    return la_cov_finite(M, XI)
-
-
 def guarded(X, XI, M, out):
     """After one sample: keep it if every number is finite, else roll back to the checkpoint
     (whatever the outcome: a propagation can have run before a gated update)."""
-    if not state_finite(X, XI, M):
-        la_restore(X, XI)
-        la_copy_cov(M, M_P, M_PBAK, XI[I_N])
+    if not la_state_finite(X, XI, M):
+        la_rollback(X, XI, M)
         XI[I_PHISTRUCT] = 0          # the work matrices are not checkpointed: rebuild them
         XI[C_NUMERIC] += 1
         return O_NUMERIC
@@ -1521,8 +1507,7 @@ def sample(X, XI, M, PV, t, kind, a, b, flag):
     ``flag``; 1 magnetometer: ``a`` T body, ``b`` T ECI; 2 sun: ``a`` unit body, ``b`` unit ECI,
     ``flag`` 0 when the head sees no sun), checkpointed and rolled back if it leaves a
     non-finite number. Returns its Outcome (also in XI[I_OUT_G + kind])."""
-    la_save(X, XI)
-    la_copy_cov(M, M_PBAK, M_P, XI[I_N])
+    la_checkpoint(X, XI, M)
     if kind == 0:
         out = propagate(X, XI, M, PV, t, a, b, flag)
     elif kind == 1:

@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import math
 
-from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC, M_W, NP, V_DX,
-                                V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
+from ads.filters.layout import (I_N, M_H, M_K, M_P, M_PBAK, M_PHI, M_Q, M_S, M_T, M_VEC, M_W, NP,
+                                V_DX, V_KMASK, V_R, V_Y, X_BAK, X_BIAS, X_Q, X_W, X_WDY, XI_BAK)
 
-__all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_nis",
-           "la_solve_dx", "la_dx", "la_joseph", "la_cov_finite", "la_copy_cov", "la_save",
-           "la_restore"]
+__all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_solve_dx",
+           "la_dx", "la_joseph", "la_checkpoint", "la_rollback", "la_state_finite"]
 
 #: helpers compiled with ``inline="always"`` (ads.filters.backend): each call with a constant n
 #: becomes its own copy with fixed loop bounds
@@ -212,7 +211,8 @@ def _gain3(H, W, K, S, V, n):
 
 
 def la_gain(M, XI, k):
-    """Gain of the ``k`` rows of H (see la_numpy.la_gain); K, S and S^-1 kept in M."""
+    """Gain of the ``k`` rows of H and the NIS of ``vec[V_Y, :k]`` (returned; see
+    la_numpy.la_gain); K, S and S^-1 kept in M."""
     P = M[M_P]
     H = M[M_H]
     K = M[M_K]
@@ -234,7 +234,7 @@ def la_gain(M, XI, k):
             K[i, 3 + r] = W[r, i]
     if k == 3:
         _gain3(H, W, K, S, V, n)
-        return
+        return la_nis(M, 3)
     # S = H P H^T + R, symmetrised
     for r in range(k):
         for s in range(k):
@@ -270,6 +270,7 @@ def la_gain(M, XI, k):
             if k > 1:
                 v += p1 * S[1, 3 + s]
             K[i, s] = v * km
+    return la_nis(M, k)
 
 
 def la_nis(M, k):
@@ -388,6 +389,30 @@ def la_copy_cov(M, dst, src, n):
     for i in range(n):
         for j in range(n):
             A[i, j] = B[i, j]
+
+
+def la_checkpoint(X, XI, M):
+    """Checkpoint before a sample: X and XI into their backup halves, P into Pbak."""
+    la_save(X, XI)
+    la_copy_cov(M, M_PBAK, M_P, XI[I_N])
+
+
+def la_rollback(X, XI, M):
+    """Back to the checkpoint of la_checkpoint."""
+    la_restore(X, XI)
+    la_copy_cov(M, M_P, M_PBAK, XI[I_N])
+
+
+def la_state_finite(X, XI, M):
+    """Whether the attitude, bias, rates and the leading n x n of P are all finite."""
+    for i in range(4):
+        if not math.isfinite(X[X_Q + i]):
+            return False
+    for i in range(3):
+        if not (math.isfinite(X[X_BIAS + i]) and math.isfinite(X[X_WDY + i])
+                and math.isfinite(X[X_W + i])):
+            return False
+    return la_cov_finite(M, XI)
 
 
 def la_save(X, XI):

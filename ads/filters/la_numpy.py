@@ -7,9 +7,16 @@ path); ``tests/ads/test_filters_core.py`` checks both against each other and aga
 
 State containers on this path are Python lists (floats for ``X``/``PV``, ints for ``XI``): the
 core's scalar code is several times faster on them than on numpy scalars. ``M`` is a list of the
-``NP x NP`` arrays named by :data:`ads.filters.layout.MATS`, and one more entry: a cache of the
-views each ``n`` and ``k`` needs (slicing a numpy array costs as much as a small product, and
-the active dimension changes only at a mode switch).
+``NP x NP`` arrays named by :data:`ads.filters.layout.MATS` (built by :func:`new_mats`), and one
+more entry: a cache of the views each ``n`` and ``k`` needs (slicing a numpy array costs as much
+as a small product, and the active dimension changes only at a mode switch).
+
+On this path a numpy call costs about as much as a 6 x 6 product, so the primitives are laid
+out for few calls: the gain and the Joseph update keep their intermediates (``H P``, ``K^T``,
+``G^T``) in stacked scratch blocks so that each product reads its operands in place, and ``P``
+itself is a view into a buffer with three rows above it, where ``G^T`` goes: ``[G^T ; P]`` is
+then one operand without a copy. The work matrices the core never reads (``K``, ``S``, ``W``) are
+not used here.
 """
 
 from __future__ import annotations
@@ -18,49 +25,62 @@ import math
 
 import numpy as np
 
-from ads.filters.layout import (I_N, I_POSMAGB, M_H, M_K, M_P, M_PHI, M_Q, M_S, M_T, M_VEC,
-                                MATS, V_DX, V_KMASK, V_R, V_Y, X_BAK, XI_BAK)
+from ads.filters.layout import (I_N, I_POSMAGB, M_H, M_P, M_PBAK, M_PHI, M_Q, M_T, M_VEC, MATS, NP,
+                                V_DX, V_KMASK, V_R, V_Y, X_BAK, X_BIAS, X_Q, X_W, X_WDY, XI_BAK)
 
-__all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_nis",
-           "la_solve_dx", "la_dx", "la_joseph", "la_cov_finite", "la_copy_cov", "la_save",
-           "la_restore"]
+__all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_solve_dx",
+           "la_dx", "la_joseph", "la_checkpoint", "la_rollback", "la_state_finite", "new_mats"]
 
 _matmul = np.matmul
+_add = np.add
+_sum = np.add.reduce
+_isfinite = math.isfinite
 _CACHE = MATS.size            # index of the view cache in M
+assert V_Y == 0 and V_R == 1  # la_gain reads both rows in one call
+# rows of -I for [S^-1 | -I | S / 2] (la_gain)
+_NEG_I = [[[-1.0 if i == j else 0.0 for j in range(k)] for i in range(k)] for k in range(4)]
+
+
+def new_mats():
+    """The M list of one run on this path: the NP x NP matrices and the view cache."""
+    return [np.zeros((NP, NP)) for _ in range(MATS.size)] + [{}]
 
 
 def _views(M, n):
-    """Views of the leading n x n (and n x k, k x n) blocks, built once per n."""
+    """Views and contiguous scratch of the leading n x n (and n x k, k x n) blocks, built once
+    per n. Products take contiguous operands (``ndarray.dot`` on contiguous blocks costs half
+    of ``matmul`` on views of the NP x NP matrices), so each primitive first copies what it
+    reads into its scratch (a copy costs a sixth of a product)."""
     c = M[_CACHE]
     v = c.get(n)
     if v is None:
         V = M[M_VEC]
         v = c[n] = {
-            "P": M[M_P][:n, :n], "Phi": M[M_PHI][:n, :n], "Q": M[M_Q][:n, :n],
-            "T": M[M_T][:n, :n], "dx": V[V_DX, :n], "dx_tail": V[V_DX, n:],
-            "kmask": V[V_KMASK, :n, None],
-            "H": [M[M_H][:k, :n] for k in range(4)], "K": [M[M_K][:n, :k] for k in range(4)],
-            "PHt": [M[M_K][:n, 3:3 + k] for k in range(4)],
-            "S": [M[M_S][:k, :k] for k in range(4)], "Si": [M[M_S][:k, 3:3 + k] for k in range(4)],
-            "y": [V[V_Y, :k] for k in range(4)], "r": [V[V_R, :k] for k in range(4)],
-            "eye": np.eye(n), "Ht": [M[M_H][:k, :n].T for k in range(4)],
+            "P": M[M_P][:n, :n], "dx": V[V_DX, :n], "dx_tail": V[V_DX, n:],
+            "kmask_row": V[V_KMASK, :n], "eye": np.eye(n), "Y": np.zeros((n, n)),
+            "Pn": np.zeros((n, n)),
         }
-        # stacked scratch for the sandwich, [Phi P | Q] @ [Phi | I]^T (one product adds Q),
-        # and for the Joseph update, [G | P] @ [K | I / 2]^T (a product and the halving)
+        for i in range(len(MATS.fields)):
+            v[i] = M[i][:n, :n]
+        # the sandwich, [Phi P | Q] @ [Phi | I]^T (one product adds Q): bs = [Phi^T ; I]
         ws = np.zeros((n, 2 * n))
         bs = np.zeros((2 * n, n))
         bs[n:] = np.eye(n)
-        v["ws"], v["ws_T"], v["ws_Q"] = ws, ws[:, :n], ws[:, n:]
-        v["bs"], v["bs_PhiT"] = bs, bs[:n]
-        for k in range(1, 4):
-            wj = np.zeros((n, k + n))
-            bj = np.zeros((k + n, n))
-            bj[k:] = 0.5 * np.eye(n)
-            v[("wj", k)], v[("wj_G", k)], v[("wj_P", k)] = wj, wj[:, :k], wj[:, k:]
-            v[("bj", k)], v[("bj_Kt", k)] = bj, bj[:k]
-            v[("y2", k)] = np.zeros((n, n))
-        for i in range(len(MATS.fields)):
-            v[i] = M[i][:n, :n]
+        v["sandwich"] = (v[M_PHI], v["P"], np.zeros((n, n)), bs[:n], bs[:n].T, np.zeros((n, n)),
+                         ws[:, :n], ws[:, n:], v[M_Q], ws, bs, v["Pn"])
+        # per k: Z = [H P ; K^T ; I / 2] ((2k + n) x n), so that [H P ; K^T] and [K^T ; I / 2]
+        # are each one operand; GP = [G^T ; P] ((k + n) x n), P copied in by la_gain;
+        # SB = [S^-1 | -I | S / 2] as two contiguous blocks
+        per_k = [None] * 4
+        for k in range(4):
+            Z = np.zeros((2 * k + n, n))
+            Z[2 * k:] = 0.5 * np.eye(n)
+            GP = np.zeros((k + n, n))
+            SB = np.zeros(3 * k * k)
+            per_k[k] = (M[M_H][:k, :n], np.zeros((k, n)), Z[:k], Z[k:2 * k], Z[:2 * k],
+                        Z[k:].T, GP[:k], GP, GP[k:], V[V_Y:V_R + 1, :k], V[V_Y, :k], SB,
+                        SB[:k * k].reshape(k, k), SB[k * k:].reshape(k, 2 * k))
+        v["k"] = per_k
     return v
 
 
@@ -71,7 +91,8 @@ def la_zero(M, which, m):
 
 def la_identity(M, which, XI):
     """``M[which]`` = identity on the leading block."""
-    v = _views(M, XI[I_N])
+    n = XI[I_N]
+    v = M[_CACHE].get(n) or _views(M, n)
     v[which][...] = v["eye"]
 
 
@@ -84,12 +105,16 @@ def la_sandwich(M, XI):
     Phi = I, Q = 0). Symmetric to rounding; the measurement update that follows symmetrises
     exactly (the compiled path mirrors the upper triangle instead: the two agree to 1e-16
     relative)."""
-    v = _views(M, XI[I_N])
-    Phi = v["Phi"]
-    _matmul(Phi, v["P"], out=v["ws_T"])
-    v["ws_Q"][...] = v["Q"]
-    v["bs_PhiT"][...] = Phi.T
-    _matmul(v["ws"], v["bs"], out=v["P"])
+    n = XI[I_N]
+    Phi, P, Pc, PhiT, PhiTT, T, wsT, wsQ, Q, ws, bs, Pn = (M[_CACHE].get(n)
+                                                           or _views(M, n))["sandwich"]
+    Pc[...] = P
+    PhiT[...] = Phi.T
+    PhiTT.dot(Pc, out=T)
+    wsT[...] = T
+    wsQ[...] = Q
+    ws.dot(bs, out=Pn)
+    P[...] = Pn
 
 
 def _adjugate(S, k):
@@ -123,40 +148,73 @@ def _adjugate(S, k):
 
 
 def la_gain(M, XI, k):
-    """Gain of the ``k`` rows in ``M[M_H]`` with ``R = diag(vec[V_R, :k])`` from P:
-    ``S = H P H^T + R`` (symmetrised), ``K = P H^T S^-1`` with the consider rows (kmask 0) set
-    to zero. Keeps K in ``M[M_K][:, :k]`` and P H^T in ``M[M_K][:, 3:3+k]``; S and S^-1 (as
-    lists) and ``S / 2`` (an array) in the view cache (la_nis, la_joseph)."""
-    v = _views(M, XI[I_N])
-    PHt = v["PHt"][k]
-    _matmul(v["P"], v["Ht"][k], out=PHt)
-    S = _matmul(v["H"][k], PHt).tolist()
-    r = v["r"][k].tolist()
-    for i in range(k):
-        S[i][i] += r[i]
-        for j in range(i):
-            S[i][j] = S[j][i] = 0.5 * (S[i][j] + S[j][i])
-    Si = _adjugate(S, k)
-    c = M[_CACHE]
-    c["Si"] = Si
-    both = np.array([Si[i] + [0.5 * x for x in S[i]] for i in range(k)])   # [S^-1 | S / 2]
-    c["Sh"] = both[:, k:]
-    K = v["K"][k]
-    _matmul(PHt, both[:, :k], out=K)
+    """Gain of the ``k`` rows in ``M[M_H]`` with ``R = diag(vec[V_R, :k])`` from P, and the NIS
+    ``y^T S^-1 y`` of ``y = vec[V_Y, :k]`` (returned): ``S = H P H^T + R`` (symmetrised),
+    ``K = P H^T S^-1`` with the consider rows (kmask 0) set to zero. Keeps ``H P``, ``K^T``, a
+    copy of P and ``[-I | S / 2]`` in the view cache's scratch for la_solve_dx and la_joseph
+    (which use those of the last gain)."""
+    n = XI[I_N]
+    v = M[_CACHE].get(n) or _views(M, n)
+    H, Hc, HP, KT, _, _, _, _, Pk, yr, _, SB, Si_a, _ = v["k"][k]
+    Pk[...] = v["P"]
+    Hc[...] = H
+    Hc.dot(Pk, out=HP)
+    S = HP.dot(Hc.T).tolist()
+    y, r = yr.tolist()
+    if k == 3:
+        (a, b, c), (d, e, f), (g, h, i) = S
+        a += r[0]
+        e += r[1]
+        i += r[2]
+        b = d = 0.5 * (d + b)
+        c = g = 0.5 * (g + c)
+        f = h = 0.5 * (h + f)
+        A = e * i - f * h
+        B = c * h - b * i
+        C = b * f - c * e
+        D = f * g - d * i
+        E = a * i - c * g
+        F = c * d - a * f
+        G = d * h - e * g
+        Hh = b * g - a * h
+        I_ = a * e - b * d
+        det = a * A + b * D + c * G
+        if det == 0.0:
+            A = B = C = D = E = F = G = Hh = I_ = math.nan
+        else:
+            A, B, C, D, E, F, G, Hh, I_ = (A / det, B / det, C / det, D / det, E / det, F / det,
+                                           G / det, Hh / det, I_ / det)
+        y0, y1, y2 = y
+        acc = y0 * (A * y0 + B * y1 + C * y2)
+        acc += y1 * (D * y0 + E * y1 + F * y2)
+        acc += y2 * (G * y0 + Hh * y1 + I_ * y2)
+        SB[:] = [A, B, C, D, E, F, G, Hh, I_,
+                 -1.0, 0.0, 0.0, 0.5 * a, 0.5 * b, 0.5 * c,
+                 0.0, -1.0, 0.0, 0.5 * d, 0.5 * e, 0.5 * f,
+                 0.0, 0.0, -1.0, 0.5 * g, 0.5 * h, 0.5 * i]
+    else:
+        for i in range(k):
+            S[i][i] += r[i]
+            for j in range(i):
+                S[i][j] = S[j][i] = 0.5 * (S[i][j] + S[j][i])
+        Si = _adjugate(S, k)
+        acc = 0.0
+        for i in range(k):
+            row = 0.0
+            for s in range(k):
+                row += Si[i][s] * y[s]
+            acc += y[i] * row
+        flat = []
+        for i in range(k):
+            flat += Si[i]
+        ni = _NEG_I[k]
+        for i in range(k):
+            flat += ni[i]
+            flat += [0.5 * x for x in S[i]]
+        SB[:] = flat
+    Si_a.dot(HP, out=KT)                                 # K^T = S^-1 H P
     if XI[I_POSMAGB] >= 0:
-        K *= v["kmask"]          # the consider rows (1.0 elsewhere: the rest unchanged)
-
-
-def la_nis(M, k):
-    """``y^T S^-1 y`` of the rows of the last gain."""
-    y = M[M_VEC][V_Y].tolist()
-    Si = M[_CACHE]["Si"]
-    acc = 0.0
-    for r in range(k):
-        row = 0.0
-        for s in range(k):
-            row += Si[r][s] * y[s]
-        acc += y[r] * row
+        KT *= v["kmask_row"]     # the consider rows (1.0 elsewhere: the rest unchanged)
     return acc
 
 
@@ -164,9 +222,11 @@ def la_solve_dx(M, XI, k, D):
     """``dx = K y`` into ``vec[V_DX]``; returns it indexable (a list here). ``D`` is that row
     of ``vec``, which the compiled path returns (compiled without the reference-counting
     runtime, a function can only return an array it was given)."""
-    v = _views(M, XI[I_N])
+    n = XI[I_N]
+    v = M[_CACHE].get(n) or _views(M, n)
+    w = v["k"][k]
     v["dx_tail"][...] = 0.0
-    _matmul(v["K"][k], v["y"][k], out=v["dx"])
+    w[10].dot(w[3], out=v["dx"])
     return D.tolist()
 
 
@@ -178,36 +238,47 @@ def la_dx(M, D):
 def la_joseph(M, XI, k):
     """The Joseph update of the last gain, expanded (la_loops.la_joseph):
     ``P <- P - K (P H^T)^T - (P H^T) K^T + (K S) K^T``, exactly symmetric: with
-    ``G = K S / 2 - P H^T`` and ``Y = P / 2 + G K^T`` (one product of stacked blocks), the
-    update is ``Y + Y^T``."""
-    v = _views(M, XI[I_N])
-    K = v["K"][k]
-    G = v[("wj_G", k)]
-    _matmul(K, M[_CACHE]["Sh"], out=G)
-    G -= v["PHt"][k]
-    P = v["P"]
-    v[("wj_P", k)][...] = P
-    v[("bj_Kt", k)][...] = K.T
-    Y = v[("y2", k)]
-    _matmul(v[("wj", k)], v[("bj", k)], out=Y)
-    np.add(Y, Y.T, out=P)
+    ``G^T = S K^T / 2 - H P`` (one product, ``[-I | S / 2] [H P ; K^T]``) and
+    ``Y = K G^T + P / 2`` (one product, ``[K | I / 2] [G^T ; P]``), the update is
+    ``Y + Y^T``. P is the copy that la_gain took."""
+    n = XI[I_N]
+    v = M[_CACHE].get(n) or _views(M, n)
+    _, _, _, _, HK, KI, GT, GP, _, _, _, _, _, JG = v["k"][k]
+    JG.dot(HK, out=GT)
+    Y = v["Y"]
+    KI.dot(GP, out=Y)
+    Pn = v["Pn"]
+    _add(Y, Y.T, out=Pn)
+    v["P"][...] = Pn
 
 
-def la_cov_finite(M, XI):
-    return math.isfinite(float(_views(M, XI[I_N])["P"].sum()))
-
-
-def la_copy_cov(M, dst, src, n):
-    v = _views(M, n)
-    v[dst][...] = v[src]
-
-
-def la_save(X, XI):
-    """Checkpoint: the live halves of X and XI into their backup halves."""
+def la_checkpoint(X, XI, M):
+    """Checkpoint before a sample: the live halves of X and XI into their backup halves, P into
+    Pbak."""
     X[X_BAK:] = X[:X_BAK]
     XI[XI_BAK:] = XI[:XI_BAK]
+    n = XI[I_N]
+    v = M[_CACHE].get(n) or _views(M, n)
+    v[M_PBAK][...] = v["P"]
 
 
-def la_restore(X, XI):
+def la_rollback(X, XI, M):
+    """Back to the checkpoint of la_checkpoint."""
     X[:X_BAK] = X[X_BAK:]
     XI[:XI_BAK] = XI[XI_BAK:]
+    n = XI[I_N]
+    v = M[_CACHE].get(n) or _views(M, n)
+    v["P"][...] = v[M_PBAK]
+
+
+def la_state_finite(X, XI, M):
+    """Whether the attitude, bias, rates and the leading n x n of P are all finite (P by its
+    sum: a non-finite entry makes it non-finite)."""
+    isf = _isfinite
+    if not (isf(X[X_Q]) and isf(X[X_Q + 1]) and isf(X[X_Q + 2]) and isf(X[X_Q + 3])
+            and isf(X[X_BIAS]) and isf(X[X_BIAS + 1]) and isf(X[X_BIAS + 2])
+            and isf(X[X_WDY]) and isf(X[X_WDY + 1]) and isf(X[X_WDY + 2])
+            and isf(X[X_W]) and isf(X[X_W + 1]) and isf(X[X_W + 2])):
+        return False
+    n = XI[I_N]
+    return isf(_sum((M[_CACHE].get(n) or _views(M, n))["P"], None))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ads.filters.la_numpy import new_mats
 from ads.filters.layout import MATS, N_BLOCKS, NP, NX, NXI, block_position
 
 __all__ = ["new_state", "prepare_inputs", "canonical_covariance"]
@@ -25,7 +26,7 @@ def new_state(be, n_runs: int | None = None):
 
     def one():
         # M: the matrices, then the numpy primitives' cache of views (ads.filters.la_numpy)
-        return [0.0] * NX, [0] * NXI, [np.zeros((NP, NP)) for _ in range(MATS.size)] + [{}]
+        return [0.0] * NX, [0] * NXI, new_mats()
 
     if n_runs is None:
         return one()
