@@ -97,7 +97,12 @@ def la_identity(M, which, XI):
 
 
 def la_zero_rows(M, which, k, XI):
-    M[which][:k, :XI[I_N]] = 0.0
+    """``M[which][:k, :n] = 0`` (H's rows from the view cache)."""
+    n = XI[I_N]
+    if which == M_H:
+        (M[_CACHE].get(n) or _views(M, n))["k"][k][0][...] = 0.0
+    else:
+        M[which][:k, :n] = 0.0
 
 
 def la_sandwich(M, XI):
