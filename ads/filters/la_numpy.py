@@ -57,17 +57,22 @@ def _views(M, n):
         V = M[M_VEC]
         v = c[n] = {
             "P": M[M_P][:n, :n], "dx": V[V_DX, :n], "dx_tail": V[V_DX, n:],
-            "kmask_row": V[V_KMASK, :n], "eye": np.eye(n), "Y": np.zeros((n, n)),
-            "Pn": np.zeros((n, n)),
+            "kmask_row": V[V_KMASK, :n], "eye": np.eye(n), "Pn": np.zeros((n, n)),
         }
         for i in range(len(MATS.fields)):
             v[i] = M[i][:n, :n]
-        # the sandwich, [Phi P | Q] @ [Phi | I]^T (one product adds Q): bs = [Phi^T ; I]
-        ws = np.zeros((n, 2 * n))
+        # the sandwich, [Phi | I] @ [P Phi^T ; Q] (one product adds Q): bs = [Phi^T ; I], whose
+        # transpose is [Phi | I], and ub = [P Phi^T ; Q]
         bs = np.zeros((2 * n, n))
         bs[n:] = np.eye(n)
-        v["sandwich"] = (v[M_PHI], v["P"], np.zeros((n, n)), bs[:n], bs[:n].T, np.zeros((n, n)),
-                         ws[:, :n], ws[:, n:], v[M_Q], ws, bs, v["Pn"])
+        ub = np.zeros((2 * n, n))
+        v["sandwich"] = (v[M_PHI], v["P"], np.zeros((n, n)), bs[:n], bs.T, ub[:n], ub[n:],
+                         v[M_Q], ub, v["Pn"])
+        # the symmetrisation Y + Y^T as one product, [I | Y^T] @ [Y ; I]: W2 = [I ; Y ; I]
+        W2 = np.zeros((3 * n, n))
+        W2[:n] = np.eye(n)
+        W2[2 * n:] = np.eye(n)
+        v["sym"] = (W2[n:2 * n], W2[:2 * n].T, W2[n:])
         # per k: Z = [H P ; K^T ; I / 2] ((2k + n) x n), so that [H P ; K^T] and [K^T ; I / 2]
         # are each one operand; GP = [G^T ; P] ((k + n) x n), P copied in by la_gain;
         # SB = [S^-1 | -I | S / 2] as two contiguous blocks
@@ -106,19 +111,17 @@ def la_zero_rows(M, which, k, XI):
 
 
 def la_sandwich(M, XI):
-    """``P <- Phi P Phi^T + Q`` as ``[Phi P | Q] [Phi | I]^T`` (two products; consider rows:
+    """``P <- Phi P Phi^T + Q`` as ``[Phi | I] [P Phi^T ; Q]`` (two products; consider rows:
     Phi = I, Q = 0). Symmetric to rounding; the measurement update that follows symmetrises
     exactly (the compiled path mirrors the upper triangle instead: the two agree to 1e-16
     relative)."""
     n = XI[I_N]
-    Phi, P, Pc, PhiT, PhiTT, T, wsT, wsQ, Q, ws, bs, Pn = (M[_CACHE].get(n)
-                                                           or _views(M, n))["sandwich"]
+    Phi, P, Pc, PhiT, PhiI, U, ubQ, Q, ub, Pn = (M[_CACHE].get(n) or _views(M, n))["sandwich"]
     Pc[...] = P
     PhiT[...] = Phi.T
-    PhiTT.dot(Pc, out=T)
-    wsT[...] = T
-    wsQ[...] = Q
-    ws.dot(bs, out=Pn)
+    Pc.dot(PhiT, out=U)
+    ubQ[...] = Q
+    PhiI.dot(ub, out=Pn)
     P[...] = Pn
 
 
@@ -245,15 +248,17 @@ def la_joseph(M, XI, k):
     ``P <- P - K (P H^T)^T - (P H^T) K^T + (K S) K^T``, exactly symmetric: with
     ``G^T = S K^T / 2 - H P`` (one product, ``[-I | S / 2] [H P ; K^T]``) and
     ``Y = K G^T + P / 2`` (one product, ``[K | I / 2] [G^T ; P]``), the update is
-    ``Y + Y^T``. P is the copy that la_gain took."""
+    ``Y + Y^T``, taken as the product ``[I | Y^T] [Y ; I]`` (a sum of ``Y_ij``, ``Y_ji`` and
+    exact zeros: the same number both ways; a product costs less than an add of a transposed
+    view). P is the copy that la_gain took."""
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
     _, _, _, _, HK, KI, GT, GP, _, _, _, _, _, JG = v["k"][k]
     JG.dot(HK, out=GT)
-    Y = v["Y"]
+    Y, IYt, YI = v["sym"]
     KI.dot(GP, out=Y)
     Pn = v["Pn"]
-    _add(Y, Y.T, out=Pn)
+    IYt.dot(YI, out=Pn)          # Y + Y^T: every other term an exact zero
     v["P"][...] = Pn
 
 
