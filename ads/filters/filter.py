@@ -69,6 +69,8 @@ class StepReport(NamedTuple):
 
 
 _F64 = np.dtype(np.float64)
+#: StepReport from a tuple without NamedTuple's Python-level __new__ (per step on the hot path)
+_report = tuple.__new__
 
 
 def _vec_compiled(v):
@@ -85,6 +87,8 @@ def _vec_compiled(v):
 
 def _vec_numpy(v):
     """A 3-vector for the numpy path: Python floats (its scalar code is faster on them)."""
+    if type(v) is np.ndarray and v.shape == (3,):
+        return v.tolist()
     if isinstance(v, np.ndarray):
         if v.shape != (3,):
             raise ValueError(f"expected a 3-vector, got shape {v.shape}")
@@ -163,7 +167,8 @@ class AttitudeFilter:
                        n if mag_B is None else v(mag_B), n if mag_I is None else v(mag_I),
                        n if sun_B is None else v(sun_B), n if sun_I is None else v(sun_I),
                        bool(sun_valid))
-        return StepReport(OUTCOMES[XI[I_OUT_G]], OUTCOMES[XI[I_OUT_M]], OUTCOMES[XI[I_OUT_S]])
+        return _report(StepReport, (OUTCOMES[XI[I_OUT_G]], OUTCOMES[XI[I_OUT_M]],
+                                    OUTCOMES[XI[I_OUT_S]]))
 
     def propagate(self, t_s: float, gyro_B, tau_ctrl_B=None) -> Outcome:
         """A gyro sample (rad/s, body), with the known control torque (N m, body) if any."""

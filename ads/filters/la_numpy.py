@@ -59,6 +59,9 @@ def _views(M, n):
             "P": M[M_P][:n, :n], "dx": V[V_DX, :n], "dx_tail": V[V_DX, n:],
             "kmask_row": V[V_KMASK, :n], "eye": np.eye(n), "Pn": np.zeros((n, n)),
         }
+        # the finiteness check: P copied into a contiguous block, summed as one dot product
+        Pf = np.zeros((n, n))
+        v["finite"] = (v["P"], Pf, Pf.reshape(n * n), np.ones(n * n))
         for i in range(len(MATS.fields)):
             v[i] = M[i][:n, :n]
         # the sandwich, [Phi | I] @ [P Phi^T ; Q] (one product adds Q): bs = [Phi^T ; I], whose
@@ -158,12 +161,13 @@ def _adjugate(S, k):
 def la_gain(M, XI, k):
     """Gain of the ``k`` rows in ``M[M_H]`` with ``R = diag(vec[V_R, :k])`` from P, and the NIS
     ``y^T S^-1 y`` of ``y = vec[V_Y, :k]`` (returned): ``S = H P H^T + R`` (symmetrised),
-    ``K = P H^T S^-1`` with the consider rows (kmask 0) set to zero. Keeps ``H P``, ``K^T``, a
-    copy of P and ``[-I | S / 2]`` in the view cache's scratch for la_solve_dx and la_joseph
-    (which use those of the last gain)."""
+    ``K = P H^T S^-1`` with the consider rows (kmask 0) set to zero. Keeps ``H P``, a copy of
+    P and ``[S^-1 | -I | S / 2]`` in the view cache for la_solve_dx, which forms ``K^T`` (so a
+    sample gated out costs no more), and la_joseph (both use those of the last gain; the core
+    always solves for dx before the Joseph update)."""
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
-    H, Hc, HP, KT, _, _, _, _, Pk, yr, _, SB, Si_a, _ = v["k"][k]
+    H, Hc, HP, _, _, _, _, _, Pk, yr, _, _, _, _ = v["k"][k]
     Pk[...] = v["P"]
     Hc[...] = H
     Hc.dot(Pk, out=HP)
@@ -196,7 +200,7 @@ def la_gain(M, XI, k):
         acc = y0 * (A * y0 + B * y1 + C * y2)
         acc += y1 * (D * y0 + E * y1 + F * y2)
         acc += y2 * (G * y0 + Hh * y1 + I_ * y2)
-        SB[:] = [A, B, C, D, E, F, G, Hh, I_,
+        flat = [A, B, C, D, E, F, G, Hh, I_,
                  -1.0, 0.0, 0.0, 0.5 * a, 0.5 * b, 0.5 * c,
                  0.0, -1.0, 0.0, 0.5 * d, 0.5 * e, 0.5 * f,
                  0.0, 0.0, -1.0, 0.5 * g, 0.5 * h, 0.5 * i]
@@ -219,22 +223,24 @@ def la_gain(M, XI, k):
         for i in range(k):
             flat += ni[i]
             flat += [0.5 * x for x in S[i]]
-        SB[:] = flat
-    Si_a.dot(HP, out=KT)                                 # K^T = S^-1 H P
-    if XI[I_POSMAGB] >= 0:
-        KT *= v["kmask_row"]     # the consider rows (1.0 elsewhere: the rest unchanged)
+    M[_CACHE]["SB"] = flat       # K^T from it in la_solve_dx: nothing more when gated out
     return acc
 
 
 def la_solve_dx(M, XI, k, D):
     """``dx = K y`` into ``vec[V_DX]``; returns it indexable (a list here). ``D`` is that row
     of ``vec``, which the compiled path returns (compiled without the reference-counting
-    runtime, a function can only return an array it was given)."""
+    runtime, a function can only return an array it was given). On this path it forms
+    ``K^T = S^-1 H P`` (consider rows zeroed) of the last la_gain first."""
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
-    w = v["k"][k]
+    _, _, HP, KT, _, _, _, _, _, _, y, SB, Si_a, _ = v["k"][k]
+    SB[:] = M[_CACHE]["SB"]
+    Si_a.dot(HP, out=KT)                                 # K^T = S^-1 H P
+    if XI[I_POSMAGB] >= 0:
+        KT *= v["kmask_row"]     # the consider rows (1.0 elsewhere: the rest unchanged)
     v["dx_tail"][...] = 0.0
-    w[10].dot(w[3], out=v["dx"])
+    y.dot(KT, out=v["dx"])
     return D.tolist()
 
 
@@ -283,7 +289,8 @@ def la_rollback(X, XI, M):
 
 def la_state_finite(X, XI, M):
     """Whether the attitude, bias, rates and the leading n x n of P are all finite (P by its
-    sum: a non-finite entry makes it non-finite)."""
+    sum, a non-finite entry makes it non-finite; taken as the dot product of a contiguous copy
+    with ones, a third of the cost of a reduction)."""
     isf = _isfinite
     if not (isf(X[X_Q]) and isf(X[X_Q + 1]) and isf(X[X_Q + 2]) and isf(X[X_Q + 3])
             and isf(X[X_BIAS]) and isf(X[X_BIAS + 1]) and isf(X[X_BIAS + 2])
@@ -291,4 +298,6 @@ def la_state_finite(X, XI, M):
             and isf(X[X_W]) and isf(X[X_W + 1]) and isf(X[X_W + 2])):
         return False
     n = XI[I_N]
-    return isf(_sum((M[_CACHE].get(n) or _views(M, n))["P"], None))
+    P, Pf, flat, ones = (M[_CACHE].get(n) or _views(M, n))["finite"]
+    Pf[...] = P
+    return isf(flat.dot(ones))
