@@ -17,6 +17,7 @@ from ads.config import SNUSAT1, SpacecraftSpec
 from ads.filters import backend as _backend
 from ads.filters.layout import I_ACTIVE, I_CNT, I_INIT, COUNTERS, M_P, PARAMS, ROW, STATE
 from ads.filters.params import pack_params
+from ads.filters.la_numpy import core_mats
 from ads.filters.state import canonical_covariance, new_state, prepare_inputs
 from ads.filters.tuning import FilterTuning
 
@@ -55,8 +56,10 @@ class BatchedFilter:
             rows.append(packed[key])
         self._PV = np.asarray(rows, dtype=np.float64) if be.compiled else [list(r) for r in rows]
         self._X, self._XI, self._M = new_state(be, N)
+        # what the core is called with (the numpy path: la_numpy.core_mats, the same buffers)
+        self._Mc = self._M if be.compiled else [core_mats(m) for m in self._M]
         for r in range(N):
-            be.reset_state(self._X[r], self._XI[r], self._M[r], self._PV[r])
+            be.reset_state(self._X[r], self._XI[r], self._Mc[r], self._PV[r])
 
     @property
     def backend(self) -> str:
@@ -72,10 +75,10 @@ class BatchedFilter:
             out = np.empty((len(runs), kb, ROW.size))
         sim_of = np.asarray(sim_of, dtype=np.int64)
         if be.compiled:
-            be.run_rows(self._X, self._XI, self._M, self._PV, runs, sim_of, *inputs, out[:, :kb],
+            be.run_rows(self._X, self._XI, self._Mc, self._PV, runs, sim_of, *inputs, out[:, :kb],
                         k0)
         else:
-            be.run_rows(self._X, self._XI, self._M, self._PV, runs.tolist(), sim_of.tolist(),
+            be.run_rows(self._X, self._XI, self._Mc, self._PV, runs.tolist(), sim_of.tolist(),
                         *inputs, out[:, :kb], k0)
         return out
 

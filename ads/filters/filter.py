@@ -38,6 +38,7 @@ from ads.filters.layout import (
     I_STEPDOF, I_STEPFUSED, I_STEPREJ, M_P, Outcome, X_STEPNIS,
 )
 from ads.filters.params import check_kind, pack_params
+from ads.filters.la_numpy import core_mats
 from ads.filters.state import canonical_covariance, new_state, prepare_inputs
 from ads.filters.tuning import FilterTuning
 from ads.samples import Estimate
@@ -118,7 +119,9 @@ class AttitudeFilter:
         pv = pack_params(tuning, kind, spacecraft)
         self._PV = np.asarray(pv, dtype=np.float64) if self._be.compiled else pv
         self._X, self._XI, self._M = new_state(self._be)
-        self._be.reset_state(self._X, self._XI, self._M, self._PV)
+        # what the core is called with (the numpy path: la_numpy.core_mats, the same buffers)
+        self._Mc = self._M if self._be.compiled else core_mats(self._M)
+        self._be.reset_state(self._X, self._XI, self._Mc, self._PV)
         self._step = self._be.step
         self._step1 = self._be.step1
         if self._be.compiled:
@@ -149,20 +152,20 @@ class AttitudeFilter:
         if has == core.HAS_GYRO or has == core.HAS_MAG or has == core.HAS_SUN:
             # one sensor (the flight loop's case): the lean entry
             if has == core.HAS_GYRO:
-                self._step1(self._X, XI, self._M, self._PV, t, 0, self._vec(gyro_B),
+                self._step1(self._X, XI, self._Mc, self._PV, t, 0, self._vec(gyro_B),
                             n if tau_B is None else self._vec(tau_B), tau_B is not None)
             elif has == core.HAS_MAG:
-                self._step1(self._X, XI, self._M, self._PV, t, 1, self._vec(mag_B),
+                self._step1(self._X, XI, self._Mc, self._PV, t, 1, self._vec(mag_B),
                             self._vec(mag_I), True)
             else:
-                self._step1(self._X, XI, self._M, self._PV, t, 2,
+                self._step1(self._X, XI, self._Mc, self._PV, t, 2,
                             self._vec(sun_B) if sun_valid else n,
                             self._vec(sun_I) if sun_valid else n, bool(sun_valid))
         else:
             if tau_B is not None:
                 has |= core.HAS_TAU
             v = self._vec
-            self._step(self._X, XI, self._M, self._PV, t, has,
+            self._step(self._X, XI, self._Mc, self._PV, t, has,
                        n if gyro_B is None else v(gyro_B), n if tau_B is None else v(tau_B),
                        n if mag_B is None else v(mag_B), n if mag_I is None else v(mag_I),
                        n if sun_B is None else v(sun_B), n if sun_I is None else v(sun_I),
@@ -172,21 +175,21 @@ class AttitudeFilter:
 
     def propagate(self, t_s: float, gyro_B, tau_ctrl_B=None) -> Outcome:
         """A gyro sample (rad/s, body), with the known control torque (N m, body) if any."""
-        return OUTCOMES[self._step1(self._X, self._XI, self._M, self._PV, float(t_s), 0,
+        return OUTCOMES[self._step1(self._X, self._XI, self._Mc, self._PV, float(t_s), 0,
                                     self._vec(gyro_B),
                                     self._none if tau_ctrl_B is None else self._vec(tau_ctrl_B),
                                     tau_ctrl_B is not None)]
 
     def update_mag(self, t_s: float, mag_B, mag_I) -> Outcome:
         """A magnetometer sample (T, body) with the field model (T, ECI), eq. (5)."""
-        return OUTCOMES[self._step1(self._X, self._XI, self._M, self._PV, float(t_s), 1,
+        return OUTCOMES[self._step1(self._X, self._XI, self._Mc, self._PV, float(t_s), 1,
                                     self._vec(mag_B), self._vec(mag_I), True)]
 
     def update_sun(self, t_s: float, sun_B, sun_I, valid: bool = True) -> Outcome:
         """A sun unit vector (body) with its ECI reference, eq. (4); ``valid=False``: the head
         sees no sun (counted, nothing else: the sun-timeout decides the mode)."""
         n = self._none
-        return OUTCOMES[self._step1(self._X, self._XI, self._M, self._PV, float(t_s), 2,
+        return OUTCOMES[self._step1(self._X, self._XI, self._Mc, self._PV, float(t_s), 2,
                                     self._vec(sun_B) if valid else n,
                                     self._vec(sun_I) if valid else n, bool(valid))]
 
@@ -201,11 +204,11 @@ class AttitudeFilter:
         out = np.empty((1, K, ROW.size))
         be = self._be
         if be.compiled:
-            be.run_rows(self._X[None], self._XI[None], self._M[None], self._PV[None],
+            be.run_rows(self._X[None], self._XI[None], self._Mc[None], self._PV[None],
                         np.zeros(1, np.int64), np.zeros(1, np.int64), T, HAS, G, TAU, MB, MI,
                         SB, SI, SV, out, 0)
         else:
-            be.run_rows([self._X], [self._XI], [self._M], [self._PV], [0], [0], T, HAS, G, TAU,
+            be.run_rows([self._X], [self._XI], [self._Mc], [self._PV], [0], [0], T, HAS, G, TAU,
                         MB, MI, SB, SI, SV, out, 0)
         return out[0]
 
@@ -219,7 +222,7 @@ class AttitudeFilter:
             raise ValueError(f"initial attitude must be a finite non-zero quaternion, got {q}")
         b = np.zeros(3) if bias_B is None else np.asarray(bias_B, dtype=float)
         w = np.zeros(3) if omega_B is None else np.asarray(omega_B, dtype=float)
-        self._be.initialize(self._X, self._XI, self._M, self._PV, float(t_s), *map(float, q),
+        self._be.initialize(self._X, self._XI, self._Mc, self._PV, float(t_s), *map(float, q),
                             bias_B is not None, *map(float, b), omega_B is not None,
                             *map(float, w))
 
@@ -232,13 +235,13 @@ class AttitudeFilter:
         for i, v in enumerate(pv):
             self._PV[i] = v
         self.tuning, self.spacecraft = tuning, sc
-        self._be.retune_fixup(self._X, self._XI, self._M, self._PV)
+        self._be.retune_fixup(self._X, self._XI, self._Mc, self._PV)
 
     def reset(self) -> None:
         """Forget the state (a ground 'reset'): uninitialised, counters kept."""
         cnt = [int(self._XI[I_CNT + i]) for i in range(COUNTERS.size)]
         forced = int(self._XI[I_FORCED])
-        self._be.reset_state(self._X, self._XI, self._M, self._PV)
+        self._be.reset_state(self._X, self._XI, self._Mc, self._PV)
         for i, v in enumerate(cnt):
             self._XI[I_CNT + i] = v
         self._XI[I_FORCED] = forced
@@ -400,7 +403,7 @@ class AttitudeFilter:
         if out.ndim != 1 or out.shape[0] < ROW.size:
             raise ValueError(f"write_row needs a 1-D array of at least {ROW.size} floats, "
                              f"got shape {out.shape}")
-        self._be.write_row(self._X, self._XI, self._M, out, 0)
+        self._be.write_row(self._X, self._XI, self._Mc, out, 0)
 
     def __repr__(self) -> str:
         return (f"<AttitudeFilter {self.kind} ({self.backend}) mode={self.mode} n={self.n} "

@@ -29,7 +29,8 @@ from ads.filters.layout import (I_N, I_POSMAGB, M_H, M_P, M_PBAK, M_PHI, M_Q, M_
                                 V_DX, V_KMASK, V_R, V_Y, X_BAK, X_BIAS, X_Q, X_W, X_WDY, XI_BAK)
 
 __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "la_solve_dx",
-           "la_dx", "la_joseph", "la_checkpoint", "la_rollback", "la_state_finite", "new_mats"]
+           "la_dx", "la_joseph", "la_checkpoint", "la_rollback", "la_state_finite", "new_mats",
+           "core_mats"]
 
 _matmul = np.matmul
 _add = np.add
@@ -42,8 +43,26 @@ _NEG_I = [[[-1.0 if i == j else 0.0 for j in range(k)] for i in range(k)] for k 
 
 
 def new_mats():
-    """The M list of one run on this path: the NP x NP matrices and the view cache."""
-    return [np.zeros((NP, NP)) for _ in range(MATS.size)] + [{}]
+    """The M list of one run on this path: the NP x NP matrices and the view cache (which also
+    holds the matrices: the primitives take them from there, so they accept the list of
+    :func:`core_mats` as well)."""
+    mats = [np.zeros((NP, NP)) for _ in range(MATS.size)]
+    return mats + [{"mats": mats}]
+
+
+#: the matrices the core reads and writes element by element
+_BY_ELEMENT = (M_P, M_PHI, M_Q, M_H, M_T)
+
+
+def core_mats(M):
+    """The M list to call the core with on this path: the same buffers and view cache as ``M``
+    (:func:`new_mats`), the matrices the core reads and writes element by element as
+    memoryviews (an element access costs half, and it yields a Python float, whose arithmetic
+    is faster than numpy's scalars'); ``vec`` stays an array (the core passes its rows). Built
+    once by the face that owns ``M`` (the cache holds no memoryview: ``M`` stays deep-copyable).
+    The core also runs on ``M`` itself."""
+    c = M[_CACHE]
+    return [memoryview(a) if i in _BY_ELEMENT else a for i, a in enumerate(c["mats"])] + [c]
 
 
 def _views(M, n):
@@ -54,6 +73,7 @@ def _views(M, n):
     c = M[_CACHE]
     v = c.get(n)
     if v is None:
+        M = c["mats"]
         V = M[M_VEC]
         v = c[n] = {
             "P": M[M_P][:n, :n], "dx": V[V_DX, :n], "dx_tail": V[V_DX, n:],
@@ -94,7 +114,7 @@ def _views(M, n):
 
 def la_zero(M, which, m):
     """``M[which][:m, :m] = 0``."""
-    M[which][:m, :m] = 0.0
+    M[_CACHE]["mats"][which][:m, :m] = 0.0
 
 
 def la_identity(M, which, XI):
@@ -110,7 +130,7 @@ def la_zero_rows(M, which, k, XI):
     if which == M_H:
         (M[_CACHE].get(n) or _views(M, n))["k"][k][0][...] = 0.0
     else:
-        M[which][:k, :n] = 0.0
+        M[_CACHE]["mats"][which][:k, :n] = 0.0
 
 
 def la_sandwich(M, XI):
@@ -246,7 +266,7 @@ def la_solve_dx(M, XI, k, D):
 
 def la_dx(M, D):
     """The correction in ``vec[V_DX]``, indexable (``D``: what la_solve_dx returned)."""
-    return M[M_VEC][V_DX].tolist()
+    return M[_CACHE]["mats"][M_VEC][V_DX].tolist()
 
 
 def la_joseph(M, XI, k):
