@@ -289,21 +289,24 @@ def la_joseph(M, XI, k):
 
 
 def la_checkpoint(X, XI, M):
-    """Checkpoint before a sample: the live halves of X and XI into their backup halves, P into
-    Pbak."""
-    X[X_BAK:] = X[:X_BAK]
-    XI[XI_BAK:] = XI[:XI_BAK]
+    """Checkpoint before a sample: the live halves of X and XI and P. On this path the copies of
+    X and XI are lists in the view cache (half the cost of a slice assignment into the backup
+    halves, which stay unused here)."""
+    c = M[_CACHE]
+    c["xbak"] = X[:X_BAK]
+    c["xibak"] = XI[:XI_BAK]
     n = XI[I_N]
-    v = M[_CACHE].get(n) or _views(M, n)
+    v = c.get(n) or _views(M, n)
     v[M_PBAK][...] = v["P"]
 
 
 def la_rollback(X, XI, M):
     """Back to the checkpoint of la_checkpoint."""
-    X[:X_BAK] = X[X_BAK:]
-    XI[:XI_BAK] = XI[XI_BAK:]
+    c = M[_CACHE]
+    X[:X_BAK] = c["xbak"]
+    XI[:XI_BAK] = c["xibak"]
     n = XI[I_N]
-    v = M[_CACHE].get(n) or _views(M, n)
+    v = c.get(n) or _views(M, n)
     v["P"][...] = v[M_PBAK]
 
 

@@ -194,7 +194,8 @@ STATE = Layout("state", [
     ("sun_hist", 8), ("mag_hist", 8),  # the last two samples (t, x, y, z) of each, newest first
 ])
 # X arrays hold the state twice: [0, STATE.size) live, [X_BAK, NX) the checkpoint that a refused
-# sample rolls back to (:func:`ads.filters.core.step`)
+# sample rolls back to (:func:`ads.filters.core.step`; the numpy path keeps that checkpoint in its
+# view cache instead, ads.filters.la_numpy.la_checkpoint)
 X_BAK = STATE.size
 NX = 2 * STATE.size
 (X_Q, X_BIAS, X_WDY, X_DWSUM, X_MAGB, X_DIP, X_W, X_WAID, X_GPREV, X_GLAST, X_T, X_TSUN, X_DTNOM,
