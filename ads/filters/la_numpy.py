@@ -128,7 +128,7 @@ def la_zero_rows(M, which, k, XI):
     """``M[which][:k, :n] = 0`` (H's rows from the view cache)."""
     n = XI[I_N]
     if which == M_H:
-        (M[_CACHE].get(n) or _views(M, n))["k"][k][0][...] = 0.0
+        (M[_CACHE].get(n) or _views(M, n))["k"][k][0].fill(0.0)
     else:
         M[_CACHE]["mats"][which][:k, :n] = 0.0
 
@@ -259,7 +259,7 @@ def la_solve_dx(M, XI, k, D):
     Si_a.dot(HP, out=KT)                                 # K^T = S^-1 H P
     if XI[I_POSMAGB] >= 0:
         KT *= v["kmask_row"]     # the consider rows (1.0 elsewhere: the rest unchanged)
-    v["dx_tail"][...] = 0.0
+    v["dx_tail"].fill(0.0)
     y.dot(KT, out=v["dx"])
     return D.tolist()
 
