@@ -11,12 +11,19 @@ core's scalar code is several times faster on them than on numpy scalars. ``M`` 
 more entry: a cache of the views each ``n`` and ``k`` needs (slicing a numpy array costs as much
 as a small product, and the active dimension changes only at a mode switch).
 
-On this path a numpy call costs about as much as a 6 x 6 product, so the primitives are laid
-out for few calls: the gain and the Joseph update keep their intermediates (``H P``, ``K^T``,
-``G^T``) in stacked scratch blocks so that each product reads its operands in place, and ``P``
-itself is a view into a buffer with three rows above it, where ``G^T`` goes: ``[G^T ; P]`` is
-then one operand without a copy. The work matrices the core never reads (``K``, ``S``, ``W``) are
-not used here.
+On this path the cost of a step is the number of numpy calls, not their arithmetic: a product
+of two contiguous 6 x 6 blocks by ``ndarray.dot`` costs about as much as two copies, ``matmul``
+on views of the ``NP x NP`` matrices or a ufunc with a transposed operand two to three times
+that. So every product here takes contiguous operands (a primitive first copies the blocks it
+reads into its scratch) and stacked ones, so that one product does what would take two calls:
+``P Phi^T`` and Q in one operand of the sandwich; ``[H P ; K^T]`` and ``[K^T ; I / 2]`` in one
+scratch block, ``[G^T ; P]`` in another, for the Joseph update; its exact symmetrisation
+``Y + Y^T`` as a product with identity blocks. ``K^T`` is formed only when the sample is fused
+(la_solve_dx). The work matrices the core never reads (``K``, ``S``, ``W``) are not used here.
+
+The core is called with :func:`core_mats` of ``M``: the same buffers, with the matrices it
+reads and writes element by element as memoryviews (half the cost of a numpy element access,
+and Python floats out).
 """
 
 from __future__ import annotations
@@ -32,9 +39,6 @@ __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "
            "la_dx", "la_joseph", "la_checkpoint", "la_rollback", "la_state_finite", "new_mats",
            "core_mats"]
 
-_matmul = np.matmul
-_add = np.add
-_sum = np.add.reduce
 _isfinite = math.isfinite
 _CACHE = MATS.size            # index of the view cache in M
 assert V_Y == 0 and V_R == 1  # la_gain reads both rows in one call
