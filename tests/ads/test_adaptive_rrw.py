@@ -94,3 +94,21 @@ def test_from_every_spec_3x_off_the_adaptive_filter_is_within_15_percent_and_con
         assert err <= 1.15 * ref and inside >= 0.75, (k, err, ref, inside)
     # the same specs without adaptation: out of the band (overconfident / pessimistic)
     assert run(1 / 3, False)[1] < 0.2 and run(3.0, False)[1] < 0.2
+
+
+def test_the_numpy_path_adapts_the_rrw_as_the_compiled_core_does(orbit):
+    """The same core on both bindings (ads/filters/backend.py): after the orbit from RRW x 3,
+    the RRW in use and the attitude agree to rounding."""
+    from ads.filters import backend
+
+    if "compiled" not in backend.available():
+        pytest.skip("Numba not installed: only the numpy path runs here")
+    scn, body, sim, right = orbit
+    tu = dataclasses.replace(right, adaptive=True,
+                             gyro_rrw_rad_s_sqrt_s=right.gyro_rrw_rad_s_sqrt_s * 3.0)
+    out = {kind: B.run_single("hybrid", tu, sim, 0, backend=kind, spacecraft=body)
+           for kind in ("compiled", "numpy")}
+    fc_, fn = out["compiled"][-1], out["numpy"][-1]
+    assert fc_.rrw_scale != 1.0
+    assert fn.rrw_scale == pytest.approx(fc_.rrw_scale, rel=1e-9)
+    np.testing.assert_allclose(out["numpy"][0][-1], out["compiled"][0][-1], atol=1e-9)
