@@ -465,7 +465,28 @@ def retune_fixup(X, XI, M, PV):
     """After PV was re-packed with a new tuning: the blocks the tuning now asks for (the consider
     or estimated magnetometer bias, the dipole with the rate model) added with their prior or
     dropped (a changed prior sigma restarts a block: its cross-covariance is cleared), the gain
-    mask and the mode refreshed. Everything else is read from PV at every step."""
+    mask and the mode refreshed; an adaptation switched off gives back the configured level
+    (and starts afresh, pessimistic, if switched on again). Everything else is read from PV at
+    every step."""
+    if PV[P_ADAPT] == 0.0:
+        for i in range(3):
+            X[X_NVAR + i] = 1.0
+            X[X_IAEN + i] = 0.0
+            X[X_IAEC + i] = 0.0
+            X[X_IAEH + i] = 0.0
+    else:
+        for i in range(3):
+            if X[X_IAEN + i] == 0.0:        # not measured yet: pessimistic (reset_state)
+                X[X_NVAR + i] = PV[P_ADAPTB]
+    if PV[P_ADAPTQ] == 0.0:
+        X[X_QVAR] = 1.0
+        X[X_QN] = 0.0
+        X[X_QNIS] = 0.0
+    if PV[P_ADAPT] == 0.0 or PV[P_MAGBEST] == 0.0:
+        X[X_RRWVAR] = 1.0
+        X[X_RRWT] = NAN
+        X[X_RRWN] = -RRW_SETTLE
+        X[X_RRWM] = 0.0
     act = XI[I_ACTIVE]
     want = base_mask(PV)
     if act & B_DOMEGA:

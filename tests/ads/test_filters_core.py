@@ -245,6 +245,39 @@ def test_tuning_changed_at_run_time_is_the_tuning_of_the_next_step(sim, backend)
     assert {0.0, 2.0} <= set(rows["retuned"][:, ROW.offset("mode")]) | {0.0}
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_adaptation_switched_off_at_run_time_gives_back_the_configured_levels(sim, backend):
+    """``adaptive`` off by ``retune`` (the parameter ADS_ADAPTIVE): the noise levels in use are
+    the configured ones from the next step on, and the filter computes what a filter built
+    without adaptation computes from the same state and covariance; switched on again it starts
+    afresh, pessimistic (the bound) until it has measured."""
+    from ads.study.batched import sim_inputs
+
+    base = FilterTuning.from_suite(suite("default", **RATES), consider_mag_bias=True)
+    on = replace(base, adaptive=True, sun_sigma_rad=base.sun_sigma_rad / 3)
+    be = fb.get(backend)
+    t, has, G, TAU, MB, MI, SB, SI, SV = (np.asarray(a) for a in sim_inputs(sim, be))
+    split = 1500
+    args = lambda a, b: (t[a:b], has[a:b], G[0, a:b], TAU[0, a:b], MB[0, a:b], MI[0, a:b],
+                         SB[0, a:b], SI[0, a:b], SV[0, a:b])
+    f = make_filter("hybrid", on, backend=backend)
+    f.run_log(*args(0, split))
+    assert f.noise_scale[0] > 2.0                      # the sun's specs / 3, measured
+    g = make_filter("hybrid", base, backend=backend)   # same state, no adaptation
+    for attr in ("_X", "_XI"):
+        getattr(g, attr)[:] = getattr(f, attr)[:] if backend == "numpy" else getattr(f, attr)
+    for i in range(len(MATS.fields)):
+        g._M[i][...] = f._M[i]
+    for field in ("noise_var", "qdy_var", "rrw_var"):
+        g._X[STATE.slice(field)] = [1.0] * STATE.width(field)
+    f.retune(replace(on, adaptive=False, sun_sigma_rad=base.sun_sigma_rad))
+    assert np.all(f.noise_scale == 1.0) and f.rrw_scale == 1.0 and f.qdy_scale == 1.0
+    np.testing.assert_allclose(f.run_log(*args(split, split + 400)),
+                               g.run_log(*args(split, split + 400)), rtol=1e-12, atol=1e-15)
+    f.retune(on)
+    assert np.all(f.noise_scale == 10.0)               # sqrt of the bound: nothing measured
+
+
 @pytest.mark.skipif("compiled" not in BACKENDS, reason="numba not installed")
 def test_the_compiled_step_allocates_nothing(tmp_path):
     """Numba's runtime counts its heap allocations (NUMBA_NRT_STATS=1, in a subprocess: the
