@@ -1141,7 +1141,7 @@ RRW_SETTLE = 1.0
 RRW_MIN = 2.0
 
 
-def adapt_rrw(X, PV, t):
+def adapt_rrw(X, XI, PV, t):
     """The gyro's bias random walk from the filter's own bias estimate: over an interval ``L``
     long against the filter's bias time constant, the estimate follows the true bias, and
     ``E |b(t + L) - b(t)|^2 = 3 q_b L`` (plus the estimation error at both ends, which biases
@@ -1150,10 +1150,16 @@ def adapt_rrw(X, PV, t):
     RRW_L seconds, the first RRW_SETTLE after an initialisation left out (the bias converging
     from its prior), the mean over the last RRW_N in use from RRW_MIN on, bounded like the
     noise scales; an interval beyond 100 times the current level (a bias jump the FDIR
-    re-learnt) left out. Used only when the magnetometer bias is estimated: with it merely
+    re-learnt) left out, and while the FDIR re-learns an axis' bias after a detected jump the
+    interval starts again at its end (a jump is not the random walk: with the jump of the stress
+    scenario in the first measured interval the RRW went to the bound). Used only when the
+    magnetometer bias is estimated: with it merely
     considered, the gyro-bias estimate carries part of the magnetometer's and its increments
     are not the random walk's (docs/filters.md, "Adaptive noise")."""
     if PV[P_RRW2] <= 0.0:
+        return
+    if XI[I_RELEARN] > 0 or XI[I_RELEARN + 1] > 0 or XI[I_RELEARN + 2] > 0:
+        X[X_RRWT] = NAN
         return
     t0 = X[X_RRWT]
     if t0 == t0:
@@ -1508,7 +1514,7 @@ def propagate(X, XI, M, PV, t, g, tau, has_tau):
     if PV[P_ADAPT] != 0.0 and not XI[I_GYROLOST]:
         adapt_gyro(X, XI, PV, gx, gy, gz)
         if PV[P_MAGBEST] != 0.0:
-            adapt_rrw(X, PV, t)
+            adapt_rrw(X, XI, PV, t)
     out = O_PROPAGATED
     bx, by, bz = X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2]
     if not (XI[I_ACTIVE] & B_DOMEGA):

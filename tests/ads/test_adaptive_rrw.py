@@ -112,3 +112,27 @@ def test_the_numpy_path_adapts_the_rrw_as_the_compiled_core_does(orbit):
     assert fc_.rrw_scale != 1.0
     assert fn.rrw_scale == pytest.approx(fc_.rrw_scale, rel=1e-9)
     np.testing.assert_allclose(out["numpy"][0][-1], out["compiled"][0][-1], atol=1e-9)
+
+
+def test_a_bias_jump_the_fdir_relearns_is_not_read_as_random_walk():
+    """The stress scenario (default grade) for 1800 s, the hybrid with every option and
+    adaptive noise: its +0.5 deg/s bias jump at 450 s falls in the first measured RRW interval
+    (300-600 s). The FDIR detects it and re-learns the bias; the interval starts again after
+    that, so the RRW in use stays near the spec (measured 1.22x at the end) instead of going
+    to the bound (10x, before the interval was restarted)."""
+    from ads.filters import make_filter
+    from ads.sim.scenarios import get_scenario
+    from ads.sim.truth import simulate
+
+    from .test_filters_beyond import step_all
+
+    sim = simulate(get_scenario("stress", duration_s=1800.0), seed=5, keep_heads=False)
+    kind, tu = B.resolve("hybrid+all", B.tuning_for({"name": "stress", "grade": "default"},
+                                                    consider_mag_bias=True))
+    tu = dataclasses.replace(tu, adaptive=True)
+    assert tu.estimate_mag_bias and tu.gyro_fdir
+    f = make_filter(kind, tu)
+    for k in range(sim.t.size):
+        step_all(f, sim, k)
+    assert f.counters["gyro_bias_jumps"] == 1 and f.counters["resets"] == 0
+    assert f.rrw_scale != 1.0 and f.rrw_scale < 2.0, f.rrw_scale
