@@ -407,7 +407,7 @@ def reset_state(X, XI, M, PV):
         X[X_GPREV2 + i] = NAN
     X[X_QVAR] = 1.0
     X[X_RRWVAR] = 1.0
-    X[X_RRWT] = NAN
+    adapt_rrw_restart(X)
     for i in range(8):
         X[X_SHIST + i] = NAN
         X[X_MHIST + i] = NAN
@@ -427,9 +427,7 @@ def initialize(X, XI, M, PV, t, qw, qx, qy, qz, has_bias, bx, by, bz, has_omega,
         X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2] = bx, by, bz
     else:
         X[X_BIAS], X[X_BIAS + 1], X[X_BIAS + 2] = 0.0, 0.0, 0.0
-    X[X_RRWT] = NAN                 # the bias random walk's intervals start again
-    X[X_RRWN] = -RRW_SETTLE
-    X[X_RRWM] = 0.0
+    adapt_rrw_restart(X)            # the bias random walk's intervals start again
     P = M[M_P]
     a2 = PV[P_P0ATT] * PV[P_P0ATT]
     b2 = PV[P_P0BIAS] * PV[P_P0BIAS]
@@ -484,9 +482,7 @@ def retune_fixup(X, XI, M, PV):
         X[X_QNIS] = 0.0
     if PV[P_ADAPT] == 0.0 or PV[P_MAGBEST] == 0.0:
         X[X_RRWVAR] = 1.0
-        X[X_RRWT] = NAN
-        X[X_RRWN] = -RRW_SETTLE
-        X[X_RRWM] = 0.0
+        adapt_rrw_restart(X)
     act = XI[I_ACTIVE]
     want = base_mask(PV)
     if act & B_DOMEGA:
@@ -1141,6 +1137,14 @@ RRW_SETTLE = 1.0
 RRW_MIN = 2.0
 
 
+def adapt_rrw_restart(X):
+    """The RRW's intervals from scratch: the next gyro sample starts one, the first after it
+    is left out (settling), the mean emptied; the level in use is kept."""
+    X[X_RRWT] = NAN
+    X[X_RRWN] = -RRW_SETTLE
+    X[X_RRWM] = 0.0
+
+
 def adapt_rrw(X, XI, PV, t):
     """The gyro's bias random walk from the filter's own bias estimate: over an interval ``L``
     long against the filter's bias time constant, the estimate follows the true bias, and
@@ -1149,13 +1153,13 @@ def adapt_rrw(X, XI, PV, t):
     the estimate of a filter run on it is closer to the truth each interval). Intervals of
     RRW_L seconds, the first RRW_SETTLE after an initialisation left out (the bias converging
     from its prior), the mean over the last RRW_N in use from RRW_MIN on, bounded like the
-    noise scales; an interval beyond 100 times the current level (a bias jump the FDIR
-    re-learnt) left out, and while the FDIR re-learns an axis' bias after a detected jump the
+    noise scales; an interval beyond 100 times the current level (an undetected jump) left
+    out once one is in, and while the FDIR re-learns an axis' bias after a detected jump the
     interval starts again at its end (a jump is not the random walk: with the jump of the stress
     scenario in the first measured interval the RRW went to the bound). Used only when the
-    magnetometer bias is estimated: with it merely
-    considered, the gyro-bias estimate carries part of the magnetometer's and its increments
-    are not the random walk's (docs/filters.md, "Adaptive noise")."""
+    magnetometer bias is estimated: with it merely considered, the gyro-bias estimate carries
+    part of the magnetometer's and its increments are not the random walk's (docs/filters.md,
+    "Adaptive noise")."""
     if PV[P_RRW2] <= 0.0:
         return
     if XI[I_RELEARN] > 0 or XI[I_RELEARN + 1] > 0 or XI[I_RELEARN + 2] > 0:

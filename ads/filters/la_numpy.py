@@ -153,33 +153,18 @@ def la_sandwich(M, XI):
 
 
 def _adjugate(S, k):
-    """Inverse of a small SPD matrix (nested lists, k <= 3) by its adjugate, as nested lists;
-    NaNs when singular (the NIS is then NaN and the sample is gated out)."""
+    """Inverse of a 1 x 1 or 2 x 2 SPD matrix (nested lists) by its adjugate, as nested lists;
+    NaNs when singular (the NIS is then NaN and the sample is gated out). The 3 x 3 case is
+    unrolled in la_gain, on the floats it already holds."""
     nan = math.nan
     if k == 1:
         a = S[0][0]
         return [[1.0 / a if a != 0.0 else nan]]
-    if k == 2:
-        (a, b), (c, d) = S
-        det = a * d - b * c
-        if det == 0.0:
-            return [[nan, nan], [nan, nan]]
-        return [[d / det, -b / det], [-c / det, a / det]]
-    (a, b, c), (d, e, f), (g, h, i) = S
-    A = e * i - f * h
-    B = c * h - b * i
-    C = b * f - c * e
-    D = f * g - d * i
-    E = a * i - c * g
-    F = c * d - a * f
-    G = d * h - e * g
-    Hh = b * g - a * h
-    I_ = a * e - b * d
-    det = a * A + b * D + c * G
+    (a, b), (c, d) = S
+    det = a * d - b * c
     if det == 0.0:
-        return [[nan] * 3 for _ in range(3)]
-    return [[A / det, B / det, C / det], [D / det, E / det, F / det],
-            [G / det, Hh / det, I_ / det]]
+        return [[nan, nan], [nan, nan]]
+    return [[d / det, -b / det], [-c / det, a / det]]
 
 
 def la_gain(M, XI, k):
