@@ -146,9 +146,9 @@ def la_sandwich(M, XI):
     Phi, P, Pc, PhiT, PhiI, U, ubQ, Q, ub, Pn = (M[_CACHE].get(n) or _views(M, n))["sandwich"]
     Pc[...] = P
     PhiT[...] = Phi.T
-    Pc.dot(PhiT, out=U)
+    Pc.dot(PhiT, U)
     ubQ[...] = Q
-    PhiI.dot(ub, out=Pn)
+    PhiI.dot(ub, Pn)
     P[...] = Pn
 
 
@@ -179,7 +179,7 @@ def la_gain(M, XI, k):
     H, Hc, HP, _, _, _, _, _, Pk, yr, _, _, _, _ = v["k"][k]
     Pk[...] = v["P"]
     Hc[...] = H
-    Hc.dot(Pk, out=HP)
+    Hc.dot(Pk, HP)
     S = HP.dot(Hc.T).tolist()
     y, r = yr.tolist()
     if k == 3:
@@ -245,11 +245,11 @@ def la_solve_dx(M, XI, k, D):
     v = M[_CACHE].get(n) or _views(M, n)
     _, _, HP, KT, _, _, _, _, _, _, y, SB, Si_a, _ = v["k"][k]
     SB[:] = M[_CACHE]["SB"]
-    Si_a.dot(HP, out=KT)                                 # K^T = S^-1 H P
+    Si_a.dot(HP, KT)                                 # K^T = S^-1 H P
     if XI[I_POSMAGB] >= 0:
         KT *= v["kmask_row"]     # the consider rows (1.0 elsewhere: the rest unchanged)
     v["dx_tail"].fill(0.0)
-    y.dot(KT, out=v["dx"])
+    y.dot(KT, v["dx"])
     return D.tolist()
 
 
@@ -269,11 +269,11 @@ def la_joseph(M, XI, k):
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
     _, _, _, _, HK, KI, GT, GP, _, _, _, _, _, JG = v["k"][k]
-    JG.dot(HK, out=GT)
+    JG.dot(HK, GT)
     Y, IYt, YI = v["sym"]
-    KI.dot(GP, out=Y)
+    KI.dot(GP, Y)
     Pn = v["Pn"]
-    IYt.dot(YI, out=Pn)          # Y + Y^T: every other term an exact zero
+    IYt.dot(YI, Pn)          # Y + Y^T: every other term an exact zero
     v["P"][...] = Pn
 
 
@@ -300,16 +300,14 @@ def la_rollback(X, XI, M):
 
 
 def la_state_finite(X, XI, M):
-    """Whether the attitude, bias, rates and the leading n x n of P are all finite (P by its
-    sum, a non-finite entry makes it non-finite; taken as the dot product of a contiguous copy
-    with ones, a third of the cost of a reduction)."""
-    isf = _isfinite
-    if not (isf(X[X_Q]) and isf(X[X_Q + 1]) and isf(X[X_Q + 2]) and isf(X[X_Q + 3])
-            and isf(X[X_BIAS]) and isf(X[X_BIAS + 1]) and isf(X[X_BIAS + 2])
-            and isf(X[X_WDY]) and isf(X[X_WDY + 1]) and isf(X[X_WDY + 2])
-            and isf(X[X_W]) and isf(X[X_W + 1]) and isf(X[X_W + 2])):
-        return False
+    """Whether the attitude, bias, rates and the leading n x n of P are all finite, as one
+    sum: a sum of floats is finite exactly when every term is, unless the finite terms
+    overflow (beyond 1e308: a state the divergence check has long refused; then the sample
+    is refused as well). P is summed as the dot product of a contiguous copy with ones (a
+    third of the cost of a reduction)."""
     n = XI[I_N]
     P, Pf, flat, ones = (M[_CACHE].get(n) or _views(M, n))["finite"]
     Pf[...] = P
-    return isf(flat.dot(ones))
+    return _isfinite(X[X_Q] + X[X_Q + 1] + X[X_Q + 2] + X[X_Q + 3] + X[X_BIAS] + X[X_BIAS + 1]
+                     + X[X_BIAS + 2] + X[X_WDY] + X[X_WDY + 1] + X[X_WDY + 2] + X[X_W]
+                     + X[X_W + 1] + X[X_W + 2] + flat.dot(ones))
