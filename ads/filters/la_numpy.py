@@ -29,6 +29,7 @@ and Python floats out).
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 
@@ -40,6 +41,8 @@ __all__ = ["la_zero", "la_identity", "la_zero_rows", "la_sandwich", "la_gain", "
            "core_mats"]
 
 _isfinite = math.isfinite
+_UNPACK9 = struct.Struct("9d").unpack_from     # a contiguous 3 x 3 block as nine floats
+_PACK27 = struct.Struct("27d").pack_into       # SB of a 3-row gain (la_gain)
 _CACHE = MATS.size            # index of the view cache in M
 assert V_Y == 0 and V_R == 1  # la_gain reads both rows in one call
 # rows of -I for [S^-1 | -I | S / 2] (la_gain)
@@ -102,16 +105,18 @@ def _views(M, n):
         v["sym"] = (W2[n:2 * n], W2[:2 * n].T, W2[n:])
         # per k: Z = [H P ; K^T ; I / 2] ((2k + n) x n), so that [H P ; K^T] and [K^T ; I / 2]
         # are each one operand; GP = [G^T ; P] ((k + n) x n), P copied in by la_gain;
-        # SB = [S^-1 | -I | S / 2] as two contiguous blocks
+        # SB = [S^-1 | -I | S / 2] as two contiguous blocks; S's scratch; H^T of H's copy
         per_k = [None] * 4
         for k in range(4):
             Z = np.zeros((2 * k + n, n))
             Z[2 * k:] = 0.5 * np.eye(n)
             GP = np.zeros((k + n, n))
             SB = np.zeros(3 * k * k)
-            per_k[k] = (M[M_H][:k, :n], np.zeros((k, n)), Z[:k], Z[k:2 * k], Z[:2 * k],
+            Hc = np.zeros((k, n))
+            per_k[k] = (M[M_H][:k, :n], Hc, Z[:k], Z[k:2 * k], Z[:2 * k],
                         Z[k:].T, GP[:k], GP, GP[k:], V[V_Y:V_R + 1, :k], V[V_Y, :k], SB,
-                        SB[:k * k].reshape(k, k), SB[k * k:].reshape(k, 2 * k))
+                        SB[:k * k].reshape(k, k), SB[k * k:].reshape(k, 2 * k),
+                        np.zeros((k, k)), Hc.T)
         v["k"] = per_k
     return v
 
@@ -170,20 +175,22 @@ def _adjugate(S, k):
 def la_gain(M, XI, k):
     """Gain of the ``k`` rows in ``M[M_H]`` with ``R = diag(vec[V_R, :k])`` from P, and the NIS
     ``y^T S^-1 y`` of ``y = vec[V_Y, :k]`` (returned): ``S = H P H^T + R`` (symmetrised),
-    ``K = P H^T S^-1`` with the consider rows (kmask 0) set to zero. Keeps ``H P``, a copy of
-    P and ``[S^-1 | -I | S / 2]`` in the view cache for la_solve_dx, which forms ``K^T`` (so a
-    sample gated out costs no more), and la_joseph (both use those of the last gain; the core
-    always solves for dx before the Joseph update)."""
+    ``K = P H^T S^-1`` with the consider rows (kmask 0) set to zero. Leaves ``H P``, a copy of
+    P and ``SB = [S^-1 | -I | S / 2]`` in the scratch of the view cache for la_solve_dx, which
+    forms ``K^T`` (so a sample gated out costs no product more), and la_joseph (both use those
+    of the last gain; the core always solves for dx before the Joseph update). S is read out of
+    its scratch and SB written into its own by :mod:`struct` (a third of the cost of
+    ``tolist`` and of an assignment from a list)."""
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
-    H, Hc, HP, _, _, _, _, _, Pk, yr, _, _, _, _ = v["k"][k]
+    H, Hc, HP, _, _, _, _, _, Pk, yr, _, SB, _, _, S_a, HcT = v["k"][k]
     Pk[...] = v["P"]
     Hc[...] = H
     Hc.dot(Pk, HP)
-    S = HP.dot(Hc.T).tolist()
+    HP.dot(HcT, S_a)
     y, r = yr.tolist()
     if k == 3:
-        (a, b, c), (d, e, f), (g, h, i) = S
+        a, b, c, d, e, f, g, h, i = _UNPACK9(S_a)
         a += r[0]
         e += r[1]
         i += r[2]
@@ -209,30 +216,31 @@ def la_gain(M, XI, k):
         acc = y0 * (A * y0 + B * y1 + C * y2)
         acc += y1 * (D * y0 + E * y1 + F * y2)
         acc += y2 * (G * y0 + Hh * y1 + I_ * y2)
-        flat = [A, B, C, D, E, F, G, Hh, I_,
-                 -1.0, 0.0, 0.0, 0.5 * a, 0.5 * b, 0.5 * c,
-                 0.0, -1.0, 0.0, 0.5 * d, 0.5 * e, 0.5 * f,
-                 0.0, 0.0, -1.0, 0.5 * g, 0.5 * h, 0.5 * i]
-    else:
-        for i in range(k):
-            S[i][i] += r[i]
-            for j in range(i):
-                S[i][j] = S[j][i] = 0.5 * (S[i][j] + S[j][i])
-        Si = _adjugate(S, k)
-        acc = 0.0
-        for i in range(k):
-            row = 0.0
-            for s in range(k):
-                row += Si[i][s] * y[s]
-            acc += y[i] * row
-        flat = []
-        for i in range(k):
-            flat += Si[i]
-        ni = _NEG_I[k]
-        for i in range(k):
-            flat += ni[i]
-            flat += [0.5 * x for x in S[i]]
-    M[_CACHE]["SB"] = flat       # K^T from it in la_solve_dx: nothing more when gated out
+        _PACK27(SB, 0, A, B, C, D, E, F, G, Hh, I_,
+                -1.0, 0.0, 0.0, 0.5 * a, 0.5 * b, 0.5 * c,
+                0.0, -1.0, 0.0, 0.5 * d, 0.5 * e, 0.5 * f,
+                0.0, 0.0, -1.0, 0.5 * g, 0.5 * h, 0.5 * i)
+        return acc
+    S = S_a.tolist()
+    for i in range(k):
+        S[i][i] += r[i]
+        for j in range(i):
+            S[i][j] = S[j][i] = 0.5 * (S[i][j] + S[j][i])
+    Si = _adjugate(S, k)
+    acc = 0.0
+    for i in range(k):
+        row = 0.0
+        for s in range(k):
+            row += Si[i][s] * y[s]
+        acc += y[i] * row
+    flat = []
+    for i in range(k):
+        flat += Si[i]
+    ni = _NEG_I[k]
+    for i in range(k):
+        flat += ni[i]
+        flat += [0.5 * x for x in S[i]]
+    SB[:] = flat
     return acc
 
 
@@ -243,9 +251,8 @@ def la_solve_dx(M, XI, k, D):
     ``K^T = S^-1 H P`` (consider rows zeroed) of the last la_gain first."""
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
-    _, _, HP, KT, _, _, _, _, _, _, y, SB, Si_a, _ = v["k"][k]
-    SB[:] = M[_CACHE]["SB"]
-    Si_a.dot(HP, KT)                                 # K^T = S^-1 H P
+    _, _, HP, KT, _, _, _, _, _, _, y, _, Si_a, _, _, _ = v["k"][k]
+    Si_a.dot(HP, KT)                                     # K^T = S^-1 H P
     if XI[I_POSMAGB] >= 0:
         KT *= v["kmask_row"]     # the consider rows (1.0 elsewhere: the rest unchanged)
     v["dx_tail"].fill(0.0)
@@ -268,7 +275,7 @@ def la_joseph(M, XI, k):
     view). P is the copy that la_gain took."""
     n = XI[I_N]
     v = M[_CACHE].get(n) or _views(M, n)
-    _, _, _, _, HK, KI, GT, GP, _, _, _, _, _, JG = v["k"][k]
+    _, _, _, _, HK, KI, GT, GP, _, _, _, _, _, JG, _, _ = v["k"][k]
     JG.dot(HK, GT)
     Y, IYt, YI = v["sym"]
     KI.dot(GP, Y)

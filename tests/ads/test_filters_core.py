@@ -207,6 +207,30 @@ def test_compiled_and_numpy_backends_agree_over_a_run(sim, name, consider):
     assert np.any(Pa[:9, 9:12] != 0.0) == consider
 
 
+@pytest.mark.skipif("compiled" not in BACKENDS, reason="numba not installed (pip install -e '.[fast]')")
+@pytest.mark.parametrize("name", ["dynamics", "hybrid"])
+def test_the_backends_agree_on_the_gyro_update_of_a_stuck_axis(sim, name):
+    """An axis frozen in eclipse leaves eq. (7) with two rows (the numpy path's 2 x 2 gain,
+    not its unrolled 3 x 3 one): both backends fuse the same samples to the same numbers."""
+    import copy
+
+    from ads.study.batched import run_single
+
+    s2 = copy.copy(sim)
+    g = np.array(sim.gyro_B)
+    g[0, 2700:3300, 1] = g[0, 2700, 1]
+    s2.gyro_B = g
+    tu = FilterTuning.from_suite(suite("default", **RATES))
+    out = {be: run_single(name, tu, s2, 0, backend=be) for be in ("compiled", "numpy")}
+    (qa, _, ba, _, fa), (qb, _, bb, _, fb_) = out["compiled"], out["numpy"]
+    assert fa.counters == fb_.counters
+    assert fa.counters["stuck_events"] >= 1 and fa.counters["fused"] > 0
+    ok = np.isfinite(qa[:, 0])
+    assert np.degrees(r.attitude_error_angle(qa[ok], qb[ok])).max() < 1e-8
+    np.testing.assert_allclose(ba[ok], bb[ok], atol=1e-12)
+    np.testing.assert_allclose(fa.covariance(), fb_.covariance(), rtol=1e-6, atol=1e-22)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_tuning_changed_at_run_time_is_the_tuning_of_the_next_step(sim, backend):
     """After ``retune`` the filter computes exactly what a filter built with the new tuning
