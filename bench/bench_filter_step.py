@@ -1,6 +1,6 @@
 """Median cost of one predict+update step: the filter core (compiled and numpy) vs filterpy.
 
-    python bench/bench_filter_step.py [--n 20000] [--baseline REV]
+    python bench/bench_filter_step.py [--n 20000] [--baseline REV] [--generic] [--decompose]
 
 What is timed, per step, through the filter's public API (:meth:`ads.filters.AttitudeFilter.
 step`, the one entry the flight loop, ``ads estimate`` and replay use):
@@ -78,7 +78,9 @@ def ours(case: str, backend: str):
         k = st["k"] = (st["k"] + 1) & 0xFFF
         propagate(st["t"], gyro[k])
 
-    return step6 if name == "conventional" else step9
+    fn = step6 if name == "conventional" else step9
+    fn.filter = f
+    return fn
 
 
 def filterpy_step(dim_x: int):
@@ -123,6 +125,53 @@ def measure(backend: str, n: int) -> dict:
     return {c: (statistics.median(a), statistics.median(b)) for c, (a, b) in res.items()}
 
 
+#: the core's primitives replaced by no-ops for --decompose: the gain says "fused, NIS 1", the
+#: correction is zero (the flow through the core is that of a fused sample, as on this data)
+_NOOPS = {"la_sandwich": lambda M, XI: None, "la_gain": lambda M, XI, k: 1.0,
+          "la_solve_dx": lambda M, XI, k, D: [0.0] * 15, "la_dx": lambda M, D: [0.0] * 15,
+          "la_joseph": lambda M, XI, k: None, "la_checkpoint": lambda X, XI, M: None,
+          "la_state_finite": lambda X, XI, M: True, "la_zero_rows": lambda M, w, k, XI: None}
+
+
+def decompose(n: int) -> dict:
+    """``{case: (whole_us, interpreted_us, filterpy_us)}`` of the numpy path: the whole step,
+    and the step with every numpy primitive replaced by a no-op (what the interpreted scalar
+    code costs alone: the core's functions look the primitives up at each call), interleaved
+    with filterpy in one run."""
+    from ads.filters import core
+
+    real = {k: getattr(core, k) for k in _NOOPS}
+
+    def primitives(table):
+        for k, v in table.items():
+            setattr(core, k, v)
+
+    whole = {c: ours(c, "numpy") for c in CASES}
+    alone = {c: ours(c, "numpy") for c in CASES}
+    fp = {c: filterpy_step(6 if c.startswith("6") else 9) for c in CASES}
+    res = {c: ([], [], []) for c in CASES}
+    try:
+        for rnd in range(6):          # round 0: warm-up, not kept
+            for c in CASES:
+                for i, fns in enumerate((whole, alone, fp)):
+                    primitives(_NOOPS if fns is alone else real)
+                    t = time_calls(fns[c], 200 if rnd == 0 else n // 5)
+                    if rnd:
+                        res[c][i].extend(t)
+    finally:
+        primitives(real)
+    for c in CASES:
+        # the no-op gain fuses every sample; the real one gates a few at the start (the data's
+        # gyro says 0.02 rad/s, its sun a fixed attitude, until the bias is learnt): medians
+        # compare the same (fused) step while the gated share stays small
+        cw = whole[c].filter.counters
+        gated = sum(cw["rejected"].values()) / max(1, cw["fused"] + sum(cw["rejected"].values()))
+        if cw["numeric"] or gated > 0.2:
+            raise SystemExit(f"--decompose: {c}: {100 * gated:.0f} % of the real step's updates "
+                             "gated out: the median would not be the no-op core's (fused) path")
+    return {c: tuple(statistics.median(x) for x in res[c]) for c in CASES}
+
+
 def parse_baseline(text: str) -> dict:
     """``{case: (ours_us, filterpy_us)}`` from the table this script (any revision) prints."""
     out = {}
@@ -139,6 +188,9 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", metavar="REV", default=None,
                     help="also run this benchmark at git revision REV and print it beside")
     ap.add_argument("--generic", action="store_true", help="the numpy path only")
+    ap.add_argument("--decompose", action="store_true",
+                    help="also split the numpy path's step into its interpreted code alone "
+                         "(every numpy primitive a no-op) and the primitives")
     args = ap.parse_args(argv)
     from ads.filters import backend as fb
 
@@ -170,6 +222,15 @@ def main(argv=None) -> int:
                 oa, ob = base[be][c]
                 line += f"   | {'':>{len(args.baseline) + 1}s} {oa:8.2f}{ob:10.2f}{ob / oa:7.2f}x"
             print(line)
+        print()
+    if args.decompose:
+        print("numpy path, where the time goes: median microseconds per step")
+        print(f"{'':12s}{'whole':>10s}{'interp.':>10s}{'numpy':>10s}{'filterpy':>10s}"
+              f"{'interp./filterpy':>18s}")
+        for c, (w, a, f) in decompose(max(2000, args.n // 5)).items():
+            print(f"{c:12s}{w:10.2f}{a:10.2f}{w - a:10.2f}{f:10.2f}{a / f:17.2f}x")
+        print("(interp.: the step with every numpy primitive a no-op, the same path through the "
+              "core; numpy: whole - interp.)")
         print()
     import os
 
