@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     base = {}
     for key in {k for b in bases for k in b}:
         vals = sorted(b[key][1] for b in bases if key in b)
-        base[key] = (None, vals[(len(vals) - 1) // 2])
+        base[key] = vals[(len(vals) - 1) // 2]
 
     def key_of(label):
         return next((k for lab, k in KEYS if lab in label), None)
@@ -155,7 +155,7 @@ def main(argv=None) -> int:
         line = f"{label:58}{n:>14,}{el:>9.2f}{n / el:>11,.0f}{cpu:>9.2f}{n / cpu:>13,.0f}"
         key = key_of(label)
         if base and key in base:
-            old = base[key][1]
+            old = base[key]
             line += f"  | {'':>{len(args.baseline) + 1}s}{old:>12,.0f}{(n / cpu) / old:7.1f}x"
             if key in spread:
                 line += f"{spread[key][0]:>8.1f}-{spread[key][1]:.1f}x"

@@ -187,23 +187,31 @@ def sim():
                           [3, 4])
 
 
-@pytest.mark.skipif("compiled" not in BACKENDS, reason="numba not installed (pip install -e '.[fast]')")
-@pytest.mark.parametrize("consider", [False, True], ids=["plain", "consider"])
-@pytest.mark.parametrize("name", list(FILTER_KINDS))
-def test_compiled_and_numpy_backends_agree_over_a_run(sim, name, consider):
+def assert_backends_agree(name, tu, sim):
+    """Run 0 of ``sim`` through filter ``name`` on both backends, sample by sample: the same
+    counters, attitude to 1e-8 deg, bias to 1e-12, P to 1e-6 relative. Returns the compiled
+    run's final P and its counters."""
     from ads.study.batched import run_single
 
-    tu = FilterTuning.from_suite(suite("default", **RATES), consider_mag_bias=consider)
     out = {}
     for be in ("compiled", "numpy"):
         q, w, b, s, f = run_single(name, tu, sim, 0, backend=be)
-        out[be] = (q, b, s, f.counters, f.covariance())
-    (qa, ba, sa, ca, Pa), (qb, bb, sb, cb, Pb) = out["compiled"], out["numpy"]
+        out[be] = (q, b, f.counters, f.covariance())
+    (qa, ba, ca, Pa), (qb, bb, cb, Pb) = out["compiled"], out["numpy"]
     assert ca == cb
     ok = np.isfinite(qa[:, 0])
     assert np.degrees(r.attitude_error_angle(qa[ok], qb[ok])).max() < 1e-8
     np.testing.assert_allclose(ba[ok], bb[ok], atol=1e-12)
     np.testing.assert_allclose(Pa, Pb, rtol=1e-6, atol=1e-22)
+    return Pa, ca
+
+
+@pytest.mark.skipif("compiled" not in BACKENDS, reason="numba not installed (pip install -e '.[fast]')")
+@pytest.mark.parametrize("consider", [False, True], ids=["plain", "consider"])
+@pytest.mark.parametrize("name", list(FILTER_KINDS))
+def test_compiled_and_numpy_backends_agree_over_a_run(sim, name, consider):
+    tu = FilterTuning.from_suite(suite("default", **RATES), consider_mag_bias=consider)
+    Pa, _ = assert_backends_agree(name, tu, sim)
     assert np.any(Pa[:9, 9:12] != 0.0) == consider
 
 
@@ -214,21 +222,12 @@ def test_the_backends_agree_on_the_gyro_update_of_a_stuck_axis(sim, name):
     not its unrolled 3 x 3 one): both backends fuse the same samples to the same numbers."""
     import copy
 
-    from ads.study.batched import run_single
-
     s2 = copy.copy(sim)
     g = np.array(sim.gyro_B)
     g[0, 2700:3300, 1] = g[0, 2700, 1]
     s2.gyro_B = g
-    tu = FilterTuning.from_suite(suite("default", **RATES))
-    out = {be: run_single(name, tu, s2, 0, backend=be) for be in ("compiled", "numpy")}
-    (qa, _, ba, _, fa), (qb, _, bb, _, fb_) = out["compiled"], out["numpy"]
-    assert fa.counters == fb_.counters
-    assert fa.counters["stuck_events"] >= 1 and fa.counters["fused"] > 0
-    ok = np.isfinite(qa[:, 0])
-    assert np.degrees(r.attitude_error_angle(qa[ok], qb[ok])).max() < 1e-8
-    np.testing.assert_allclose(ba[ok], bb[ok], atol=1e-12)
-    np.testing.assert_allclose(fa.covariance(), fb_.covariance(), rtol=1e-6, atol=1e-22)
+    _, counters = assert_backends_agree(name, FilterTuning.from_suite(suite("default", **RATES)), s2)
+    assert counters["stuck_events"] >= 1 and counters["fused"] > 0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
